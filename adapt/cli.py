@@ -1,0 +1,52 @@
+"""The `rgbx` command: one typer app; each part of the product registers its own commands."""
+from __future__ import annotations
+
+import sys
+
+import click
+import typer
+
+from detector.errors import ModelError
+from memory.errors import StoreError
+from scenarios.errors import DataError
+
+app = typer.Typer(
+    name="rgbx",
+    help="Scene-adaptive RGB-X object detection that keeps learning after deployment.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+# Errors that mean "bad input", not "bug": printed as one line, exit code 2.
+USER_ERRORS = (DataError, StoreError, ModelError, FileNotFoundError, NotADirectoryError)
+
+
+def _register() -> None:
+    from adapt import cli_agent, cli_data, cli_memory, cli_model
+
+    for mod in (cli_data, cli_model, cli_memory, cli_agent):
+        mod.register(app)
+
+
+_register()
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point: run the app, turning known input errors into one clear line."""
+    try:
+        app(args=argv, standalone_mode=False)
+    except click.exceptions.Exit as e:
+        sys.exit(e.exit_code)
+    except click.exceptions.Abort:
+        print("rgbx: aborted", file=sys.stderr)
+        sys.exit(130)
+    except click.ClickException as e:
+        e.show()
+        sys.exit(e.exit_code)
+    except USER_ERRORS as e:
+        print(f"rgbx: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        print("rgbx: interrupted", file=sys.stderr)
+        sys.exit(130)
