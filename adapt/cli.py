@@ -23,9 +23,9 @@ USER_ERRORS = (DataError, StoreError, ModelError, FileNotFoundError, NotADirecto
 
 
 def _register() -> None:
-    from adapt import cli_agent, cli_data, cli_memory, cli_model
+    from adapt import cli_agent, cli_data, cli_memory, cli_model, cli_render
 
-    for mod in (cli_data, cli_model, cli_memory, cli_agent):
+    for mod in (cli_render, cli_data, cli_model, cli_memory, cli_agent):
         mod.register(app)
 
 
