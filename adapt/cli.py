@@ -22,6 +22,11 @@ app = typer.Typer(
 USER_ERRORS = (DataError, StoreError, ModelError, FileNotFoundError, NotADirectoryError)
 
 
+@app.callback()
+def _root() -> None:
+    """Scene-adaptive RGB-X object detection that keeps learning after deployment."""
+
+
 def _register() -> None:
     from adapt import cli_agent, cli_data, cli_memory, cli_model, cli_render
 
