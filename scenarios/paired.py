@@ -1,0 +1,246 @@
+"""The paired-COCO format: ``ROOT/rgb/NAME.png``, ``ROOT/x/NAME.png``, ``ROOT/annotations.json``.
+
+It is what ``rgbx render`` writes and the one on-disk layout every part of the product can read
+back. The writer streams samples (a drive may be long) into a temporary sibling folder and renames
+it into place only when complete, so a crash never leaves a half dataset that looks whole.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import cv2
+import numpy as np
+
+from scenarios.dataset import ItemInfo, PairDataset
+from scenarios.errors import DataError
+from scenarios.sample import Sample
+
+ANNOTATIONS = "annotations.json"
+Progress = Callable[[int, int, str], None]
+
+
+# ----------------------------------------------------------------------------- writer
+
+
+def _coco_image(sample: Sample, image_id: int, file_name: str, split: str | None) -> dict:
+    h, w = sample.size
+    img: dict[str, Any] = {"id": image_id, "file_name": file_name, "width": w, "height": h,
+                           "scene": sample.scene}
+    if split is not None:
+        img["split"] = split
+    if sample.drive is not None:
+        img["drive"] = sample.drive
+        img["frame_index"] = int(sample.frame_index)
+        img["time"] = float(sample.time) if sample.time is not None else None
+    return img
+
+
+def _coco_annotations(sample: Sample, image_id: int, first_id: int) -> list[dict]:
+    anns = []
+    for k, (box, label) in enumerate(zip(sample.boxes, sample.labels)):
+        x0, y0, x1, y1 = (float(v) for v in box)
+        w, h = x1 - x0, y1 - y0
+        ann = {"id": first_id + k, "image_id": image_id, "category_id": int(label) + 1,
+               "bbox": [round(x0, 2), round(y0, 2), round(w, 2), round(h, 2)],
+               "area": round(w * h, 2), "iscrowd": 0}
+        if sample.track_ids is not None:
+            ann["track_id"] = int(sample.track_ids[k])
+        anns.append(ann)
+    return anns
+
+
+def _imwrite(path: Path, img: np.ndarray) -> None:
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    # compression 1: PNG stays lossless, encoding stays off the renderer's critical path
+    if not cv2.imwrite(str(path), img, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+        raise DataError(f"{path}: could not write image")
+
+
+def check_out_dir(out: str | Path, force: bool = False) -> Path:
+    """Refuse a non-empty ``out`` (unless ``force``) before anything is rendered."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise DataError(f"{out}: exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise DataError(f"{out}: output directory is not empty (use --force to overwrite)")
+    return out
+
+
+def write_paired(out: str | Path, samples: Iterable[Sample], class_names: Sequence[str],
+                 info: dict | None = None, splits: Iterable[str | None] | None = None,
+                 total: int = 0, progress: Progress | None = None, force: bool = True) -> Path:
+    """Write samples as a paired-COCO dataset at ``out`` atomically and return ``out``.
+
+    ``splits`` yields one split name (or None) per sample, in step with ``samples``. Names are
+    ``sample.name`` (must be unique). Everything goes to a temporary folder next to ``out`` and is
+    renamed into place at the end; an existing ``out`` is replaced only then (and only if
+    ``force``, otherwise it must be empty or absent).
+    """
+    out = check_out_dir(out, force)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        (tmp / "rgb").mkdir()
+        (tmp / "x").mkdir()
+        images, annotations, seen = [], [], set()
+        split_iter = iter(splits) if splits is not None else None
+        for i, s in enumerate(samples):
+            split = next(split_iter) if split_iter is not None else None
+            file_name = f"{s.name}.png"
+            if file_name in seen:
+                raise DataError(f"{out}: duplicate sample name {s.name!r}")
+            seen.add(file_name)
+            if s.x.ndim != 2 or s.rgb.shape[:2] != s.x.shape:
+                raise DataError(f"{s.name}: rgb {s.rgb.shape} and x {s.x.shape} do not pair")
+            _imwrite(tmp / "rgb" / file_name, s.rgb)
+            _imwrite(tmp / "x" / file_name, s.x)
+            image_id = i + 1
+            images.append(_coco_image(s, image_id, file_name, split))
+            annotations.extend(_coco_annotations(s, image_id, len(annotations) + 1))
+            if progress is not None:
+                progress(i + 1, total, s.scene or "")
+        coco = {"info": dict(info or {}), "images": images, "annotations": annotations,
+                "categories": [{"id": k + 1, "name": n} for k, n in enumerate(class_names)]}
+        with open(tmp / ANNOTATIONS, "w") as f:
+            json.dump(coco, f)
+        _replace_dir(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def _replace_dir(new: Path, out: Path) -> None:
+    """Move ``new`` to ``out``; an old ``out`` is moved aside first and removed after."""
+    old = None
+    if out.exists():
+        old = out.parent / f".{out.name}.old-{os.getpid()}"
+        os.replace(out, old)
+    os.replace(new, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+# ----------------------------------------------------------------------------- reader
+
+
+def _read_image(path: Path, grey: bool) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DataError(f"{path}: unreadable image")
+    if img.dtype != np.uint8:
+        raise DataError(f"{path}: expected 8-bit image, got {img.dtype}")
+    if img.ndim == 3 and img.shape[2] == 4:
+        img = img[:, :, :3]
+    if grey:
+        return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if img.ndim == 3 else np.repeat(img[:, :, None], 3, 2)
+
+
+class PairedDataset(PairDataset):
+    """Reader of the paired-COCO format (see module docstring).
+
+    Validates the annotation file up front (json, categories, partner files, boxes inside the
+    image) so a bad dataset fails at open with one line naming the file; image decoding (and the
+    rgb-vs-x size check) happens lazily in ``load``. Items are ordered by (drive, frame_index)
+    when present, else by file name. ``split`` keeps only images whose ``split`` field matches.
+    """
+
+    def __init__(self, root: str | Path, split: str | None = None):
+        self.root = Path(root)
+        ann_path = self.root / ANNOTATIONS
+        if not ann_path.is_file():
+            raise DataError(f"{ann_path}: annotation file not found")
+        try:
+            with open(ann_path) as f:
+                coco = json.load(f)
+            cats = sorted(coco["categories"], key=lambda c: c["id"])
+            images = list(coco["images"])
+            anns = list(coco.get("annotations", []))
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise DataError(f"{ann_path}: malformed json ({e})") from None
+        except (KeyError, TypeError) as e:
+            raise DataError(f"{ann_path}: not a COCO file (missing {e})") from None
+        self.info: dict = coco.get("info") or {}
+        self.class_names = [str(c["name"]) for c in cats]
+        cat_index = {c["id"]: k for k, c in enumerate(cats)}
+
+        by_image: dict[int, list[dict]] = {}
+        for a in anns:
+            by_image.setdefault(a.get("image_id"), []).append(a)
+        records = []
+        for img in images:
+            if split is not None and img.get("split") != split:
+                continue
+            records.append(self._record(img, by_image.get(img.get("id"), []), cat_index, ann_path))
+        records.sort(key=lambda r: (r["drive"] is None, r["drive"] or "",
+                                    r["frame_index"] if r["frame_index"] is not None else -1,
+                                    r["file_name"]))
+        self._records = records
+        self.infos = [ItemInfo(name=r["name"], scene=r["scene"], drive=r["drive"],
+                               frame_index=r["frame_index"], split=r["split"],
+                               image_id=r["id"]) for r in records]
+
+    def _record(self, img: dict, anns: list[dict], cat_index: dict, ann_path: Path) -> dict:
+        try:
+            file_name, w, h = str(img["file_name"]), int(img["width"]), int(img["height"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise DataError(f"{ann_path}: image entry {img.get('id')!r} lacks {e}") from None
+        for sub in ("rgb", "x"):
+            p = self.root / sub / file_name
+            if not p.is_file():
+                raise DataError(f"{p}: missing partner image for {file_name}")
+        boxes, labels, tracks = [], [], []
+        for a in anns:
+            cid = a.get("category_id")
+            if cid not in cat_index:
+                raise DataError(f"{ann_path}: annotation {a.get('id')} of {file_name} has "
+                                f"unknown category id {cid!r}")
+            try:
+                x, y, bw, bh = (float(v) for v in a["bbox"])
+            except (KeyError, TypeError, ValueError):
+                raise DataError(f"{ann_path}: annotation {a.get('id')} of {file_name} has "
+                                f"a malformed bbox") from None
+            tol = 0.5  # rounding of stored coordinates
+            if bw <= 0 or bh <= 0 or x < -tol or y < -tol or x + bw > w + tol or y + bh > h + tol:
+                raise DataError(f"{ann_path}: box {[x, y, bw, bh]} of {file_name} is outside "
+                                f"its {w}x{h} image")
+            boxes.append([max(x, 0.0), max(y, 0.0), min(x + bw, w), min(y + bh, h)])
+            labels.append(cat_index[cid])
+            tracks.append(a.get("track_id"))
+        fi = img.get("frame_index")
+        has_tracks = bool(tracks) and all(t is not None for t in tracks)
+        return {
+            "id": img.get("id"), "file_name": file_name, "name": Path(file_name).stem,
+            "width": w, "height": h, "scene": img.get("scene"), "split": img.get("split"),
+            "drive": img.get("drive"), "frame_index": int(fi) if fi is not None else None,
+            "time": img.get("time"),
+            "boxes": np.asarray(boxes, np.float32).reshape(-1, 4),
+            "labels": np.asarray(labels, np.int64),
+            # drives carry track ids (-1 where a box has none); still images carry none
+            "track_ids": np.asarray([-1 if t is None else int(t) for t in tracks], np.int64)
+            if img.get("drive") is not None or has_tracks else None,
+        }
+
+    def load(self, i: int) -> Sample:
+        r = self._records[i]
+        rgb_path, x_path = self.root / "rgb" / r["file_name"], self.root / "x" / r["file_name"]
+        rgb = _read_image(rgb_path, grey=False)
+        x = _read_image(x_path, grey=True)
+        if rgb.shape[:2] != x.shape[:2]:
+            raise DataError(f"{x_path}: size {x.shape[1]}x{x.shape[0]} does not match rgb "
+                            f"{rgb.shape[1]}x{rgb.shape[0]}")
+        if rgb.shape[:2] != (r["height"], r["width"]):
+            raise DataError(f"{rgb_path}: size {rgb.shape[1]}x{rgb.shape[0]} does not match "
+                            f"annotations ({r['width']}x{r['height']})")
+        return Sample(name=r["name"], rgb=rgb, x=x, boxes=r["boxes"].copy(),
+                      labels=r["labels"].copy(), scene=r["scene"], labelled=True,
+                      image_id=r["id"], drive=r["drive"], frame_index=r["frame_index"],
+                      track_ids=None if r["track_ids"] is None else r["track_ids"].copy(),
+                      time=r["time"])
