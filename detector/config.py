@@ -1,0 +1,145 @@
+"""Typed model configs and the preset table; saved as JSON beside every checkpoint."""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from detector.errors import ModelError
+
+CONFIG_VERSION = 1
+
+
+@dataclass
+class BranchConfig:
+    """One single-modal EfficientDet: an effdet config name with the parts we override."""
+
+    effdet_name: str = "efficientdet_d0"
+    backbone: str | None = "mobilenetv3_small_100"  # None keeps the effdet config's own backbone
+    image_size: int = 128
+    num_classes: int = 3
+    in_chans: int = 3
+    # effdet's BiFPN/head BN momentum is 0.01: too slow for short CPU runs to settle.
+    bn_momentum: float = 0.1
+    fpn_channels: int | None = None  # None keeps the effdet config's width
+    fpn_cell_repeats: int | None = None
+    box_class_repeats: int | None = None
+    drop_path_rate: float | None = None
+
+
+@dataclass
+class FusionConfig:
+    """A fusion set: one attention block per BiFPN level, and which head decodes fused features."""
+
+    block: str = "cbam"  # cbam | eca | shuffle (registry in detector/fusion.py)
+    head: str = "x"  # x | rgb | trained
+    reduction: int = 16
+    spatial_kernel: int = 7
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings shared by detector, fusion-set and classifier training."""
+
+    batch_size: int = 8
+    lr: float = 2e-3
+    weight_decay: float = 1e-3
+    warmup_steps: int = 50
+    max_epochs: int = 60
+    patience: int = 4  # epochs without val mAP gain before early stopping
+    min_delta: float = 0.002
+    eval_every: int = 1
+    seed: int = 0
+    num_workers: int = 0
+
+
+@dataclass
+class Preset:
+    """A named size of the whole stack: both branches share it."""
+
+    name: str
+    branch: BranchConfig
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    fusion_train: TrainConfig = field(default_factory=lambda: TrainConfig(lr=1e-3, max_epochs=30, patience=4))
+
+
+PRESETS: dict[str, Preset] = {
+    # Tests: small enough to train inside the test suite on 2 cores.
+    "tiny": Preset(
+        "tiny",
+        BranchConfig(image_size=128, fpn_channels=32, fpn_cell_repeats=2, box_class_repeats=2),
+        train=TrainConfig(max_epochs=15, patience=3),
+        fusion_train=TrainConfig(lr=2e-3, max_epochs=10, patience=3),
+    ),
+    # CPU default: the setting measured on this machine (DEVELOPERS.md / DESIGN.md section 8).
+    "demo": Preset("demo", BranchConfig(image_size=128)),
+    # The paper's code: EfficientDet v2 dt at 768 px (GPU).
+    "paper": Preset(
+        "paper",
+        BranchConfig(effdet_name="efficientdetv2_dt", backbone=None, image_size=768, bn_momentum=0.01),
+        train=TrainConfig(lr=1e-3, max_epochs=300, patience=10),
+        fusion_train=TrainConfig(lr=1e-3, max_epochs=50, patience=10),
+    ),
+}
+
+
+def get_preset(name: str) -> Preset:
+    """The preset by name, as a fresh copy (callers may change it)."""
+    if name not in PRESETS:
+        raise ModelError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
+    return _from_dict(Preset, to_dict(PRESETS[name]))
+
+
+def to_dict(cfg: Any) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def _from_dict(cls: type, data: dict) -> Any:
+    """Rebuild a (nested) config dataclass, refusing unknown keys so old/new files fail loudly."""
+    if not isinstance(data, dict):
+        raise ModelError(f"{cls.__name__}: expected an object, got {type(data).__name__}")
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(names)
+    if unknown:
+        raise ModelError(f"{cls.__name__}: unknown config keys {sorted(unknown)}")
+    kwargs = {}
+    for key, value in data.items():
+        ftype = names[key].type
+        sub = {"BranchConfig": BranchConfig, "FusionConfig": FusionConfig, "TrainConfig": TrainConfig}.get(
+            ftype if isinstance(ftype, str) else getattr(ftype, "__name__", "")
+        )
+        kwargs[key] = _from_dict(sub, value) if sub is not None else value
+    return cls(**kwargs)
+
+
+def from_dict(cls: type, data: dict) -> Any:
+    return _from_dict(cls, data)
+
+
+def save_json(obj: Any, path: str | Path, kind: str) -> None:
+    """Write a config as JSON with a kind and version tag, atomically (temp file + rename)."""
+    path = Path(path)
+    payload = {"kind": kind, "version": CONFIG_VERSION, "config": to_dict(obj) if dataclasses.is_dataclass(obj) else obj}
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2, sort_keys=True))
+    tmp.replace(path)
+
+
+def load_json(path: str | Path, kind: str, cls: type | None = None) -> Any:
+    """Read a config written by save_json; a wrong kind or a newer version is a ModelError."""
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"{path}: config file missing")
+    try:
+        payload = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ModelError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
+    if payload.get("kind") != kind:
+        raise ModelError(f"{path}: expected a {kind!r} config, found {payload.get('kind')!r}")
+    if int(payload.get("version", 0)) > CONFIG_VERSION:
+        raise ModelError(f"{path}: config version {payload.get('version')} is newer than this rgbx ({CONFIG_VERSION})")
+    cfg = payload["config"]
+    return _from_dict(cls, cfg) if cls is not None else cfg
