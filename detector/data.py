@@ -1,0 +1,202 @@
+"""Samples -> model tensors: letterbox to the preset size, effdet targets, seeded batching, flips.
+
+Images are letterboxed once (``PreparedSet``, uint8 in memory) because PNG decoding and resizing
+would otherwise dominate short CPU epochs; batches are then cheap views into those arrays.
+effdet's bench wants targets as ``bbox`` (B, M, 4) yxyx in input pixels, ``cls`` (B, M) with
+classes 1..N and -1 padding, plus ``img_scale``/``img_size`` to map detections back to the
+original image (detections come out xyxy in original pixels, classes 1..N).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from detector.errors import ModelError
+from scenarios.sample import Sample
+
+Progress = Callable[[int, int, str], None]
+
+# Per-modality normalisation (mean, std) on [0, 1] pixel values; padding uses the mean so a
+# letterboxed border is zero after normalisation.
+NORMALISATION: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
+    "rgb": ((0.485, 0.456, 0.406), (0.229, 0.224, 0.225)),
+    "x": ((0.5,), (0.25,)),
+}
+
+
+def letterbox(img: np.ndarray, size: int, fill: Sequence[float]) -> tuple[np.ndarray, float]:
+    """Resize the longer side to ``size`` keeping aspect, pad bottom/right to ``size`` x ``size``.
+
+    Returns the canvas and the scale (input pixels per original pixel)."""
+    h, w = img.shape[:2]
+    scale = size / max(h, w)
+    nh, nw = max(1, round(h * scale)), max(1, round(w * scale))
+    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+    resized = cv2.resize(img, (nw, nh), interpolation=interp) if (nh, nw) != (h, w) else img
+    shape = (size, size) + img.shape[2:]
+    canvas = np.empty(shape, np.uint8)
+    fill_u8 = np.asarray([round(f * 255) for f in fill], np.uint8)
+    canvas[...] = fill_u8 if img.ndim == 3 else fill_u8[0]
+    canvas[:nh, :nw] = resized
+    return canvas, scale
+
+
+@dataclass
+class PreparedSet:
+    """Letterboxed samples of one dataset (or subset), ready to batch.
+
+    rgb (N, S, S, 3) and x (N, S, S) uint8; boxes[i] (M, 4) xyxy in INPUT pixels; labels[i]
+    0-based; scale[i] input/original; orig_size[i] (w, h); image_ids as in the dataset (or
+    index + 1 when the reader has none)."""
+
+    size: int
+    rgb: np.ndarray
+    x: np.ndarray
+    boxes: list[np.ndarray]
+    labels: list[np.ndarray]
+    scale: np.ndarray
+    orig_size: np.ndarray
+    image_ids: np.ndarray
+    scenes: list[str | None]
+    names: list[str]
+    class_names: list[str]
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def gt_original(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Ground truth of item i in ORIGINAL pixels (xyxy, 0-based labels), for COCO scoring."""
+        return self.boxes[i] / self.scale[i], self.labels[i]
+
+    def subset(self, idx: Sequence[int]) -> "PreparedSet":
+        idx = list(idx)
+        return PreparedSet(self.size, self.rgb[idx], self.x[idx], [self.boxes[i] for i in idx],
+                           [self.labels[i] for i in idx], self.scale[idx], self.orig_size[idx],
+                           self.image_ids[idx], [self.scenes[i] for i in idx],
+                           [self.names[i] for i in idx], list(self.class_names))
+
+
+def prepare_sample(s: Sample, size: int) -> dict:
+    """One sample letterboxed, with its boxes in input pixels."""
+    if s.x.ndim != 2 or s.rgb.shape[:2] != s.x.shape[:2]:
+        raise ModelError(f"{s.name}: rgb {s.rgb.shape} and x {s.x.shape} do not pair")
+    rgb, scale = letterbox(s.rgb, size, NORMALISATION["rgb"][0])
+    x, _ = letterbox(s.x, size, NORMALISATION["x"][0])
+    boxes = np.asarray(s.boxes, np.float32).reshape(-1, 4) * scale
+    return {"rgb": rgb, "x": x, "boxes": boxes, "labels": np.asarray(s.labels, np.int64).reshape(-1),
+            "scale": scale, "orig_size": (s.size[1], s.size[0]), "scene": s.scene, "name": s.name,
+            "image_id": s.image_id}
+
+
+def prepare(dataset, indices: Sequence[int] | None, size: int, progress: Progress | None = None) -> PreparedSet:
+    """Decode and letterbox ``dataset[indices]`` (all when None) into one ``PreparedSet``."""
+    indices = list(range(len(dataset))) if indices is None else list(indices)
+    if not indices:
+        raise ModelError("no samples to prepare (empty split or scene selection)")
+    n = len(indices)
+    rgb = np.empty((n, size, size, 3), np.uint8)
+    x = np.empty((n, size, size), np.uint8)
+    boxes, labels, scenes, names, ids = [], [], [], [], []
+    scale = np.empty(n, np.float32)
+    orig = np.empty((n, 2), np.int64)
+    for k, i in enumerate(indices):
+        p = prepare_sample(dataset.load(i), size)
+        rgb[k], x[k], scale[k], orig[k] = p["rgb"], p["x"], p["scale"], p["orig_size"]
+        boxes.append(p["boxes"])
+        labels.append(p["labels"])
+        scenes.append(p["scene"])
+        names.append(p["name"])
+        ids.append(p["image_id"] if p["image_id"] is not None else i + 1)
+        if progress is not None:
+            progress(k + 1, n, "prepare")
+    return PreparedSet(size, rgb, x, boxes, labels, scale, orig, np.asarray(ids, np.int64), scenes,
+                       names, list(dataset.class_names))
+
+
+def normalise(images: np.ndarray, modality: str, in_chans: int | None = None) -> torch.Tensor:
+    """uint8 (B, S, S[, C]) -> float (B, C, S, S) normalised; a 1-channel X is repeated to
+    ``in_chans`` when the branch expects more channels."""
+    t = torch.from_numpy(np.ascontiguousarray(images))
+    if t.ndim == 3:
+        t = t.unsqueeze(-1)
+    t = t.permute(0, 3, 1, 2).float().div_(255.0)
+    mean, std = NORMALISATION[modality]
+    t = (t - torch.tensor(mean).view(1, -1, 1, 1)) / torch.tensor(std).view(1, -1, 1, 1)
+    if in_chans is not None and t.shape[1] != in_chans:
+        if t.shape[1] != 1:
+            raise ModelError(f"{modality}: {t.shape[1]}-channel input cannot feed a {in_chans}-channel branch")
+        t = t.expand(-1, in_chans, -1, -1).contiguous()
+    return t
+
+
+def effdet_targets(boxes: Sequence[np.ndarray], labels: Sequence[np.ndarray], scale: np.ndarray,
+                   orig_size: np.ndarray) -> dict[str, torch.Tensor]:
+    """effdet bench targets: bbox yxyx input pixels, cls 1..N, -1 padded; img_scale/img_size."""
+    b = len(boxes)
+    m = max([len(x) for x in boxes] + [1])
+    bbox = torch.zeros((b, m, 4), dtype=torch.float32)
+    cls = torch.full((b, m), -1.0, dtype=torch.float32)
+    for i, (bx, lb) in enumerate(zip(boxes, labels)):
+        if len(bx):
+            bx = torch.as_tensor(bx, dtype=torch.float32)
+            bbox[i, : len(bx)] = bx[:, [1, 0, 3, 2]]
+            cls[i, : len(bx)] = torch.as_tensor(lb, dtype=torch.float32) + 1
+    return {"bbox": bbox, "cls": cls,
+            "img_scale": torch.as_tensor(1.0 / np.asarray(scale, np.float32)),
+            "img_size": torch.as_tensor(np.asarray(orig_size), dtype=torch.float32)}
+
+
+@dataclass
+class Batch:
+    """One batch: normalised images of both modalities, effdet targets and bookkeeping."""
+
+    index: np.ndarray
+    rgb: torch.Tensor
+    x: torch.Tensor
+    target: dict[str, torch.Tensor]
+
+    def to(self, device) -> "Batch":
+        return Batch(self.index, self.rgb.to(device), self.x.to(device),
+                     {k: v.to(device) for k, v in self.target.items()})
+
+
+def hflip(rgb: np.ndarray, x: np.ndarray, boxes: np.ndarray, size: int):
+    """Mirror a letterboxed pair and its input-pixel xyxy boxes."""
+    boxes = boxes.copy()
+    if len(boxes):
+        boxes[:, [0, 2]] = size - boxes[:, [2, 0]]
+    return rgb[:, ::-1], x[:, ::-1], boxes
+
+
+def make_batch(ps: PreparedSet, index: Sequence[int], rng: np.random.Generator | None = None,
+               in_chans: dict[str, int] | None = None) -> Batch:
+    """Batch of items ``index``; with an ``rng``, each item is mirrored with probability 0.5."""
+    index = np.asarray(index, np.int64)
+    rgb, x, boxes = ps.rgb[index], ps.x[index], [ps.boxes[i] for i in index]
+    if rng is not None:
+        flips = rng.random(len(index)) < 0.5
+        if flips.any():
+            rgb, x = rgb.copy(), x.copy()
+            for k in np.flatnonzero(flips):
+                rgb[k], x[k], boxes[k] = hflip(rgb[k], x[k], boxes[k], ps.size)
+    in_chans = in_chans or {}
+    return Batch(index, normalise(rgb, "rgb", in_chans.get("rgb")), normalise(x, "x", in_chans.get("x")),
+                 effdet_targets(boxes, [ps.labels[i] for i in index], ps.scale[index], ps.orig_size[index]))
+
+
+def epoch_order(n: int, batch_size: int, seed: int, epoch: int, shuffle: bool = True,
+                rank: int = 0, world: int = 1, drop_last: bool = False) -> list[np.ndarray]:
+    """Index batches for one epoch: a permutation seeded by (seed, epoch), shared by all ranks,
+    each rank taking every ``world``-th batch so DDP ranks see disjoint data."""
+    order = np.random.default_rng([seed, epoch]).permutation(n) if shuffle else np.arange(n)
+    batches = [order[i: i + batch_size] for i in range(0, n, batch_size)]
+    if drop_last and batches and len(batches[-1]) < batch_size and len(batches) > 1:
+        batches = batches[:-1]
+    if world > 1:
+        usable = len(batches) - len(batches) % world or len(batches)
+        batches = batches[:usable][rank::world]
+    return batches

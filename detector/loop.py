@@ -1,0 +1,152 @@
+"""One training loop for every part (branch, fusion set, classifier): AdamW, linear warmup +
+cosine decay, per-epoch validation, early stopping on a validation score, and an atomic
+per-epoch checkpoint that a rerun resumes from (same epoch, optimiser, schedule and RNG).
+
+Why shared: the three trainings differ only in what a step computes and what is scored; the
+stopping/resume rules must be identical or results are not comparable."""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+import torch
+import torch.distributed as dist
+
+from detector.config import TrainConfig
+from detector.errors import ModelError
+
+Progress = Callable[[int, int, str], None]
+CKPT_VERSION = 1
+
+
+def lr_lambda(cfg: TrainConfig, total_steps: int) -> Callable[[int], float]:
+    """Linear warmup over ``cfg.warmup_steps`` then cosine to 1 % of the base rate."""
+    warm = max(0, min(cfg.warmup_steps, total_steps // 4))
+
+    def f(step: int) -> float:
+        if warm and step < warm:
+            return (step + 1) / warm
+        t = (step - warm) / max(1, total_steps - warm)
+        return 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * min(1.0, t)))
+
+    return f
+
+
+@dataclass
+class FitResult:
+    best_score: float
+    best_epoch: int
+    epochs: int
+    stopped: str  # patience | max_epochs
+    history: list[dict] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def as_dict(self) -> dict:
+        return {"best_map50": self.best_score, "best_epoch": self.best_epoch, "epochs": self.epochs,
+                "stopped": self.stopped, "history": self.history, "seconds": round(self.seconds, 3)}
+
+
+def _rank() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _save_atomic(obj: dict, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    tmp.replace(path)
+
+
+def fit(*, module: torch.nn.Module, params: Iterable[torch.nn.Parameter],
+        step_loss: Callable[[object], torch.Tensor], epoch_batches: Callable[[int], list],
+        score: Callable[[], float], cfg: TrainConfig, checkpoint: Path | None = None,
+        progress: Progress | None = None, label: str = "train",
+        max_steps_per_epoch: int | None = None) -> FitResult:
+    """Train ``params`` of ``module`` until ``score()`` (higher is better) stops improving.
+
+    ``step_loss(batch)`` returns the loss of one batch (graph attached); ``epoch_batches(e)``
+    the batches of epoch e (seeded by the caller). ``module``'s state dict is what the
+    checkpoint holds and what is restored to the best epoch at the end. With torch.distributed
+    initialised, rank 0 scores and writes, and broadcasts the score so every rank stops at the
+    same epoch.
+    """
+    params = [p for p in params if p.requires_grad]
+    if not params:
+        raise ModelError(f"{label}: nothing to train (no parameter requires grad)")
+    rank, world = _rank()
+    torch.manual_seed(cfg.seed + rank)
+    steps_per_epoch = len(epoch_batches(0))
+    if max_steps_per_epoch:
+        steps_per_epoch = min(steps_per_epoch, max_steps_per_epoch)
+    if steps_per_epoch == 0:
+        raise ModelError(f"{label}: no training batches")
+    total = max(1, steps_per_epoch * cfg.max_epochs)
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg, total))
+    start, best, best_epoch, bad, history, best_state = 0, -1.0, -1, 0, [], None
+    if checkpoint is not None and checkpoint.is_file():
+        ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        if ck.get("version") != CKPT_VERSION or ck.get("label") != label:
+            raise ModelError(f"{checkpoint}: not a {label!r} checkpoint of this rgbx")
+        module.load_state_dict(ck["module"])
+        opt.load_state_dict(ck["opt"])
+        sched.load_state_dict(ck["sched"])
+        start, best, best_epoch, bad = ck["epoch"] + 1, ck["best"], ck["best_epoch"], ck["bad"]
+        history, best_state = ck["history"], ck["best_state"]
+        torch.set_rng_state(ck["rng"])
+        if ck.get("stopped"):
+            module.load_state_dict(best_state)
+            return FitResult(best, best_epoch, start, ck["stopped"], history, ck.get("seconds", 0.0))
+    t0 = time.perf_counter()
+    seconds = 0.0 if checkpoint is None or not history else history[-1].get("seconds_total", 0.0)
+    stopped = "max_epochs"
+    for epoch in range(start, cfg.max_epochs):
+        module.train()
+        losses = []
+        batches = epoch_batches(epoch)[:steps_per_epoch]
+        te = time.perf_counter()
+        for k, batch in enumerate(batches):
+            opt.zero_grad(set_to_none=True)
+            loss = step_loss(batch)
+            if not torch.isfinite(loss):
+                raise ModelError(f"{label}: loss became {loss.item()} at epoch {epoch} step {k}")
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, 10.0)
+            opt.step()
+            sched.step()
+            losses.append(float(loss.detach()))
+        epoch_s = time.perf_counter() - te
+        value = torch.tensor([score() if rank == 0 else 0.0], dtype=torch.float64)
+        if world > 1:
+            dist.broadcast(value, 0)
+        value = float(value.item())
+        improved = value > best + cfg.min_delta or best_state is None
+        if improved:
+            best, best_epoch, bad = value, epoch, 0
+            best_state = {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
+        elif best > 0:  # patience counts only once the score has left zero (learning began)
+            bad += 1
+        seconds += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        history.append({"epoch": epoch, "loss": sum(losses) / len(losses), "val_map50": value,
+                        "lr": opt.param_groups[0]["lr"], "epoch_seconds": round(epoch_s, 3),
+                        "seconds_total": round(seconds, 3)})
+        if bad >= cfg.patience:
+            stopped = "patience"
+        done = stopped == "patience" or epoch == cfg.max_epochs - 1
+        if checkpoint is not None and rank == 0:
+            _save_atomic({"version": CKPT_VERSION, "label": label, "module": module.state_dict(),
+                          "opt": opt.state_dict(), "sched": sched.state_dict(), "epoch": epoch,
+                          "best": best, "best_epoch": best_epoch, "bad": bad, "history": history,
+                          "best_state": best_state, "rng": torch.get_rng_state(),
+                          "stopped": stopped if done else None, "seconds": seconds}, checkpoint)
+        if progress is not None:
+            progress(epoch + 1, cfg.max_epochs, f"{label} loss {history[-1]['loss']:.3f} val mAP50 {value:.3f}")
+        if stopped == "patience":
+            break
+    module.load_state_dict(best_state)
+    return FitResult(best, best_epoch, len(history), stopped, history, seconds)
