@@ -37,6 +37,24 @@ class FusionConfig:
     head: str = "x"  # x | rgb | trained
     reduction: int = 16
     spatial_kernel: int = 7
+    groups: int = 8  # shuffle attention (SA-Net) groups; 2C must be divisible by 2 * groups
+    eca_gamma: int = 2  # ECA adaptive kernel k = odd(|log2(2C) / gamma + b / gamma|)
+    eca_b: int = 1
+    # 1x1 output conv init: "default" (PyTorch) or "x-passthrough" (starts as the X features, so a
+    # fresh set in front of the X head begins at the X detector's accuracy instead of at noise).
+    conv_init: str = "default"
+
+
+@dataclass
+class ModelConfig:
+    """The whole RGB-X detector: what model.json stores (beside the per-part state dicts)."""
+
+    preset: str
+    rgb: BranchConfig
+    x: BranchConfig
+    fusion: FusionConfig
+    class_names: list[str]
+    fallback: str = "agnostic"  # the set used when the classifier is not confident
 
 
 @dataclass
@@ -93,6 +111,9 @@ def get_preset(name: str) -> Preset:
     return _from_dict(Preset, to_dict(PRESETS[name]))
 
 
+_CONFIG_TYPES = {"BranchConfig": BranchConfig, "FusionConfig": FusionConfig, "TrainConfig": TrainConfig}
+
+
 def to_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg)
 
@@ -108,7 +129,7 @@ def _from_dict(cls: type, data: dict) -> Any:
     kwargs = {}
     for key, value in data.items():
         ftype = names[key].type
-        sub = {"BranchConfig": BranchConfig, "FusionConfig": FusionConfig, "TrainConfig": TrainConfig}.get(
+        sub = _CONFIG_TYPES.get(
             ftype if isinstance(ftype, str) else getattr(ftype, "__name__", "")
         )
         kwargs[key] = _from_dict(sub, value) if sub is not None else value
