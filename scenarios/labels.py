@@ -68,47 +68,53 @@ def parse_voc(path: Path) -> Objects:
     return _objects(names, boxes, path)
 
 
-def parse_yolo(path: Path, class_names: Sequence[str]) -> Objects:
-    """YOLO txt: one ``cls cx cy w h`` per line, normalised to [0, 1]; cls indexes class_names."""
+def _parse_rows(path: Path, kind: str, row, normalized: bool = False) -> Objects:
+    """Whitespace-separated label lines through ``row(fields) -> (name, xyxy) | None``;
+    row raises ValueError for a malformed line and LookupError for an unknown class id."""
     names, boxes = [], []
     for ln, line in enumerate(_read_text(path).splitlines(), 1):
-        parts = line.split()
-        if not parts:
+        fields = line.split()
+        if not fields:
             continue
         try:
-            if len(parts) != 5:
-                raise ValueError(f"{len(parts)} fields, want 5")
-            cls = int(parts[0])
-            cx, cy, w, h = (float(v) for v in parts[1:])
+            parsed = row(fields)
         except ValueError as e:
-            raise DataError(f"malformed YOLO txt: {path} line {ln} ({e})") from None
+            raise DataError(f"malformed {kind}: {path} line {ln} ({e})") from None
+        except LookupError as e:
+            raise DataError(f"unknown class id {e.args[0]} in {path} line {ln}") from None
+        if parsed is not None:
+            names.append(parsed[0])
+            boxes.append(parsed[1])
+    return _objects(names, boxes, path, normalized)
+
+
+def _need(fields: list[str], n: int, exact: bool) -> None:
+    if len(fields) < n or (exact and len(fields) != n):
+        raise ValueError(f"{len(fields)} fields, want {'' if exact else 'at least '}{n}")
+
+
+def parse_yolo(path: Path, class_names: Sequence[str]) -> Objects:
+    """YOLO txt: one ``cls cx cy w h`` per line, normalised to [0, 1]; cls indexes class_names."""
+
+    def row(fields: list[str]):
+        _need(fields, 5, exact=True)
+        cls, (cx, cy, w, h) = int(fields[0]), (float(v) for v in fields[1:])
         if not 0 <= cls < len(class_names):
-            raise DataError(
-                f"unknown class id {cls} in {path} line {ln} ({len(class_names)} classes)"
-            )
-        names.append(class_names[cls])
-        boxes.append([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2])
-    return _objects(names, boxes, path, normalized=True)
+            raise LookupError(f"{cls} (of {len(class_names)} classes)")
+        return class_names[cls], [cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2]
+
+    return _parse_rows(path, "YOLO txt", row, normalized=True)
 
 
 def parse_kitti(path: Path, ignore: Sequence[str] = ("DontCare",)) -> Objects:
     """KITTI-style txt: ``type trunc occl alpha left top right bottom ...`` (>= 8 fields)."""
-    names, boxes = [], []
-    for ln, line in enumerate(_read_text(path).splitlines(), 1):
-        parts = line.split()
-        if not parts:
-            continue
-        try:
-            if len(parts) < 8:
-                raise ValueError(f"{len(parts)} fields, want at least 8")
-            box = [float(v) for v in parts[4:8]]
-        except ValueError as e:
-            raise DataError(f"malformed KITTI txt: {path} line {ln} ({e})") from None
-        if parts[0] in ignore:
-            continue
-        names.append(parts[0])
-        boxes.append(box)
-    return _objects(names, boxes, path)
+
+    def row(fields: list[str]):
+        _need(fields, 8, exact=False)
+        box = [float(v) for v in fields[4:8]]
+        return None if fields[0] in ignore else (fields[0], box)
+
+    return _parse_rows(path, "KITTI txt", row)
 
 
 def read_class_list(path: Path) -> list[str]:

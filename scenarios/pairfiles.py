@@ -25,7 +25,28 @@ class PairFiles:
     objects: Objects | None = None
 
 
-class FilePairDataset(PairDataset):
+class SkipBadIteration:
+    """Iteration that, with ``skip_bad``, skips a pair whose load raises DataError and records
+    it through ``record_skip`` (random access with load(i) still raises)."""
+
+    skip_bad: bool
+    skipped: list[tuple[str, str]]
+
+    def record_skip(self, name: str, reason: str) -> None:
+        if (name, reason) not in self.skipped:
+            self.skipped.append((name, reason))
+
+    def __iter__(self) -> Iterator[Sample]:
+        for i in range(len(self)):
+            try:
+                yield self.load(i)
+            except DataError as err:
+                if not self.skip_bad:
+                    raise
+                self.record_skip(self.infos[i].name, str(err))
+
+
+class FilePairDataset(SkipBadIteration, PairDataset):
     """Base of the readers of real formats.
 
     Problems found while indexing (missing partner, malformed label file, unknown class) raise
@@ -47,10 +68,6 @@ class FilePairDataset(PairDataset):
         self.class_names: list[str] = []
 
     # -- indexing -------------------------------------------------------------------------
-    def record_skip(self, name: str, reason: str) -> None:
-        if (name, reason) not in self.skipped:
-            self.skipped.append((name, reason))
-
     def _collect(self, items: Iterable[tuple[str, Callable[[], PairFiles]]]) -> None:
         """Build entries from (name, make) where make() may raise DataError for that pair."""
         for name, make in items:
@@ -83,16 +100,6 @@ class FilePairDataset(PairDataset):
             sample.boxes = boxes_in_image(e.objects, rgb.shape[0], rgb.shape[1])
             sample.labels = resolve(e.objects, self.class_names)
         return sample
-
-    def __iter__(self) -> Iterator[Sample]:
-        for i in range(len(self)):
-            try:
-                yield self.load(i)
-            except DataError as err:
-                if not self.skip_bad:
-                    raise
-                self.record_skip(self.infos[i].name, str(err))
-
 
 def missing_partner(have: Path, want_dir: Path, name: str) -> DataError:
     """The one message for a pair whose other image is absent."""

@@ -9,6 +9,7 @@ else yolo."""
 from __future__ import annotations
 
 import importlib
+import inspect
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -17,6 +18,7 @@ import numpy as np
 
 from scenarios.dataset import PairDataset
 from scenarios.errors import DataError
+from scenarios.pairfiles import SkipBadIteration
 from scenarios.sample import Sample
 
 
@@ -107,19 +109,25 @@ def open_dataset(path: Path | str, format: str = "auto", skip_bad: bool = False,
     options = {**fmt.options, **kw}
     if fmt.name != "coco":  # the paired-COCO reader takes (root, split=None) only
         options["skip_bad"] = skip_bad
-    ds = fmt.reader(root, **options)
+    reader = fmt.reader
+    accepted = inspect.signature(reader).parameters
+    if not any(p.kind is p.VAR_KEYWORD for p in accepted.values()):
+        extra = sorted(set(options) - set(accepted))
+        if extra:
+            raise DataError(f"format {name!r} has no option {extra[0]!r} (reading {root})")
+    ds = reader(root, **options)
     ds.format_name = name
     if classes is not None or class_map:
         ds = ClassMapped(ds, classes, class_map or {}, skip_bad)
     return ds
 
 
-class ClassMapped(PairDataset):
+class ClassMapped(SkipBadIteration, PairDataset):
     """A dataset whose labels are re-indexed by name into a target class list."""
 
     def __init__(self, base: PairDataset, classes: Sequence[str] | None,
                  class_map: Mapping[str, str | None], skip_bad: bool = False) -> None:
-        self.base, self.skip_bad = base, skip_bad
+        self.base, self.skip_bad, self._skipped = base, skip_bad, []
         renamed = [class_map.get(n, n) for n in base.class_names]
         self.class_names = list(classes) if classes is not None else list(
             dict.fromkeys(n for n in renamed if n is not None))
@@ -137,7 +145,7 @@ class ClassMapped(PairDataset):
 
     @property
     def skipped(self) -> list[tuple[str, str]]:
-        return getattr(self.base, "skipped", [])
+        return getattr(self.base, "skipped", self._skipped)
 
     def load(self, i: int) -> Sample:
         s = self.base.load(i)
@@ -152,11 +160,3 @@ class ClassMapped(PairDataset):
                 s.track_ids = s.track_ids[keep]
         return s
 
-    def __iter__(self):
-        for i in range(len(self)):
-            try:
-                yield self.load(i)
-            except DataError as err:
-                if not self.skip_bad:
-                    raise
-                self.skipped.append((self.infos[i].name, str(err)))
