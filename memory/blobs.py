@@ -1,0 +1,180 @@
+"""Content-addressed files: ``blobs/ab/abcdef...<ext>`` named by the sha256 of their bytes.
+
+Why content addressing: a name that is the hash makes a partial file detectable (re-hash on read),
+makes duplicates free (same bytes, same name, stored once) and lets the database commit a row that
+names a blob only after the file is whole: bytes go to a temporary file, are fsynced, then renamed
+into place (rename is atomic on POSIX), so a crash leaves either no file or the whole file at the
+final name, never a partial one.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+import time
+import uuid
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from memory.errors import StoreError
+
+TMP_DIR = "tmp"
+STALE_TMP_S = 3600.0
+
+
+def sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
+    """Hash a file in chunks (bank files can be large)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while True:
+            b = f.read(chunk)
+            if not b:
+                return h.hexdigest()
+            h.update(b)
+
+
+def normalize_ext(ext: str) -> str:
+    ext = ext if ext.startswith(".") else "." + ext
+    if not ext[1:].isalnum() or len(ext) > 9:
+        raise StoreError(f"blob extension {ext!r}: must be short and alphanumeric")
+    return ext.lower()
+
+
+def fsync_dir(path: Path) -> None:
+    """Make a rename durable (the directory entry itself must reach the disk)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def write_atomic(path: str | Path, data: bytes, fsync: bool = True,
+                 tmp_dir: str | Path | None = None) -> None:
+    """Write ``data`` to ``path`` via a temporary file (in ``tmp_dir``, default beside it),
+    fsync, then rename: readers see the old file or the whole new one, never a part."""
+    path = Path(path)
+    tmp = (Path(tmp_dir) if tmp_dir is not None else path.parent) / \
+        f".{path.name}.{uuid.uuid4().hex}.part"
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    if fsync:
+        fsync_dir(path.parent)
+
+
+class BlobFiles:
+    """The blob folder of one store. Knows files only; the database table is the store's job."""
+
+    def __init__(self, root: str | Path, fsync: bool = True):
+        self.root = Path(root)
+        self.fsync = fsync
+
+    def path(self, sha: str, ext: str) -> Path:
+        return self.root / sha[:2] / f"{sha}{ext}"
+
+    def put(self, data: bytes, ext: str) -> tuple[str, bool]:
+        """Store ``data``; returns (sha, written) where ``written`` is False for a duplicate.
+
+        A duplicate whose existing file is damaged (wrong size) is rewritten, so dedupe never
+        keeps a partial file alive.
+        """
+        ext = normalize_ext(ext)
+        sha = sha256_bytes(data)
+        final = self.path(sha, ext)
+        if final.is_file() and final.stat().st_size == len(data):
+            return sha, False
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmpdir = self.root / TMP_DIR
+        tmpdir.mkdir(parents=True, exist_ok=True)
+        write_atomic(final, data, self.fsync, tmpdir)
+        return sha, True
+
+    def get(self, sha: str, ext: str, verify: bool = True) -> bytes:
+        """The bytes of a blob; StoreError if the file is missing or its hash does not match."""
+        p = self.path(sha, normalize_ext(ext))
+        try:
+            data = p.read_bytes()
+        except FileNotFoundError:
+            raise StoreError(f"blob {sha[:12]} missing: {p}") from None
+        if verify and sha256_bytes(data) != sha:
+            raise StoreError(f"blob {sha[:12]} corrupt (sha256 mismatch): {p}")
+        return data
+
+    def clean_tmp(self, older_than_s: float = STALE_TMP_S) -> int:
+        """Remove temporary files left by a crashed writer (old enough not to be in flight)."""
+        tmpdir = self.root / TMP_DIR
+        if not tmpdir.is_dir():
+            return 0
+        n, now = 0, time.time()
+        for p in tmpdir.iterdir():
+            try:
+                if now - p.stat().st_mtime > older_than_s:
+                    p.unlink()
+                    n += 1
+            except OSError:
+                pass
+        return n
+
+
+# ----------------------------------------------------------------------------- codecs
+
+
+def encode_png(img: np.ndarray, level: int = 1) -> bytes:
+    """PNG bytes of an HxW or HxWx3 uint8 image (3 channels are taken as RGB order)."""
+    img = np.asarray(img)
+    if img.dtype != np.uint8 or img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] != 3):
+        raise StoreError(f"image must be HxW or HxWx3 uint8, got {img.shape} {img.dtype}")
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, int(level)])
+    if not ok:
+        raise StoreError(f"could not encode image {img.shape} as PNG")
+    return buf.tobytes()
+
+
+def decode_png(data: bytes, what: str = "image") -> np.ndarray:
+    """Inverse of ``encode_png`` (RGB order back for 3 channels)."""
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise StoreError(f"{what}: not a decodable PNG")
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img
+
+
+def encode_npy(arr: np.ndarray, half: bool = False) -> bytes:
+    """``.npy`` bytes; ``half`` stores floating arrays as float16 (feature caches)."""
+    arr = np.asarray(arr)
+    if arr.dtype == object:
+        raise StoreError("object arrays cannot be stored")
+    if half and np.issubdtype(arr.dtype, np.floating):
+        arr = arr.astype(np.float16)
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(arr), allow_pickle=False)
+    return buf.getvalue()
+
+
+def decode_npy(data: bytes, what: str = "array") -> np.ndarray:
+    try:
+        return np.load(io.BytesIO(data), allow_pickle=False)
+    except Exception as e:  # noqa: BLE001 - any decode failure is one clear line
+        raise StoreError(f"{what}: not a valid .npy ({e})") from None

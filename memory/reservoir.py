@@ -1,0 +1,83 @@
+"""Known-scene replay reservoir: per scene, a fixed number of slots filled by Algorithm R.
+
+Why Algorithm R: after n frames of a scene have been offered, every one of them is in the
+reservoir with the same probability capacity / n, whatever the stream's length, so replay for
+classifier retraining is a uniform sample of everything the agent saw of that scene (not the most
+recent minutes). The random draw for the n-th offer is a pure function of (seed, scene, n), so the
+decision survives process restarts: a store reopened after a crash keeps sampling the same way.
+Each item keeps its pooled features inline so retraining the classifier needs no image decode.
+"""
+from __future__ import annotations
+
+import hashlib
+import sqlite3
+from dataclasses import dataclass
+
+import numpy as np
+
+from memory.blobs import decode_npy, encode_npy
+
+
+@dataclass(frozen=True)
+class ReservoirPolicy:
+    """Algorithm R with a stateless, seeded draw per offer."""
+
+    seed: int = 0
+
+    def _rng(self, scene: str, n: int) -> np.random.Generator:
+        key = int.from_bytes(hashlib.sha256(scene.encode()).digest()[:8], "little")
+        return np.random.default_rng([self.seed, key, n])
+
+    def slot_for(self, scene: str, n: int, capacity: int) -> int | None:
+        """Slot for the n-th (1-based) offer of ``scene``, or None if it is not kept."""
+        if n <= capacity:
+            return n - 1
+        j = int(self._rng(scene, n).integers(0, n))
+        return j if j < capacity else None
+
+
+@dataclass
+class ReservoirItem:
+    scene: str
+    slot: int
+    frame_id: int
+    features: np.ndarray
+    offered_n: int  # the item's position in its scene's stream (1-based)
+
+
+def offer(conn: sqlite3.Connection, policy: ReservoirPolicy, scene: str, frame_id: int,
+          features: np.ndarray, capacity: int) -> bool:
+    """Offer one frame inside the caller's write transaction; True if it was kept."""
+    row = conn.execute("SELECT seen, capacity FROM reservoir_scenes WHERE scene = ?",
+                       [scene]).fetchone()
+    if row is None:
+        conn.execute("INSERT INTO reservoir_scenes(scene, seen, capacity) VALUES (?, 0, ?)",
+                     [scene, capacity])
+        seen = 0
+    else:
+        seen, capacity = row  # a scene keeps the capacity it started with
+    n = seen + 1
+    conn.execute("UPDATE reservoir_scenes SET seen = ? WHERE scene = ?", [n, scene])
+    slot = policy.slot_for(scene, n, capacity)
+    if slot is None:
+        return False
+    conn.execute("INSERT OR REPLACE INTO reservoir(scene, slot, frame_id, features, offered_n) "
+                 "VALUES (?, ?, ?, ?, ?)", [scene, slot, frame_id, encode_npy(features), n])
+    return True
+
+
+def items(conn: sqlite3.Connection, scene: str | None = None) -> list[ReservoirItem]:
+    sql = "SELECT scene, slot, frame_id, features, offered_n FROM reservoir"
+    rows = conn.execute(sql + (" WHERE scene = ? ORDER BY slot" if scene is not None
+                               else " ORDER BY scene, slot"),
+                        [scene] if scene is not None else []).fetchall()
+    return [ReservoirItem(r[0], r[1], r[2], decode_npy(r[3], f"reservoir {r[0]}/{r[1]}"), r[4])
+            for r in rows]
+
+
+def counts(conn: sqlite3.Connection) -> dict[str, dict[str, int]]:
+    """Per scene: items kept, capacity, frames offered."""
+    rows = conn.execute(
+        "SELECT s.scene, s.capacity, s.seen, COUNT(r.slot) FROM reservoir_scenes s "
+        "LEFT JOIN reservoir r ON r.scene = s.scene GROUP BY s.scene ORDER BY s.scene").fetchall()
+    return {r[0]: {"items": r[3], "capacity": r[1], "seen": r[2]} for r in rows}

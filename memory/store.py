@@ -1,0 +1,660 @@
+"""The replay store of one agent: ``DIR/store.db`` (SQLite, WAL) + ``DIR/blobs/`` + ``DIR/bank/``.
+
+One facade, ``Store``, so the agent sees one object with plain methods; the tables' logic lives
+in the small modules beside it (frames, reservoir, candidates, jobs, registry, annotations).
+
+Crash safety, in one paragraph: blobs are whole files at their hash name before any row names
+them; every multi-row change is one ``BEGIN IMMEDIATE`` transaction; WAL with
+``synchronous=NORMAL`` keeps every committed transaction across a process crash (kill -9), so a
+call that returned is on disk and a call that did not return left nothing behind but, at worst,
+an unreferenced blob file. Concurrency: WAL lets readers (the CLI) read while the agent writes;
+writers wait on a busy timeout, and a busy error that outlives it becomes one ``StoreError`` line.
+
+Typical use (the agent)::
+
+    store = Store.open("runs/agent1")                      # creates DIR if needed
+    fid = store.log_frame("drive-0", 17, 1.7, "day", {"day": .9, "night": .1}, novelty=0.2,
+                          flagged=False, chosen_set="day", rgb=rgb, x=x,
+                          features={"pooled": vec}, detections={"boxes": b, "scores": s,
+                          "classes": c})
+    store.reservoir_offer("day", fid, vec)
+    if store.bank_version() != seen_version: ...            # cheap poll for hot reload
+"""
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time as _time
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any, Iterator
+from urllib.parse import quote
+
+import numpy as np
+from sqlite_utils import Database
+
+from memory import candidates as _cand
+from memory import frames as _frames
+from memory import jobs as _jobs
+from memory import registry as _reg
+from memory import reservoir as _res
+from memory.blobs import (BlobFiles, decode_npy, decode_png, encode_npy, encode_png,
+                          normalize_ext, sha256_bytes, write_atomic)
+from memory.candidates import Candidate, CandidateItem
+from memory.errors import StoreError
+from memory.frames import Frame
+from memory.jobs import Job
+from memory.registry import BankEntry
+from memory.reservoir import ReservoirItem, ReservoirPolicy
+from memory.schema import SCHEMA_VERSION, migrate, read_version
+
+DB_NAME = "store.db"
+BLOB_DIR = "blobs"
+BANK_DIR = "bank"
+SQLITE_MAGIC = b"SQLite format 3\x00"
+
+__all__ = ["Store", "StoreConfig", "StoreError", "Frame", "Job", "BankEntry", "Candidate",
+           "CandidateItem", "ReservoirItem", "SCHEMA_VERSION"]
+
+
+@dataclass
+class StoreConfig:
+    """Store policy, saved in the database when the store is created (an existing store keeps
+    its saved config; change it with ``Store.update_config``)."""
+
+    reservoir_capacity: int = 200  # items kept per known scene
+    candidate_capacity: int = 400  # frames kept per new-scene candidate
+    lease_s: float = 60.0  # job lease; a worker must heartbeat more often than this
+    max_attempts: int = 3  # claims of one job before an expired lease marks it failed
+    seed: int = 0  # reservoir draws
+    png_compression: int = 1  # 0-9; 1 keeps logging cheap, PNG is lossless at any level
+    half_features: bool = True  # store floating feature tensors as float16
+    fsync: bool = True  # fsync blob files before rename (power-loss safety)
+    busy_timeout_s: float = 10.0  # how long a writer waits for another writer
+
+    def __post_init__(self) -> None:
+        if self.reservoir_capacity < 1 or self.candidate_capacity < 3:
+            raise StoreError("store config: reservoir_capacity >= 1 and candidate_capacity >= 3")
+        if self.lease_s <= 0 or self.max_attempts < 1:
+            raise StoreError("store config: lease_s > 0 and max_attempts >= 1")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "StoreConfig":
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+
+def _busy(e: Exception) -> bool:
+    msg = str(e).lower()
+    return isinstance(e, sqlite3.OperationalError) and ("locked" in msg or "busy" in msg)
+
+
+def _check_sqlite_file(db_path: Path) -> None:
+    """Refuse a file that is not SQLite before SQLite itself touches it."""
+    with open(db_path, "rb") as f:
+        head = f.read(16)
+    if head != SQLITE_MAGIC:
+        raise StoreError(f"{db_path}: not a SQLite database")
+
+
+class Store:
+    """One agent's replay store. Open with ``Store.open``; close (or use ``with``) when done.
+
+    Thread-safe within a process (one lock around the connection); safe across processes
+    (SQLite locking). All ids are ints; times are the caller's stream times (seconds, float)
+    except ``created``/lease times, which are wall clock (``time.time()``).
+    """
+
+    def __init__(self, root: Path, conn: sqlite3.Connection, readonly: bool,
+                 config: StoreConfig):
+        self.root = root
+        self.readonly = readonly
+        self.conn = conn
+        self.db = Database(conn)
+        self.config = config
+        self.blobs = BlobFiles(root / BLOB_DIR, fsync=config.fsync)
+        self.policy = ReservoirPolicy(config.seed)
+        self._lock = threading.RLock()
+
+    # ------------------------------------------------------------------ open / close
+
+    @classmethod
+    def open(cls, path: str | Path, create: bool = True, config: StoreConfig | None = None,
+             readonly: bool = False) -> "Store":
+        """Open the store at directory ``path`` (created with ``config`` if absent and ``create``).
+
+        ``readonly=True`` opens with SQLite ``mode=ro`` and never creates or migrates anything
+        (the CLI's read commands). Raises StoreError, with nothing modified, for: a missing store
+        when not creating, a file instead of a directory, a ``store.db`` that is not SQLite or not
+        an rgbx store, or a schema newer than this code.
+        """
+        root = Path(path)
+        if root.is_file():
+            if root.name != DB_NAME:
+                raise StoreError(f"{root}: not a store (a file; a store is a directory holding "
+                                 f"{DB_NAME})")
+            root = root.parent
+        db_path = root / DB_NAME
+        create = create and not readonly
+        if root.exists() and not root.is_dir():
+            raise StoreError(f"{root}: not a store directory")
+        if not db_path.is_file():
+            if not create:
+                raise StoreError(f"{root}: not a store (no {DB_NAME})")
+            if root.exists() and any(p.name != BLOB_DIR for p in root.iterdir()):
+                raise StoreError(f"{root}: directory is not empty and holds no {DB_NAME}; "
+                                 f"refusing to make a store there")
+            root.mkdir(parents=True, exist_ok=True)
+        elif db_path.stat().st_size > 0:
+            _check_sqlite_file(db_path)
+        cfg_in = config or StoreConfig()
+        timeout = cfg_in.busy_timeout_s
+        version = cls._peek_version(db_path, timeout) if db_path.is_file() else 0
+        if version is None:
+            raise StoreError(f"{db_path}: a SQLite database but not an rgbx store (no meta)")
+        if version > SCHEMA_VERSION:
+            raise StoreError(f"{db_path}: store schema version {version} is newer than this "
+                             f"rgbx supports ({SCHEMA_VERSION}); upgrade rgbx")
+        if readonly:
+            if version < SCHEMA_VERSION:
+                raise StoreError(f"{db_path}: store schema version {version} is older than "
+                                 f"{SCHEMA_VERSION}; open it writable once to migrate")
+            conn = cls._connect(db_path, timeout, readonly=True)
+            saved = conn.execute("SELECT value FROM meta WHERE key = 'config'").fetchone()
+            cfg = StoreConfig.from_dict(json.loads(saved[0])) if saved else cfg_in
+            return cls(root, conn, True, cfg)
+        conn = cls._connect(db_path, timeout, readonly=False)
+        try:
+            conn.execute("PRAGMA journal_mode=WAL")
+            conn.execute("PRAGMA synchronous=NORMAL")
+            migrate(Database(conn))
+            conn.execute("BEGIN IMMEDIATE")
+            conn.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('config', ?)",
+                         [json.dumps(asdict(cfg_in))])
+            conn.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('created', ?)",
+                         [str(_time.time())])
+            conn.execute("COMMIT")
+            saved = conn.execute("SELECT value FROM meta WHERE key = 'config'").fetchone()
+        except sqlite3.DatabaseError as e:
+            conn.close()
+            raise StoreError(f"{db_path}: cannot open store ({e})") from None
+        cfg = StoreConfig.from_dict(json.loads(saved[0]))
+        (root / BLOB_DIR).mkdir(exist_ok=True)
+        (root / BANK_DIR).mkdir(exist_ok=True)
+        store = cls(root, conn, False, cfg)
+        store.blobs.clean_tmp()
+        return store
+
+    @staticmethod
+    def _connect(db_path: Path, timeout: float, readonly: bool) -> sqlite3.Connection:
+        uri = f"file:{quote(str(db_path.resolve()))}" + ("?mode=ro" if readonly else "?mode=rw")
+        if not readonly and not db_path.exists():
+            uri = f"file:{quote(str(db_path.resolve()))}?mode=rwc"
+        try:
+            conn = sqlite3.connect(uri, uri=True, timeout=timeout, isolation_level=None,
+                                   check_same_thread=False)
+            conn.execute(f"PRAGMA busy_timeout = {int(timeout * 1000)}")
+            conn.execute("PRAGMA foreign_keys = ON")
+        except sqlite3.DatabaseError as e:
+            raise StoreError(f"{db_path}: cannot open ({e})") from None
+        return conn
+
+    @classmethod
+    def _peek_version(cls, db_path: Path, timeout: float) -> int | None:
+        """Schema version read over a read-only connection, before anything may write."""
+        conn = cls._connect(db_path, timeout, readonly=True)
+        try:
+            return read_version(Database(conn))
+        except sqlite3.DatabaseError as e:
+            raise StoreError(f"{db_path}: not a usable SQLite database ({e})") from None
+        finally:
+            conn.close()
+
+    def close(self) -> None:
+        with self._lock:
+            self.conn.close()
+
+    def __enter__(self) -> "Store":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def bank_dir(self) -> Path:
+        """Where the agent should write set files (paths inside the store are kept relative)."""
+        return self.root / BANK_DIR
+
+    def save_set_file(self, data: bytes, name: str, ext: str = ".safetensors") -> Path:
+        """Write a set file into ``bank_dir`` atomically, named by name and content hash, so a
+        re-run never overwrites a file an entry already points to. Register it afterwards."""
+        ext = normalize_ext(ext)
+        path = self.bank_dir / f"{name}-{sha256_bytes(data)[:16]}{ext}"
+        write_atomic(path, data, fsync=True)
+        return path
+
+    # ------------------------------------------------------------------ transactions
+
+    def _retry(self, fn, what: str):
+        """Run ``fn`` retrying SQLite busy errors until the busy timeout; then one clear line."""
+        deadline = _time.monotonic() + self.config.busy_timeout_s
+        delay = 0.005
+        while True:
+            try:
+                return fn()
+            except sqlite3.OperationalError as e:
+                if not _busy(e) or _time.monotonic() > deadline:
+                    if _busy(e):
+                        raise StoreError(f"{self.root}: store busy for more than "
+                                         f"{self.config.busy_timeout_s:g} s ({what})") from None
+                    raise
+                _time.sleep(delay)
+                delay = min(delay * 2, 0.2)
+
+    @contextmanager
+    def _write(self, what: str = "write") -> Iterator[sqlite3.Connection]:
+        """One ``BEGIN IMMEDIATE`` transaction (re-entrant: an inner block joins the outer)."""
+        if self.readonly:
+            raise StoreError(f"{self.root}: store opened read-only ({what})")
+        with self._lock:
+            if self.conn.in_transaction:
+                yield self.conn
+                return
+            self._retry(lambda: self.conn.execute("BEGIN IMMEDIATE"), what)
+            try:
+                yield self.conn
+            except BaseException:
+                if self.conn.in_transaction:
+                    self.conn.execute("ROLLBACK")
+                raise
+            self._retry(lambda: self.conn.execute("COMMIT"), what)
+
+    def _read(self, fn, what: str = "read"):
+        with self._lock:
+            return self._retry(lambda: fn(self.conn), what)
+
+    def update_config(self, **changes: Any) -> StoreConfig:
+        """Change saved policy (new reservoir scenes and candidates use the new capacities)."""
+        cfg = StoreConfig.from_dict({**asdict(self.config), **changes})
+        with self._write("update config") as c:
+            c.execute("UPDATE meta SET value = ? WHERE key = 'config'", [json.dumps(asdict(cfg))])
+        self.config = cfg
+        self.blobs.fsync = cfg.fsync
+        self.policy = ReservoirPolicy(cfg.seed)
+        return cfg
+
+    def meta_get(self, key: str, default: Any = None) -> Any:
+        """A JSON value the agent keeps with its store (e.g. ``class_names``)."""
+        r = self._read(lambda c: c.execute("SELECT value FROM meta WHERE key = ?",
+                                           [f"user:{key}"]).fetchone())
+        return default if r is None else json.loads(r[0])
+
+    def meta_set(self, key: str, value: Any) -> None:
+        with self._write("meta") as c:
+            c.execute("INSERT OR REPLACE INTO meta(key, value) VALUES (?, ?)",
+                      [f"user:{key}", json.dumps(value)])
+
+    # ------------------------------------------------------------------ blobs
+
+    def _blob_row(self, c: sqlite3.Connection, sha: str, ext: str, size: int) -> None:
+        c.execute("INSERT OR IGNORE INTO blobs(sha, ext, bytes, created) VALUES (?, ?, ?, ?)",
+                  [sha, ext, size, _time.time()])
+
+    def _write_blob(self, data: bytes, ext: str) -> tuple[str, str, int]:
+        if self.readonly:
+            raise StoreError(f"{self.root}: store opened read-only (put blob)")
+        ext = normalize_ext(ext)
+        sha, _ = self.blobs.put(data, ext)
+        return sha, ext, len(data)
+
+    def put_blob(self, data: bytes, ext: str = ".bin") -> str:
+        """Store bytes by content; returns the sha256 (a duplicate is stored once)."""
+        sha, ext, n = self._write_blob(bytes(data), ext)
+        with self._write("put blob") as c:
+            self._blob_row(c, sha, ext, n)
+        return sha
+
+    def put_array(self, arr: np.ndarray, half: bool | None = None) -> str:
+        """Store an array as ``.npy`` (floating -> float16 when ``half``, default from config)."""
+        return self.put_blob(encode_npy(arr, self.config.half_features if half is None else half),
+                             ".npy")
+
+    def put_image(self, img: np.ndarray) -> str:
+        """Store an HxW or HxWx3 (RGB order) uint8 image as lossless PNG."""
+        return self.put_blob(encode_png(img, self.config.png_compression), ".png")
+
+    def blob_ext(self, sha: str) -> str:
+        r = self._read(lambda c: c.execute("SELECT ext FROM blobs WHERE sha = ?",
+                                           [sha]).fetchone())
+        if r is None:
+            raise StoreError(f"blob {str(sha)[:12]}: not in this store")
+        return r[0]
+
+    def blob_path(self, sha: str) -> Path:
+        return self.blobs.path(sha, self.blob_ext(sha))
+
+    def get_blob(self, sha: str) -> bytes:
+        """The blob's bytes after checking their hash (StoreError if missing or corrupt)."""
+        return self.blobs.get(sha, self.blob_ext(sha))
+
+    def get_array(self, sha: str) -> np.ndarray:
+        return decode_npy(self.get_blob(sha), f"blob {sha[:12]}")
+
+    def get_image(self, sha: str) -> np.ndarray:
+        """HxW or HxWx3 uint8 (RGB order)."""
+        return decode_png(self.get_blob(sha), f"blob {sha[:12]}")
+
+    # ------------------------------------------------------------------ frames
+
+    def log_frame(self, drive: str | None, index: int | None, time: float | None,
+                  predicted_scene: str | None, probs: dict | list | None, novelty: float | None,
+                  flagged: bool, chosen_set: str | None, rgb: np.ndarray | None = None,
+                  x: np.ndarray | None = None, features: dict[str, np.ndarray] | None = None,
+                  detections: dict | None = None, labels: dict | None = None,
+                  true_scene: str | None = None) -> int:
+        """Log one frame; returns its id only after the row is committed (blobs written first).
+
+        ``rgb`` HxWx3 RGB uint8 and ``x`` HxW uint8 (same HxW) are stored as PNG blobs;
+        ``features`` as ``.npy`` blobs (float16 by config). ``detections`` / ``labels``: dicts
+        of arrays or lists (e.g. ``{"boxes": (N,4) xyxy, "scores": (N,), "classes": (N,)}`` and
+        ``{"boxes": ..., "labels": ...}``), stored as compact JSON (floats rounded to 1e-3).
+        """
+        if rgb is not None and x is not None and np.asarray(rgb).shape[:2] != np.asarray(x).shape[:2]:
+            raise StoreError(f"frame {drive}/{index}: rgb {np.shape(rgb)} and x {np.shape(x)} "
+                             f"do not pair")
+        blobs: list[tuple[str, str, int]] = []
+        shas: dict[str, str | None] = {"rgb": None, "x": None}
+        hw = None
+        for key, img in (("rgb", rgb), ("x", x)):
+            if img is not None:
+                hw = np.asarray(img).shape[:2]
+                b = self._write_blob(encode_png(img, self.config.png_compression), ".png")
+                blobs.append(b)
+                shas[key] = b[0]
+        feats = [self._npy_blob(name, arr, self.config.half_features)
+                 for name, arr in (features or {}).items()]
+        blobs += [f[0] for f in feats]
+        values = {"drive": drive, "frame_index": None if index is None else int(index),
+                  "time": None if time is None else float(time),
+                  "predicted_scene": predicted_scene, "probs": _frames.dumps(probs),
+                  "novelty": None if novelty is None else float(novelty),
+                  "flagged": int(bool(flagged)), "chosen_set": chosen_set,
+                  "rgb": shas["rgb"], "x": shas["x"],
+                  "width": None if hw is None else int(hw[1]),
+                  "height": None if hw is None else int(hw[0]),
+                  "detections": _frames.dumps(detections), "labels": _frames.dumps(labels),
+                  "true_scene": true_scene, "created": _time.time()}
+        with self._write("log frame") as c:
+            for b in blobs:
+                self._blob_row(c, *b)
+            fid = _frames.insert(c, values)
+            for b, name, shape, dtype in feats:
+                c.execute("INSERT INTO features(frame_id, name, sha, shape, dtype) "
+                          "VALUES (?, ?, ?, ?, ?)", [fid, name, b[0], shape, dtype])
+        return fid
+
+    def _npy_blob(self, name: str, arr: np.ndarray, half: bool
+                  ) -> tuple[tuple[str, str, int], str, str, str]:
+        """Write one feature tensor blob: ((sha, ext, bytes), name, shape json, dtype)."""
+        arr = np.asarray(arr)
+        halved = half and np.issubdtype(arr.dtype, np.floating)
+        b = self._write_blob(encode_npy(arr, half), ".npy")
+        return b, str(name), json.dumps(list(arr.shape)), "float16" if halved else arr.dtype.name
+
+    def put_features(self, frame_id: int, features: dict[str, np.ndarray],
+                     half: bool | None = None) -> None:
+        """Add or replace cached tensors of a frame (e.g. frozen BiFPN outputs for a job)."""
+        half = self.config.half_features if half is None else half
+        rows = [self._npy_blob(name, arr, half) for name, arr in features.items()]
+        with self._write("put features") as c:
+            _frames.get_many(c, [frame_id])
+            for b, name, shape, dtype in rows:
+                self._blob_row(c, *b)
+                c.execute("INSERT OR REPLACE INTO features(frame_id, name, sha, shape, dtype) "
+                          "VALUES (?, ?, ?, ?, ?)", [int(frame_id), name, b[0], shape, dtype])
+
+    def get_features(self, frame_id: int, names: list[str] | None = None
+                     ) -> dict[str, np.ndarray]:
+        """A frame's cached tensors by name (all, or ``names``; a missing name is an error)."""
+        fmap = self.frame(frame_id).features
+        want = list(fmap) if names is None else list(names)
+        missing = [n for n in want if n not in fmap]
+        if missing:
+            raise StoreError(f"frame {frame_id}: no cached feature {missing[0]!r}")
+        return {n: self.get_array(fmap[n]) for n in want}
+
+    def frame(self, frame_id: int) -> Frame:
+        return self._read(lambda c: _frames.get_many(c, [frame_id]))[0]
+
+    def frames(self, ids: list[int] | None = None, drive: str | None = None,
+               flagged: bool | None = None, since_id: int = 0,
+               limit: int | None = None) -> list[Frame]:
+        """Frames by id list (in that order), or filtered by drive / flagged, oldest first."""
+        if ids is not None:
+            return self._read(lambda c: _frames.get_many(c, list(ids)))
+        return self._read(lambda c: _frames.query(c, drive, flagged, since_id, limit))
+
+    def frame_count(self) -> int:
+        return self._read(lambda c: c.execute("SELECT COUNT(*) FROM frames").fetchone()[0])
+
+    # ------------------------------------------------------------------ reservoir
+
+    def reservoir_offer(self, scene: str, frame_id: int, features: np.ndarray) -> bool:
+        """Offer a known-scene frame to its scene's reservoir (Algorithm R); True if kept.
+
+        ``features``: the pooled classifier features (kept inline, in their own dtype)."""
+        with self._write("reservoir offer") as c:
+            return _res.offer(c, self.policy, scene, frame_id, np.asarray(features),
+                              self.config.reservoir_capacity)
+
+    def reservoir_items(self, scene: str | None = None) -> list[ReservoirItem]:
+        """Items (scene, slot, frame_id, features, offered_n) of one scene or all."""
+        return self._read(lambda c: _res.items(c, scene))
+
+    def reservoir_counts(self) -> dict[str, dict[str, int]]:
+        """``{scene: {"items", "capacity", "seen"}}``."""
+        return self._read(_res.counts)
+
+    # ------------------------------------------------------------------ candidates
+
+    def candidate_open(self, time: float, capacity: int | None = None,
+                       info: dict | None = None) -> int:
+        """Open a new-scene candidate at stream time ``time``; returns its id."""
+        with self._write("open candidate") as c:
+            return _cand.open_(c, time, capacity or self.config.candidate_capacity, info)
+
+    def candidate_add(self, cand_id: int, frame_id: int, time: float,
+                      features: np.ndarray | None = None) -> bool:
+        """Buffer a flagged frame; at capacity, the frame in the densest time spot is dropped.
+        False if the frame was already in the candidate."""
+        with self._write("candidate add") as c:
+            return _cand.add(c, cand_id, frame_id, time, features)
+
+    def candidate_close(self, cand_id: int, status: str = "closed",
+                        info: dict | None = None) -> None:
+        """Stop buffering (status: closed, queued, adapted or discarded; ``info`` replaces it)."""
+        with self._write("close candidate") as c:
+            _cand.set_status(c, cand_id, status, info)
+
+    def candidate(self, cand_id: int) -> Candidate:
+        return self._read(lambda c: _cand.get(c, cand_id))
+
+    def candidates(self, status: str | None = None) -> list[Candidate]:
+        return self._read(lambda c: _cand.all_(c, status))
+
+    def candidate_frames(self, cand_id: int, with_features: bool = True) -> list[CandidateItem]:
+        """The candidate's kept frames in time order (frame_id, time, features)."""
+        return self._read(lambda c: _cand.items(c, cand_id, with_features))
+
+    # ------------------------------------------------------------------ jobs
+
+    def enqueue(self, kind: str, candidate_id: int | None = None, params: dict | None = None,
+                max_attempts: int | None = None) -> int:
+        with self._write("enqueue") as c:
+            return _jobs.enqueue(c, kind, candidate_id, params or {},
+                                 max_attempts or self.config.max_attempts)
+
+    def claim(self, owner: str, kinds: list[str] | None = None,
+              lease_s: float | None = None) -> Job | None:
+        """Atomically take the oldest pending job (after requeueing expired leases), or None."""
+        with self._write("claim") as c:
+            return _jobs.claim(c, owner, lease_s or self.config.lease_s, _time.time(), kinds)
+
+    def heartbeat(self, job_id: int, owner: str, lease_s: float | None = None) -> None:
+        """Extend the lease; StoreError if ``owner`` no longer holds the job (stop working)."""
+        with self._write("heartbeat") as c:
+            _jobs.heartbeat(c, job_id, owner, lease_s or self.config.lease_s, _time.time())
+
+    def finish(self, job_id: int, status: str, metrics: dict | None = None,
+               owner: str | None = None, error: str | None = None) -> None:
+        """End a running job as done, rejected or failed (checked against ``owner`` if given)."""
+        with self._write("finish job") as c:
+            _jobs.finish(c, job_id, status, metrics, owner, _time.time(), error)
+
+    def fail(self, job_id: int, error: str, owner: str | None = None,
+             requeue: bool = False) -> str:
+        """Mark failed (or back to pending if ``requeue`` and attempts remain); new status."""
+        with self._write("fail job") as c:
+            return _jobs.fail(c, job_id, error, owner, _time.time(), requeue)
+
+    def requeue_expired(self, now: float | None = None) -> list[tuple[int, str]]:
+        """Expired leases -> pending (or failed when out of attempts); [(job_id, status)]."""
+        with self._write("requeue") as c:
+            return _jobs.requeue_expired(c, _time.time() if now is None else now)
+
+    def retry(self, job_id: int) -> None:
+        """Put a failed or rejected job back to pending with a fresh attempt count."""
+        with self._write("retry job") as c:
+            _jobs.retry(c, job_id, _time.time())
+
+    def log(self, job_id: int, line: str) -> None:
+        with self._write("job log") as c:
+            _jobs.get(c, job_id)
+            _jobs.log(c, job_id, line)
+
+    def job(self, job_id: int) -> Job:
+        return self._read(lambda c: _jobs.get(c, job_id))
+
+    def jobs(self, status: str | None = None) -> list[Job]:
+        return self._read(lambda c: _jobs.all_(c, status))
+
+    def job_logs(self, job_id: int) -> list[tuple[float, str]]:
+        return self._read(lambda c: (_jobs.get(c, job_id), _jobs.logs(c, job_id))[1])
+
+    # ------------------------------------------------------------------ bank registry
+
+    def register_set(self, name: str, file: str | Path, version: int | None = None,
+                     parent: str | None = None, metrics: dict | None = None,
+                     status: str = "active", kind: str = "fusion", scene: str | None = None,
+                     sha256: str | None = None, job_id: int | None = None,
+                     owner: str | None = None) -> BankEntry:
+        """Register a whole set file (hashed now; ``sha256`` if given must match).
+
+        ``version`` defaults to the next for ``name``; an ``active`` entry retires the previous
+        active version of the same name. With ``job_id`` (and ``owner``, checked against the
+        job's lease) a job registers at most one entry per ``kind``: a re-run after a crash gets
+        the existing entry back instead of a duplicate. Bumps ``bank_version``.
+        """
+        file = Path(file)
+        sha, size = _reg.hash_file(file, sha256)
+        with self._write("register set") as c:
+            if owner is not None and job_id is not None:
+                _jobs._check_owner(c, job_id, owner, "register a set")
+            return _reg.register(c, self.root, name, file, sha, size, kind, scene, version,
+                                 parent, metrics, status, job_id)
+
+    def active_sets(self, kind: str | None = None) -> list[BankEntry]:
+        return self._read(lambda c: _reg.entries(c, self.root, status="active", kind=kind))
+
+    def bank(self, name: str | None = None, status: str | None = None,
+             kind: str | None = None) -> list[BankEntry]:
+        return self._read(lambda c: _reg.entries(c, self.root, name, status, kind))
+
+    def bank_entry(self, name: str, version: int | None = None) -> BankEntry:
+        """One entry: ``version``, else the active one, else the newest."""
+        return self._read(lambda c: _reg.get(c, self.root, name, version))
+
+    def set_status(self, name: str, version: int | None, status: str) -> list[BankEntry]:
+        """Retire / reject / re-activate a version (all active ones when ``version`` is None)."""
+        with self._write("set status") as c:
+            return _reg.set_status(c, self.root, name, version, status)
+
+    def rename(self, old: str, new: str) -> int:
+        """Rename every version of a set (and its scene when it was the name); entries changed."""
+        with self._write("rename set") as c:
+            return _reg.rename(c, old, new)
+
+    def bank_version(self) -> int:
+        """A counter bumped by every bank change: poll it between frames for hot reload."""
+        return self._read(_reg.bank_version)
+
+    @staticmethod
+    def verify(entry: BankEntry) -> Path:
+        """Re-hash an entry's file before loading it; returns its path (StoreError on mismatch)."""
+        return _reg.verify(entry)
+
+    # ------------------------------------------------------------------ annotations
+
+    def export_candidate(self, cand_id: int, out: str | Path,
+                         class_names: list[str] | None = None) -> Path:
+        """Write the candidate's frames as a paired-COCO folder for labelling (see annotations)."""
+        from memory.annotations import export_candidate
+        return export_candidate(self, cand_id, out, class_names)
+
+    def import_labels(self, cand_id: int, coco_json: str | Path) -> int:
+        """Attach a labelled COCO json (from ``export_candidate``) to the frames; images updated."""
+        from memory.annotations import import_labels
+        return import_labels(self, cand_id, coco_json)
+
+    # ------------------------------------------------------------------ health and stats
+
+    def integrity_check(self) -> str:
+        """SQLite's ``PRAGMA integrity_check`` ("ok" when healthy)."""
+        return self._read(lambda c: "; ".join(r[0] for r in c.execute("PRAGMA integrity_check")))
+
+    def verify_blobs(self, rehash: bool = True) -> list[str]:
+        """Problems with blobs named by any row: missing row, missing file, wrong hash/size."""
+        def refs(c):
+            return c.execute(
+                "SELECT rgb FROM frames WHERE rgb IS NOT NULL UNION "
+                "SELECT x FROM frames WHERE x IS NOT NULL UNION SELECT sha FROM features").fetchall()
+        problems = []
+        rows = {r[0]: (r[1], r[2]) for r in self._read(
+            lambda c: c.execute("SELECT sha, ext, bytes FROM blobs").fetchall())}
+        for (sha,) in self._read(refs):
+            if sha not in rows:
+                problems.append(f"blob {sha[:12]}: referenced but not registered")
+                continue
+            ext, size = rows[sha]
+            p = self.blobs.path(sha, ext)
+            if not p.is_file():
+                problems.append(f"blob {sha[:12]}: file missing: {p}")
+            elif p.stat().st_size != size:
+                problems.append(f"blob {sha[:12]}: size {p.stat().st_size} != {size}: {p}")
+            elif rehash and sha256_bytes(p.read_bytes()) != sha:
+                problems.append(f"blob {sha[:12]}: sha256 mismatch: {p}")
+        return problems
+
+    def stats(self) -> dict:
+        """Counts for ``rgbx memory stats``: frames, flagged, reservoir fill, candidates, jobs,
+        bank, blob count and bytes, database bytes, schema and bank versions."""
+        def q(c):
+            one = lambda sql: c.execute(sql).fetchone()  # noqa: E731
+            frames, flagged = one("SELECT COUNT(*), COALESCE(SUM(flagged), 0) FROM frames")
+            nblobs, nbytes = one("SELECT COUNT(*), COALESCE(SUM(bytes), 0) FROM blobs")
+            cands = [dict(id=k.id, status=k.status, count=k.count, seen=k.seen,
+                          capacity=k.capacity, t_first=k.t_first, t_last=k.t_last)
+                     for k in _cand.all_(c)]
+            labelled = one("SELECT COUNT(*) FROM frames WHERE labels IS NOT NULL")[0]
+            annotated = one("SELECT COUNT(*) FROM frames WHERE annotations IS NOT NULL")[0]
+            return dict(frames=frames, flagged=flagged, labelled=labelled, annotated=annotated,
+                        reservoir=_res.counts(c), candidates=cands, jobs=_jobs.counts(c),
+                        bank=_reg.counts(c), bank_version=_reg.bank_version(c),
+                        blobs=nblobs, blob_bytes=nbytes,
+                        blob_bytes_per_frame=(nbytes / frames) if frames else 0.0)
+        out = self._read(q)
+        db_bytes = sum(p.stat().st_size for p in self.root.glob(DB_NAME + "*") if p.is_file())
+        out.update(db_bytes=db_bytes, schema_version=SCHEMA_VERSION, root=str(self.root))
+        return out
