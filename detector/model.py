@@ -13,8 +13,10 @@ Inputs: ``rgb`` float (B, 3, H, W) in [0, 1] (RGB order), ``x`` float (B, 1, H, 
 in [0, 1]; uint8 tensors are accepted and divided by 255; ``to_batch`` turns uint8 numpy
 arrays (as in ``scenarios.sample.Sample``) into these. H = W = the branch image size (resize
 before; boxes come back in input pixels, or original pixels via ``img_scale``).
-Normalisation lives here: ImageNet mean/std for RGB; X_MEAN/X_STD for X (the ImageNet grey
-mean/std, so an X branch initialised from an RGB/COCO checkpoint sees familiar statistics).
+Normalisation lives here: ImageNet mean/std for RGB, mean 0.5 / std 0.25 for X; the numbers are
+``detector.data.NORMALISATION``, the same table the single-modal training batches use, so a branch
+sees identical inputs in training and in this model. Callers holding batches that are already
+normalised (``detector.data.make_batch``) pass ``normalized=True``.
 
 X branch input: the X image is repeated to the X branch's ``in_chans`` (3 by default), so any
 RGB/COCO effdet checkpoint loads strictly into the X branch, as the paper initialised its thermal
@@ -34,14 +36,13 @@ from torch import nn
 from detector.bank import AGNOSTIC, X_ADAPTER, ModuleBank
 from detector.branch import build_branch
 from detector.classifier import SceneClassifier
-from detector.config import BranchConfig, FusionConfig, ModelConfig, Preset, get_preset
+from detector.config import FusionConfig, ModelConfig, Preset, get_preset
+from detector.data import NORMALISATION
 from detector.errors import ModelError
 from detector.fusion import FusionSet, count_parameters
 
-RGB_MEAN = (0.485, 0.456, 0.406)
-RGB_STD = (0.229, 0.224, 0.225)
-X_MEAN = 0.449
-X_STD = 0.226
+RGB_MEAN, RGB_STD = NORMALISATION["rgb"]
+(X_MEAN,), (X_STD,) = NORMALISATION["x"]
 
 HEAD_SOURCES = {"x": "x", "rgb": "rgb", "trained": "x"}  # FusionConfig.head -> branch copied
 FUSION_MODES = ("agnostic", "adaptive", "x-adapter")  # plus "fixed:NAME"
@@ -319,12 +320,25 @@ class RGBXDetector(nn.Module):
         """Global average of the last backbone map: (B, D)."""
         return feats[-1].mean(dim=(2, 3))
 
-    def frozen_features(self, rgb: torch.Tensor, x: torch.Tensor) -> Features:
-        """rgb (B, 3, H, W), x (B, 1, H, W) in [0, 1] -> Features (5 + 5 BiFPN maps (B, C, H_l, W_l),
-        pooled (B, D)). One RGB backbone pass serves both the classifier and the detector."""
-        rb = self.backbone("rgb", self.normalize_rgb(rgb))
-        xb = self.backbone("x", self.normalize_x(x))
-        return Features(self.bifpn("rgb", rb), self.bifpn("x", xb), self.pool(rb))
+    def inputs(self, rgb: torch.Tensor, x: torch.Tensor, normalized: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """Branch inputs: normalise [0, 1] images, or only check shapes of normalised ones."""
+        if not normalized:
+            return self.normalize_rgb(rgb), self.normalize_x(x)
+        s, xc = self.image_size, self.config.x.in_chans
+        if x.ndim == 4 and x.shape[1] == 1 and xc > 1:
+            x = x.expand(-1, xc, -1, -1).contiguous()
+        for t, c, what in ((rgb, 3, "RGB"), (x, xc, "X")):
+            if t.ndim != 4 or tuple(t.shape[1:]) != (c, s, s):
+                raise ModelError(f"normalised {what} input must be (B, {c}, {s}, {s}), got {tuple(t.shape)}")
+        return rgb.to(self.device), x.to(self.device)
+
+    def frozen_features(self, rgb: torch.Tensor, x: torch.Tensor, normalized: bool = False) -> Features:
+        """rgb (B, 3, H, W), x (B, 1, H, W) in [0, 1] (or normalised, see ``inputs``) -> Features
+        (5 + 5 BiFPN maps (B, C, H_l, W_l), pooled (B, D)). One RGB backbone pass serves both
+        the classifier and the detector."""
+        r, t = self.inputs(rgb, x, normalized)
+        rb = self.backbone("rgb", r)
+        return Features(self.bifpn("rgb", rb), self.bifpn("x", self.backbone("x", t)), self.pool(rb))
 
     # ---- classifier and routing -------------------------------------------------------------
     def classify(self, pooled: torch.Tensor) -> torch.Tensor:
@@ -410,6 +424,7 @@ class RGBXDetector(nn.Module):
         mode: str = "adaptive",
         min_confidence: float = 0.5,
         img_scale: torch.Tensor | None = None,
+        normalized: bool = False,
     ) -> list[FrameOutput]:
         """rgb (B, 3, H, W), x (B, 1, H, W) in [0, 1] -> one FrameOutput per frame.
 
@@ -422,7 +437,8 @@ class RGBXDetector(nn.Module):
         was = self.training
         self.eval()
         try:
-            rb = self.backbone("rgb", self.normalize_rgb(rgb))
+            r, t = self.inputs(rgb, x, normalized)
+            rb = self.backbone("rgb", r)
             pooled = self.pool(rb)
             probs = self.classify(pooled)
             names: list[str | None]
@@ -430,11 +446,11 @@ class RGBXDetector(nn.Module):
                 outs = self.branch_outputs("rgb", self.bifpn("rgb", rb))
                 names = [None] * len(pooled)
             elif mode == "x":
-                outs = self.branch_outputs("x", self.bifpn("x", self.backbone("x", self.normalize_x(x))))
+                outs = self.branch_outputs("x", self.bifpn("x", self.backbone("x", t)))
                 names = [None] * len(pooled)
             else:
                 names = self.route(probs, mode, min_confidence)
-                feats = Features(self.bifpn("rgb", rb), self.bifpn("x", self.backbone("x", self.normalize_x(x))), pooled)
+                feats = Features(self.bifpn("rgb", rb), self.bifpn("x", self.backbone("x", t)), pooled)
                 outs = self.head_outputs(self.fuse(feats, names))
             dets = self.decode(*outs, img_scale=img_scale)
         finally:

@@ -1,0 +1,229 @@
+"""RGBXDetector: features, routing, modes, trainable parts, frozen BN, classifier growth."""
+import numpy as np
+import pytest
+import torch
+
+from detector.classifier import SceneClassifier
+from detector.config import FusionConfig
+from detector.data import NORMALISATION
+from detector.errors import ModelError
+from detector.model import Features, RGBXDetector, resolve_device, to_batch
+
+torch.set_num_threads(1)
+SIZE = 64
+CLASSES = ["car", "person", "bike"]
+
+
+def _model(**kw) -> RGBXDetector:
+    torch.manual_seed(0)
+    m = RGBXDetector.from_preset("tiny", CLASSES, ["day", "night"], image_size=SIZE, **kw)
+    for name in ("agnostic", "day", "night", "x-adapter"):
+        m.add_set(name)
+    return m
+
+
+@pytest.fixture(scope="module")
+def model():
+    return _model()
+
+
+def _images(b=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(b, 3, SIZE, SIZE, generator=g), torch.rand(b, 1, SIZE, SIZE, generator=g)
+
+
+def test_frozen_features_shapes_and_no_list_mutation(model):
+    rgb, x = _images()
+    f = model.frozen_features(rgb, x)
+    assert len(f.rgb) == len(f.x) == model.num_levels == 5
+    assert [tuple(t.shape) for t in f.rgb] == [(2, 32, 8, 8), (2, 32, 4, 4), (2, 32, 2, 2), (2, 32, 1, 1), (2, 32, 1, 1)]
+    assert f.pooled.shape == (2, model.pooled_dim)
+    feats = model.backbone("rgb", model.normalize_rgb(rgb))
+    n = len(feats)
+    model.bifpn("rgb", feats)
+    assert len(feats) == n  # effdet's BiFpn appends to its input; we pass a copy
+    g = model.frozen_features(rgb, x)
+    assert all(torch.equal(a, b) for a, b in zip(f.rgb + f.x, g.rgb + g.x))
+    sub = f.index([1])
+    assert torch.equal(sub.rgb[0][0], f.rgb[0][1]) and len(Features.cat([sub, sub])) == 2
+
+
+def test_rgb_backbone_runs_once_per_batch(model):
+    calls = []
+    h = model.rgb.backbone.register_forward_hook(lambda *a: calls.append(1))
+    try:
+        model.predict(*_images(), mode="adaptive")
+    finally:
+        h.remove()
+    assert len(calls) == 1
+
+
+def test_normalised_inputs_match_raw_inputs(model):
+    rgb8 = np.random.default_rng(0).integers(0, 256, (2, SIZE, SIZE, 3), dtype=np.uint8)
+    x8 = np.random.default_rng(1).integers(0, 256, (2, SIZE, SIZE), dtype=np.uint8)
+    rgb, x = to_batch(rgb8, x8)
+    assert rgb.shape == (2, 3, SIZE, SIZE) and x.shape == (2, 1, SIZE, SIZE) and float(rgb.max()) <= 1.0
+    a = model.frozen_features(rgb, x)
+    (rm, rs), (xm, xs) = NORMALISATION["rgb"], NORMALISATION["x"]
+    rn = (rgb - torch.tensor(rm).view(1, 3, 1, 1)) / torch.tensor(rs).view(1, 3, 1, 1)
+    b = model.frozen_features(rn, (x - xm[0]) / xs[0], normalized=True)
+    assert all(torch.allclose(u, v, atol=1e-5) for u, v in zip(a.rgb + a.x, b.rgb + b.x))
+    with pytest.raises(ModelError, match="input must be"):
+        model.frozen_features(torch.rand(2, 3, 32, 32), x)
+
+
+def test_mixed_batch_routing_equals_per_frame(model):
+    rgb, x = _images(4)
+    f = model.frozen_features(rgb, x)
+    names = ["night", "agnostic", "night", "day"]
+    fused = model.fuse(f, names)
+    for i, name in enumerate(names):
+        alone = model.fuse(f.index([i]), [name])
+        for level in range(5):
+            assert torch.allclose(fused[level][i], alone[level][0], atol=1e-6)
+    # and the sets really differ, so a wrong grouping would be caught
+    assert not torch.allclose(model.fuse(f, ["day"] * 4)[0], model.fuse(f, ["night"] * 4)[0])
+    with pytest.raises(ModelError, match="unknown fusion set"):
+        model.fuse(f, ["fog"] * 4)
+
+
+def test_route_modes(model):
+    probs = torch.tensor([[0.9, 0.1], [0.55, 0.45], [0.2, 0.8]])
+    assert model.route(probs, "adaptive", 0.5) == ["day", "day", "night"]
+    assert model.route(probs, "adaptive", 0.6) == ["day", "agnostic", "night"]
+    assert model.route(probs, "agnostic") == ["agnostic"] * 3
+    assert model.route(probs, "fixed:night") == ["night"] * 3
+    assert model.route(probs, "x-adapter") == ["x-adapter"] * 3
+    with pytest.raises(ModelError, match="unknown fusion set 'fog'"):
+        model.route(probs, "fixed:fog")
+    with pytest.raises(ModelError, match="unknown routing mode"):
+        model.route(probs, "best")
+    m = _model()
+    m.grow_classifier("fog")  # a scene the classifier knows but the bank has no set for
+    assert m.route(torch.tensor([[0.0, 0.0, 1.0]]), "adaptive", 0.5) == ["agnostic"]
+
+
+@pytest.mark.parametrize("mode", ["rgb", "x", "agnostic", "adaptive", "x-adapter", "fixed:night"])
+def test_predict_modes_structure(model, mode):
+    out = model.predict(*_images(), mode=mode, min_confidence=0.0)
+    assert len(out) == 2
+    for fo in out:
+        n = len(fo.scores)
+        assert 0 < n <= 100
+        assert fo.boxes.shape == (n, 4) and fo.boxes.dtype == np.float32
+        assert fo.classes.dtype == np.int64 and fo.classes.min() >= 0 and fo.classes.max() < len(CLASSES)
+        assert (fo.boxes >= 0).all() and (fo.boxes <= SIZE).all()
+        assert (fo.boxes[:, 2] >= fo.boxes[:, 0]).all()
+        assert np.all(np.diff(fo.scores) <= 1e-6)  # sorted by score
+        assert fo.scene_probs.shape == (2,) and abs(fo.scene_probs.sum() - 1) < 1e-5
+        assert fo.scenes == ["day", "night"] and fo.pooled.shape == (model.pooled_dim,)
+        expected = {"rgb": None, "x": None, "agnostic": "agnostic", "x-adapter": "x-adapter",
+                    "fixed:night": "night", "adaptive": fo.scene}[mode]
+        assert fo.set_name == expected
+    with pytest.raises(ModelError, match="unknown mode"):
+        model.predict(*_images(), mode="fusion")
+
+
+def test_x_adapter_ignores_rgb_and_fusion_does_not(model):
+    rgb, x = _images()
+    rgb2 = torch.rand_like(rgb)
+    a = model.predict(rgb, x, mode="x-adapter")
+    b = model.predict(rgb2, x, mode="x-adapter")
+    assert np.array_equal(a[0].boxes, b[0].boxes) and np.array_equal(a[0].scores, b[0].scores)
+    c = model.predict(rgb, x, mode="agnostic")
+    d = model.predict(rgb2, x, mode="agnostic")
+    assert not np.array_equal(c[0].scores, d[0].scores)
+
+
+def test_fusion_mode_only_fusion_params_get_grads_and_bn_stats_frozen():
+    m = _model()
+    m.set_trainable("fusion:night")
+    m.train()
+    bn_before = {k: v.clone() for k, v in m.state_dict().items() if "running_mean" in k}
+    assert bn_before
+    rgb, x = _images()
+    f = m.frozen_features(rgb, x)
+    cls, box = m.head_outputs(m.fuse(f, ["night", "night"]))
+    loss = sum(c.square().mean() for c in cls) + sum(b.square().mean() for b in box)
+    loss.backward()
+    opt = torch.optim.SGD(m.trainable_parameters(), lr=0.1)
+    opt.step()
+    with_grad = {n for n, p in m.named_parameters() if p.grad is not None}
+    assert with_grad and all(n.startswith("bank.sets.night.") for n in with_grad)
+    assert with_grad == {n for n, _ in m.bank.sets["night"].named_parameters(prefix="bank.sets.night")}
+    after = m.state_dict()
+    assert all(torch.equal(v, after[k]) for k, v in bn_before.items())
+    assert not m.rgb.training and not m.x.training and not m.head.training and m.bank.sets["night"].training
+    # control: in "x" mode the X branch's BN statistics do move (the check above can fail)
+    m.set_trainable("x")
+    m.train()
+    m.x(m.normalize_x(x))
+    changed = [k for k, v in bn_before.items() if k.startswith("x.") and not torch.equal(v, m.state_dict()[k])]
+    assert changed and all(torch.equal(v, m.state_dict()[k]) for k, v in bn_before.items() if k.startswith("rgb."))
+
+
+def test_trained_head_trains_with_its_set():
+    m = _model(fusion=FusionConfig(head="trained"))
+    m.set_trainable("fusion:day")
+    assert all(p.requires_grad for p in m.head.parameters())
+    assert not any(p.requires_grad for p in m.x.parameters())
+    m.set_trainable("classifier")
+    assert [n for n, p in m.named_parameters() if p.requires_grad] == ["classifier.linear.weight", "classifier.linear.bias"]
+    with pytest.raises(ModelError, match="unknown trainable part"):
+        m.set_trainable("fusion:fog")
+
+
+def test_head_source_copies_the_branch_head():
+    for source in ("x", "rgb"):
+        m = _model(fusion=FusionConfig(head=source))
+        branch = getattr(m, source)
+        ref = dict(branch.class_net.named_parameters())
+        for n, p in m.head.class_net.named_parameters():
+            assert torch.equal(p, ref[n]) and p.data_ptr() != ref[n].data_ptr()
+    with torch.no_grad():
+        m.rgb.box_net.predict.conv_pw.bias.add_(1.0)  # "retraining" the branch
+    assert not torch.equal(m.head.box_net.predict.conv_pw.bias, m.rgb.box_net.predict.conv_pw.bias)
+    m.sync_head()
+    assert torch.equal(m.head.box_net.predict.conv_pw.bias, m.rgb.box_net.predict.conv_pw.bias)
+
+
+def test_classifier_growth_keeps_old_logits():
+    torch.manual_seed(0)
+    c = SceneClassifier(16, ["day", "night"])
+    pooled = torch.randn(5, 16)
+    before = c(pooled).detach().clone()
+    c.grow("fog")
+    after = c(pooled).detach()
+    assert c.scenes == ["day", "night", "fog"] and after.shape == (5, 3)
+    assert torch.equal(after[:, :2], before)
+    assert torch.allclose(c.probs(pooled).sum(1), torch.ones(5))
+    with pytest.raises(ModelError, match="already has"):
+        c.grow("day")
+    empty = SceneClassifier(16, [])
+    assert empty(pooled).shape == (5, 0)
+    empty.grow("day")
+    assert empty(pooled).shape == (5, 1)
+
+
+def test_add_copy_remove_sets():
+    m = _model()
+    m.add_set("fog", init_from="night", meta={"scene": "fog"})
+    assert m.bank.meta["fog"] == {"scene": "fog", "parent": "night"}
+    for (n1, a), (n2, b) in zip(m.bank.sets["fog"].named_parameters(), m.bank.sets["night"].named_parameters()):
+        assert torch.equal(a, b) and a.data_ptr() != b.data_ptr()
+    assert not any(p.requires_grad for p in m.bank.sets["fog"].parameters())  # frozen until chosen
+    with pytest.raises(ModelError, match="already in the bank"):
+        m.add_set("fog")
+    with pytest.raises(ModelError, match="invalid fusion set name"):
+        m.add_set("../evil")
+    m.remove_set("fog")
+    assert "fog" not in m.sets and m.sets == ["agnostic", "day", "night", "x-adapter"]
+    assert m.bank.sets["x-adapter"].zero_rgb and not m.bank.sets["day"].zero_rgb
+
+
+def test_resolve_device():
+    assert resolve_device("cpu") == torch.device("cpu")
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ModelError, match="CUDA is not available"):
+            resolve_device("cuda")
