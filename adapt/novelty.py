@@ -10,8 +10,8 @@ default) are accepted as known. Temporal logic lives in `adapt.hysteresis`, metr
 `adapt.ood_metrics`, buffer clustering in `adapt.conditions`. Pure numpy/scikit-learn: logits and
 pooled features come in as arrays, no model code here.
 
-Stored beside the models as `<name>.json` (config, scalars, calibration, sha256 of the arrays)
-plus `<name>.safetensors` (arrays); no pickle. After the scene classifier grows, refit the monitor
+Stored beside the models as `<name>.json` (config, scalars, calibration, name and sha256 of the
+arrays file) plus `<name>.<sha16>.safetensors` (arrays); no pickle. After the scene classifier grows, refit the monitor
 on all known scenes (the new one included) and recalibrate: a monitor fitted for K classes
 refuses logits with another width.
 """
@@ -189,6 +189,8 @@ class MahalanobisScore(_FeatureScore):
         y = np.zeros(x.shape[0], dtype=np.int64) if labels is None else np.asarray(labels).ravel()
         if y.shape[0] != x.shape[0]:
             raise ValueError(f"mahalanobis: {x.shape[0]} feature rows but {y.shape[0]} labels")
+        if not np.issubdtype(y.dtype, np.integer):
+            raise ValueError(f"mahalanobis labels must be integer scene ids, got dtype {y.dtype}")
         classes, idx = np.unique(y, return_inverse=True)
         means = np.stack([x[idx == c].mean(axis=0) for c in range(classes.size)])
         lw = LedoitWolf(assume_centered=True).fit(x - means[idx])
@@ -218,7 +220,7 @@ class KNNScore(_FeatureScore):
     params = ("neighbors", "normalize", "max_bank", "seed")
     _arrays = ("bank_",)
 
-    def __init__(self, neighbors: int = 5, normalize: bool = True, max_bank: int = 20000, seed: int = 0):
+    def __init__(self, neighbors: int = 5, normalize: bool = True, max_bank: int = 5000, seed: int = 0):
         if neighbors < 1 or max_bank < 1:
             raise ValueError(f"knn needs neighbors >= 1 and max_bank >= 1, got {neighbors}, {max_bank}")
         self.neighbors, self.normalize = int(neighbors), bool(normalize)
@@ -255,14 +257,15 @@ SCORES: dict[str, type[NoveltyScore]] = {c.name: c for c in (MSPScore, EnergySco
 class MonitorConfig(HysteresisConfig):
     """Which score, the calibration target and the temporal logic (k, n, m, smoothing, alpha,
     window: see HysteresisConfig). temperature: msp/energy; normalize: L2-normalise pooled
-    features for mahalanobis/knn; neighbors/max_bank/seed: knn."""
+    features for mahalanobis/knn; neighbors/max_bank/seed: knn (the bank is a seeded subsample of
+    at most max_bank training frames: about 1.5 ms per frame at 3000 x 576-d on one core)."""
 
     score: str = "msp"
     tpr: float = 0.95
     temperature: float = 1.0
     normalize: bool = True
     neighbors: int = 5
-    max_bank: int = 20000
+    max_bank: int = 5000
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -362,23 +365,30 @@ class NoveltyMonitor:
         return mon
 
     def save(self, directory: str | os.PathLike, name: str = "monitor") -> Path:
-        """Write `<name>.safetensors` then `<name>.json` (each temp + rename; the JSON carries the
-        arrays' sha256, so a crash between the two renames is detected on load). Returns the JSON
+        """Write `<name>.<sha16>.safetensors` (arrays, named by content) then `<name>.json`, each
+        to a temp name + rename. The JSON rename is the one commit point: a crash before it leaves
+        the previous monitor loadable; older arrays files are removed after it. Returns the JSON
         path."""
         meta, arrays = self.to_state()
+        json.dumps(meta)  # not JSON-able (e.g. a bad `info`) -> fail before touching the disk
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
-        arr_path, json_path = d / f"{name}.safetensors", d / f"{name}.json"
-        tmp = _temp_in(d, arr_path.name)
+        json_path = d / f"{name}.json"
+        tmp = _temp_in(d, f"{name}.safetensors")
         try:
             save_file(arrays, str(tmp))
-            meta["arrays"] = {"file": arr_path.name, "sha256": _sha256(tmp)}
+            sha = _sha256(tmp)
+            arr_path = d / f"{name}.{sha[:16]}.safetensors"
             os.replace(tmp, arr_path)
+            meta["arrays"] = {"file": arr_path.name, "sha256": sha}
             tmp = _temp_in(d, json_path.name)
             tmp.write_text(json.dumps(meta, indent=2, sort_keys=True))
             os.replace(tmp, json_path)
         finally:
             tmp.unlink(missing_ok=True)
+        for old in d.glob(f"{name}.*.safetensors"):
+            if old != arr_path:
+                old.unlink(missing_ok=True)
         return json_path
 
     @classmethod

@@ -91,9 +91,11 @@ def test_scores_follow_their_definitions():
     bank = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
     knn = SCORES["knn"](neighbors=2, normalize=False).fit(features=bank)
     np.testing.assert_allclose(knn.score(features=[[1.0, 0.0]]), [np.sqrt(2)])
+    small = SCORES["knn"](max_bank=100, seed=3).fit(features=np.random.default_rng(0).normal(size=(1500, 4)))
+    assert small.bank_.shape == (100, 4)
     rng = np.random.default_rng(1)
     x = np.r_[rng.normal(0, 1, (200, 2)), rng.normal(0, 1, (200, 2)) + [10, 0]]
-    maha = SCORES["mahalanobis"](normalize=False).fit(features=x, labels=np.r_[np.zeros(200), np.ones(200)])
+    maha = SCORES["mahalanobis"](normalize=False).fit(features=x, labels=np.r_[np.zeros(200, int), np.ones(200, int)])
     s = maha.score(features=[maha.means_[0], maha.means_[1], [5.0, 0.0]])
     assert s[0] == pytest.approx(0, abs=1e-9) and s[1] == pytest.approx(0, abs=1e-9) and s[2] > 10
 
@@ -213,7 +215,7 @@ def test_save_load_round_trip_gives_identical_scores(tmp_path, world, name):
     mon = fitted(name, train, val, k=4, n=6, smoothing="ema", alpha=0.3)
     mon.info["scenes"] = ["day", "night", "dusk"]
     path = mon.save(tmp_path / "models")
-    assert path.name == "monitor.json" and (tmp_path / "models" / "monitor.safetensors").is_file()
+    assert path.name == "monitor.json"
     back = NoveltyMonitor.load(tmp_path / "models")
     assert back.config == mon.config and back.info == mon.info
     assert back.threshold_ == mon.threshold_ and back.calibration_ == mon.calibration_
@@ -225,8 +227,17 @@ def test_load_rejects_missing_and_corrupt_files(tmp_path, world):
     _, train, val, _, _ = world
     with pytest.raises(FileNotFoundError):
         NoveltyMonitor.load(tmp_path)
-    fitted("mahalanobis", train, val).save(tmp_path)
-    arrays = tmp_path / "monitor.safetensors"
+    first = fitted("knn", train, val)
+    first.save(tmp_path)
+    with pytest.raises(TypeError):  # not JSON-able: nothing on disk changes
+        NoveltyMonitor(MonitorConfig(), info={"bad": object()}).fit(logits=train["logits"]).save(tmp_path)
+    assert NoveltyMonitor.load(tmp_path).config.score == "knn"
+    mon = fitted("mahalanobis", train, val)
+    mon.save(tmp_path)  # overwriting removes the old arrays file
+    (arrays,) = tmp_path.glob("monitor.*.safetensors")
+    files = sorted(p.name for p in tmp_path.iterdir())
+    assert files == sorted(["monitor.json", arrays.name])
+    assert NoveltyMonitor.load(tmp_path).config.score == "mahalanobis"
     good = arrays.read_bytes()
     arrays.write_bytes(good[:-8])
     with pytest.raises(ModelError, match="checksum"):
@@ -240,7 +251,7 @@ def test_load_rejects_missing_and_corrupt_files(tmp_path, world):
     (tmp_path / "monitor.json").write_text("{not json")
     with pytest.raises(ModelError, match="unreadable"):
         NoveltyMonitor.load(tmp_path)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["monitor.json", "monitor.safetensors"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == files  # no temp files left behind
 
 
 # ----------------------------------------------------------------------------- clustering
