@@ -10,13 +10,12 @@ the thermal one with "thermal" -> "rgb"). A per-image ``scene`` field or ROOT/sc
 scenes; the json's file stem (or its folder, for coco.json) is the split."""
 from __future__ import annotations
 
-import json
 from functools import partial
 from pathlib import Path
 
 from scenarios.dataset import ItemInfo
 from scenarios.errors import DataError
-from scenarios.labels import CocoFile, coco_objects, read_coco
+from scenarios.labels import CocoFile, coco_objects, read_coco, read_json
 from scenarios.pairfiles import FilePairDataset, PairFiles, missing_partner
 
 # (thermal suffix, RGB suffix): both names of one FLIR aligned frame
@@ -65,8 +64,10 @@ class FlirDataset(FilePairDataset):
             raise DataError(f"no COCO json for FLIR{' split ' + split if split else ''} in "
                             f"{self.root} (looked in annotations/, the root and *thermal*/)")
         pair_map = self.root / PAIR_MAP
-        self.thermal_to_rgb = ({v: k for k, v in json.loads(pair_map.read_text()).items()}
-                               if pair_map.is_file() else {})
+        mapping = read_json(pair_map) if pair_map.is_file() else {}
+        if not isinstance(mapping, dict):
+            raise DataError(f"malformed pair map: {pair_map} (want {{rgb file: thermal file}})")
+        self.thermal_to_rgb = {str(v): str(k) for k, v in mapping.items()}
         cocos = [read_coco(p) for p in files]
         self.class_names = list(dict.fromkeys(
             n for c in cocos for _, n in sorted(c.categories.items())))

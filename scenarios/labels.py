@@ -208,19 +208,25 @@ class CocoFile:
     has_annotations: bool
 
 
+def read_json(path: Path):
+    """Any json side file; DataError naming the file when it does not parse."""
+    try:
+        return json.loads(_read_text(path))
+    except json.JSONDecodeError as e:
+        raise DataError(f"malformed json: {path} ({e})") from None
+
+
 def read_coco(path: Path) -> CocoFile:
     """Parse a COCO json; file-level problems are DataErrors here, per-image ones in
     ``coco_objects`` (so --skip-bad can drop one image, not the whole file)."""
+    data = read_json(path)
     try:
-        data = json.loads(_read_text(path))
         cats = {int(c["id"]): str(c["name"]) for c in data.get("categories", [])}
         images = list(data["images"])
         ids = {int(im["id"]) for im in images}
         anns: dict[int, list[dict]] = {}
         for a in data.get("annotations", []):
             anns.setdefault(int(a["image_id"]), []).append(a)
-    except json.JSONDecodeError as e:
-        raise DataError(f"malformed json: {path} ({e})") from None
     except (KeyError, TypeError, ValueError, AttributeError) as e:
         raise DataError(f"malformed COCO json: {path} ({e.__class__.__name__}: {e})") from None
     stray = sorted(set(anns) - ids)
