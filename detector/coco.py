@@ -16,11 +16,12 @@ from pycocotools.cocoeval import COCOeval
 
 @dataclass
 class ImageDetections:
-    """Detections of one image in ORIGINAL pixels: xyxy boxes, scores, 0-based labels."""
+    """Detections of one image in ORIGINAL pixels: xyxy boxes, scores, 0-based classes (the
+    fields of ``detector.model.Detections``, which is accepted wherever this is)."""
 
     boxes: np.ndarray
     scores: np.ndarray
-    labels: np.ndarray
+    classes: np.ndarray
 
     @staticmethod
     def empty() -> "ImageDetections":
@@ -46,7 +47,7 @@ def results_list(image_ids: Sequence[int], dets: Sequence[ImageDetections]) -> l
     """Detections in the COCO results format ([x, y, w, h], category id = label + 1)."""
     out = []
     for iid, d in zip(image_ids, dets):
-        for b, s, c in zip(np.asarray(d.boxes, np.float64).reshape(-1, 4), d.scores, d.labels):
+        for b, s, c in zip(np.asarray(d.boxes, np.float64).reshape(-1, 4), d.scores, d.classes):
             out.append({"image_id": int(iid), "category_id": int(c) + 1,
                         "bbox": [round(float(b[0]), 3), round(float(b[1]), 3),
                                  round(float(b[2] - b[0]), 3), round(float(b[3] - b[1]), 3)],
@@ -134,18 +135,6 @@ class CocoScorer:
 def map_of(gt: dict, results: list[dict]) -> dict:
     """Whole-set COCO stats of one run (convenience for tests and quick checks)."""
     return CocoScorer(gt, results).stats()
-
-
-def from_effdet(det, min_score: float = 0.001) -> list[ImageDetections]:
-    """effdet's (B, max_det, 6) [x0, y0, x1, y1, score, class 1..N] -> per-image detections
-    (padding rows, score 0, and scores under ``min_score`` dropped; labels made 0-based)."""
-    out = []
-    for d in det.detach().float().cpu().numpy():
-        keep = d[:, 4] > min_score
-        d = d[keep]
-        out.append(ImageDetections(d[:, :4].astype(np.float32), d[:, 4].astype(np.float32),
-                                   d[:, 5].astype(np.int64) - 1))
-    return out
 
 
 def score_prepared(ps, dets: Sequence[ImageDetections]) -> "CocoScorer":

@@ -9,7 +9,7 @@ original image (detections come out xyxy in original pixels, classes 1..N).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import cv2
 import numpy as np
@@ -20,12 +20,14 @@ from scenarios.sample import Sample
 
 Progress = Callable[[int, int, str], None]
 
-# Per-modality normalisation (mean, std) on [0, 1] pixel values; padding uses the mean so a
-# letterboxed border is zero after normalisation.
+# Per-modality normalisation (mean, std) on [0, 1] pixel values: the one table both the model
+# (detector/model.py normalises its [0, 1] inputs with it) and the letterbox padding use; padding
+# with the mean makes the border zero after normalisation.
 NORMALISATION: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
     "rgb": ((0.485, 0.456, 0.406), (0.229, 0.224, 0.225)),
     "x": ((0.5,), (0.25,)),
 }
+PAD_FILL: dict[str, tuple[float, ...]] = {k: mean for k, (mean, _) in NORMALISATION.items()}
 
 
 def letterbox(img: np.ndarray, size: int, fill: Sequence[float]) -> tuple[np.ndarray, float]:
@@ -84,53 +86,60 @@ def prepare_sample(s: Sample, size: int) -> dict:
     """One sample letterboxed, with its boxes in input pixels."""
     if s.x.ndim != 2 or s.rgb.shape[:2] != s.x.shape[:2]:
         raise ModelError(f"{s.name}: rgb {s.rgb.shape} and x {s.x.shape} do not pair")
-    rgb, scale = letterbox(s.rgb, size, NORMALISATION["rgb"][0])
-    x, _ = letterbox(s.x, size, NORMALISATION["x"][0])
+    rgb, scale = letterbox(s.rgb, size, PAD_FILL["rgb"])
+    x, _ = letterbox(s.x, size, PAD_FILL["x"])
     boxes = np.asarray(s.boxes, np.float32).reshape(-1, 4) * scale
     return {"rgb": rgb, "x": x, "boxes": boxes, "labels": np.asarray(s.labels, np.int64).reshape(-1),
             "scale": scale, "orig_size": (s.size[1], s.size[0]), "scene": s.scene, "name": s.name,
             "image_id": s.image_id}
 
 
-def prepare(dataset, indices: Sequence[int] | None, size: int, progress: Progress | None = None) -> PreparedSet:
-    """Decode and letterbox ``dataset[indices]`` (all when None) into one ``PreparedSet``."""
-    indices = list(range(len(dataset))) if indices is None else list(indices)
-    if not indices:
+def prepare_samples(samples: Iterable[Sample], n: int, size: int, class_names: Sequence[str],
+                    fallback_ids: Sequence[int] | None = None, progress: Progress | None = None) -> PreparedSet:
+    """Letterbox ``n`` samples into one ``PreparedSet`` (what the agent uses for buffered
+    frames); a sample without ``image_id`` gets ``fallback_ids[k]`` (default k + 1)."""
+    if n <= 0:
         raise ModelError("no samples to prepare (empty split or scene selection)")
-    n = len(indices)
     rgb = np.empty((n, size, size, 3), np.uint8)
     x = np.empty((n, size, size), np.uint8)
     boxes, labels, scenes, names, ids = [], [], [], [], []
     scale = np.empty(n, np.float32)
     orig = np.empty((n, 2), np.int64)
-    for k, i in enumerate(indices):
-        p = prepare_sample(dataset.load(i), size)
+    k = -1
+    for k, s in enumerate(samples):
+        if k >= n:
+            raise ModelError(f"more than the announced {n} samples")
+        p = prepare_sample(s, size)
+        if len(p["labels"]) and (p["labels"].min() < 0 or p["labels"].max() >= len(class_names)):
+            raise ModelError(f"{s.name}: label {int(p['labels'].max())} outside the {len(class_names)} classes")
         rgb[k], x[k], scale[k], orig[k] = p["rgb"], p["x"], p["scale"], p["orig_size"]
         boxes.append(p["boxes"])
         labels.append(p["labels"])
         scenes.append(p["scene"])
         names.append(p["name"])
-        ids.append(p["image_id"] if p["image_id"] is not None else i + 1)
+        ids.append(p["image_id"] if p["image_id"] is not None else
+                   (fallback_ids[k] if fallback_ids is not None else k + 1))
         if progress is not None:
             progress(k + 1, n, "prepare")
+    if k + 1 != n:
+        raise ModelError(f"{k + 1} samples given, {n} announced")
     return PreparedSet(size, rgb, x, boxes, labels, scale, orig, np.asarray(ids, np.int64), scenes,
-                       names, list(dataset.class_names))
+                       names, list(class_names))
 
 
-def normalise(images: np.ndarray, modality: str, in_chans: int | None = None) -> torch.Tensor:
-    """uint8 (B, S, S[, C]) -> float (B, C, S, S) normalised; a 1-channel X is repeated to
-    ``in_chans`` when the branch expects more channels."""
+def prepare(dataset, indices: Sequence[int] | None, size: int, progress: Progress | None = None) -> PreparedSet:
+    """Decode and letterbox ``dataset[indices]`` (all when None) into one ``PreparedSet``."""
+    indices = list(range(len(dataset))) if indices is None else list(indices)
+    return prepare_samples((dataset.load(i) for i in indices), len(indices), size, dataset.class_names,
+                           [i + 1 for i in indices], progress)
+
+
+def to_unit(images: np.ndarray) -> torch.Tensor:
+    """uint8 (B, S, S[, C]) -> float (B, C, S, S) in [0, 1]: the model's input (it normalises)."""
     t = torch.from_numpy(np.ascontiguousarray(images))
     if t.ndim == 3:
         t = t.unsqueeze(-1)
-    t = t.permute(0, 3, 1, 2).float().div_(255.0)
-    mean, std = NORMALISATION[modality]
-    t = (t - torch.tensor(mean).view(1, -1, 1, 1)) / torch.tensor(std).view(1, -1, 1, 1)
-    if in_chans is not None and t.shape[1] != in_chans:
-        if t.shape[1] != 1:
-            raise ModelError(f"{modality}: {t.shape[1]}-channel input cannot feed a {in_chans}-channel branch")
-        t = t.expand(-1, in_chans, -1, -1).contiguous()
-    return t
+    return t.permute(0, 3, 1, 2).float().div_(255.0)
 
 
 def effdet_targets(boxes: Sequence[np.ndarray], labels: Sequence[np.ndarray], scale: np.ndarray,
@@ -152,7 +161,7 @@ def effdet_targets(boxes: Sequence[np.ndarray], labels: Sequence[np.ndarray], sc
 
 @dataclass
 class Batch:
-    """One batch: normalised images of both modalities, effdet targets and bookkeeping."""
+    """One batch: rgb (B, 3, S, S) and x (B, 1, S, S) in [0, 1], effdet targets, item indices."""
 
     index: np.ndarray
     rgb: torch.Tensor
@@ -172,8 +181,7 @@ def hflip(rgb: np.ndarray, x: np.ndarray, boxes: np.ndarray, size: int):
     return rgb[:, ::-1], x[:, ::-1], boxes
 
 
-def make_batch(ps: PreparedSet, index: Sequence[int], rng: np.random.Generator | None = None,
-               in_chans: dict[str, int] | None = None) -> Batch:
+def make_batch(ps: PreparedSet, index: Sequence[int], rng: np.random.Generator | None = None) -> Batch:
     """Batch of items ``index``; with an ``rng``, each item is mirrored with probability 0.5."""
     index = np.asarray(index, np.int64)
     rgb, x, boxes = ps.rgb[index], ps.x[index], [ps.boxes[i] for i in index]
@@ -183,8 +191,7 @@ def make_batch(ps: PreparedSet, index: Sequence[int], rng: np.random.Generator |
             rgb, x = rgb.copy(), x.copy()
             for k in np.flatnonzero(flips):
                 rgb[k], x[k], boxes[k] = hflip(rgb[k], x[k], boxes[k], ps.size)
-    in_chans = in_chans or {}
-    return Batch(index, normalise(rgb, "rgb", in_chans.get("rgb")), normalise(x, "x", in_chans.get("x")),
+    return Batch(index, to_unit(rgb), to_unit(x),
                  effdet_targets(boxes, [ps.labels[i] for i in index], ps.scale[index], ps.orig_size[index]))
 
 

@@ -98,7 +98,7 @@ def fit(*, module: torch.nn.Module, params: Iterable[torch.nn.Parameter],
         start, best, best_epoch, bad = ck["epoch"] + 1, ck["best"], ck["best_epoch"], ck["bad"]
         history, best_state = ck["history"], ck["best_state"]
         torch.set_rng_state(ck["rng"])
-        if ck.get("stopped"):
+        if ck.get("stopped") == "patience" or start >= cfg.max_epochs:
             module.load_state_dict(best_state)
             return FitResult(best, best_epoch, start, ck["stopped"], history, ck.get("seconds", 0.0))
     t0 = time.perf_counter()

@@ -13,27 +13,16 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed as dist
-from effdet import DetBenchPredict, DetBenchTrain, EfficientDet
+from effdet import DetBenchTrain
 
-from detector.branch import build_branch
-from detector.coco import from_effdet, score_prepared
-from detector.config import BranchConfig, TrainConfig
+from detector.coco import score_prepared
+from detector.config import TrainConfig
 from detector.data import PreparedSet, epoch_order, make_batch
 from detector.errors import ModelError
 from detector.loop import Progress, fit
+from detector.model import RGBXDetector, resolve_device
 
 MODALITIES = ("rgb", "x")
-
-
-def resolve_device(device: str = "auto") -> torch.device:
-    """``auto`` takes CUDA when present; ``cuda`` without a GPU is a ModelError."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ModelError("--device cuda: no CUDA device is available")
-    if device not in ("cpu",) and not device.startswith("cuda"):
-        raise ModelError(f"unknown device {device!r} (auto, cpu, cuda)")
-    return torch.device(device)
 
 
 def init_distributed(device: torch.device) -> tuple[int, int]:
@@ -46,24 +35,34 @@ def init_distributed(device: torch.device) -> tuple[int, int]:
     return dist.get_rank(), dist.get_world_size()
 
 
-def branch_detections(model: EfficientDet, ps: PreparedSet, modality: str, device: torch.device,
-                      batch_size: int = 16, in_chans: int | None = None):
-    """Detections of one branch on a prepared set (original pixels), in eval mode."""
-    bench = DetBenchPredict(model).to(device).eval()
+def branch_input(model: RGBXDetector, modality: str, batch) -> torch.Tensor:
+    """The normalised input of one branch, exactly as the model feeds it (same mean/std)."""
+    norm = model.normalize_rgb if modality == "rgb" else model.normalize_x
+    return norm(getattr(batch, modality))
+
+
+@torch.no_grad()
+def branch_detections(model: RGBXDetector, ps: PreparedSet, modality: str, batch_size: int = 16):
+    """Detections (original pixels) of one branch with its own head, in eval mode."""
+    branch = getattr(model, modality)
+    was = branch.training
+    branch.eval()
     dets = []
-    with torch.no_grad():
+    try:
         for start in range(0, len(ps), batch_size):
-            b = make_batch(ps, range(start, min(len(ps), start + batch_size)), in_chans={modality: in_chans})
-            info = {"img_scale": b.target["img_scale"].to(device), "img_size": b.target["img_size"].to(device)}
-            dets += from_effdet(bench(getattr(b, modality).to(device), info))
+            b = make_batch(ps, range(start, min(len(ps), start + batch_size)))
+            maps = model.bifpn(modality, model.backbone(modality, branch_input(model, modality, b)))
+            dets += model.decode(*model.branch_outputs(modality, maps), img_scale=b.target["img_scale"])
+    finally:
+        branch.train(was)
     return dets
 
 
-def train_detector(branch_cfg: BranchConfig, modality: str, train: PreparedSet, val: PreparedSet,
+def train_detector(model: RGBXDetector, modality: str, train: PreparedSet, val: PreparedSet,
                    cfg: TrainConfig, out_dir: str | Path | None = None, device: str = "auto",
-                   progress: Progress | None = None, init: str | Path | None = None,
-                   max_steps_per_epoch: int | None = None) -> tuple[EfficientDet, dict]:
-    """Train one modality's EfficientDet; returns the best-epoch model and its metrics.
+                   progress: Progress | None = None, max_steps_per_epoch: int | None = None) -> dict:
+    """Train ``model.<modality>`` (a whole EfficientDet: backbone, BiFPN, head) in place and
+    leave it at its best validation epoch; returns metrics (best_map50, epochs, history...).
 
     With ``out_dir`` a checkpoint ``{modality}_detector.ckpt`` is written every epoch and a
     rerun resumes from it (a finished run returns at once)."""
@@ -71,18 +70,21 @@ def train_detector(branch_cfg: BranchConfig, modality: str, train: PreparedSet, 
         raise ModelError(f"unknown modality {modality!r} ({', '.join(MODALITIES)})")
     if len(train) == 0 or len(val) == 0:
         raise ModelError(f"{modality} detector: empty train or validation set")
+    if list(train.class_names) != list(model.class_names):
+        raise ModelError(f"dataset classes {train.class_names} differ from the model's {model.class_names}")
     dev = resolve_device(device)
     rank, world = init_distributed(dev)
     if dev.type == "cuda" and world > 1:
         dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
         torch.cuda.set_device(dev)
     torch.manual_seed(cfg.seed)
-    model = build_branch(branch_cfg, init).to(dev)
-    bench = DetBenchTrain(model).to(dev)
+    model.to(dev)
+    model.set_trainable(modality)
+    branch = getattr(model, modality)
+    bench = DetBenchTrain(branch).to(dev)
     net = bench
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(bench, device_ids=[dev.index] if dev.type == "cuda" else None)
-    chans = {modality: branch_cfg.in_chans}
     n_batches = len(epoch_order(len(train), cfg.batch_size, cfg.seed, 0))
     if n_batches < world:
         raise ModelError(f"{modality} detector: {n_batches} batches cannot feed {world} processes")
@@ -94,20 +96,22 @@ def train_detector(branch_cfg: BranchConfig, modality: str, train: PreparedSet, 
     def step_loss(item):
         epoch, k, idx = item
         rng = np.random.default_rng([cfg.seed, epoch, k, rank])
-        b = make_batch(train, idx, rng=rng, in_chans=chans).to(dev)
-        return net(getattr(b, modality), b.target)["loss"]
+        b = make_batch(train, idx, rng=rng).to(dev)
+        return net(branch_input(model, modality, b), b.target)["loss"]
 
     def score() -> float:
-        v = score_prepared(val, branch_detections(model, val, modality, dev, in_chans=branch_cfg.in_chans)).stats()["map50"]
+        v = score_prepared(val, branch_detections(model, val, modality)).stats()["map50"]
         return 0.0 if v is None else v
 
     ckpt = None
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         ckpt = Path(out_dir) / f"{modality}_detector.ckpt"
-    result = fit(module=model, params=model.parameters(), step_loss=step_loss, epoch_batches=batches,
-                 score=score, cfg=cfg, checkpoint=ckpt, progress=progress, label=f"{modality} detector",
-                 max_steps_per_epoch=max_steps_per_epoch)
-    metrics = result.as_dict() | {"modality": modality, "train_images": len(train), "val_images": len(val),
-                                  "world_size": world, "device": str(dev)}
-    return model, metrics
+    try:
+        result = fit(module=branch, params=branch.parameters(), step_loss=step_loss, epoch_batches=batches,
+                     score=score, cfg=cfg, checkpoint=ckpt, progress=progress, label=f"{modality} detector",
+                     max_steps_per_epoch=max_steps_per_epoch)
+    finally:
+        model.set_trainable("none")
+    return result.as_dict() | {"modality": modality, "train_images": len(train), "val_images": len(val),
+                               "world_size": world, "device": str(dev)}
