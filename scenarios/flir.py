@@ -7,7 +7,11 @@ The json names one image of each pair (``file_name``, or ``file_name_ir`` / ``fi
 the other is found by the name rules in NAME_RULES, or through ROOT/rgb_to_thermal_vid_map.json
 ({rgb file: thermal file}, FLIR ADAS v2's video pairs, with the RGB files in the folder named like
 the thermal one with "thermal" -> "rgb"). A per-image ``scene`` field or ROOT/scenes.csv gives
-scenes; the json's file stem (or its folder, for coco.json) is the split."""
+scenes; the json's file stem (or its folder, for coco.json) is the split.
+
+Without any json, the release's own VOC labels are read instead: ROOT/Annotations/
+FLIR_XXXXX_PreviewData.xml (one file for both images) with split lists align_<split>.txt in
+ROOT or ROOT/ImageSets/Main."""
 from __future__ import annotations
 
 from functools import partial
@@ -15,7 +19,8 @@ from pathlib import Path
 
 from scenarios.dataset import ItemInfo
 from scenarios.errors import DataError
-from scenarios.labels import CocoFile, coco_objects, read_coco, read_json
+from scenarios.labels import (CocoFile, coco_objects, names_in, parse_each, parse_voc, read_coco,
+                              read_json, read_name_list, take)
 from scenarios.pairfiles import FilePairDataset, PairFiles, missing_partner
 
 # (thermal suffix, RGB suffix): both names of one FLIR aligned frame
@@ -39,12 +44,12 @@ def annotation_files(root: Path) -> list[Path]:
 
 
 def frame_name(file_name: str) -> str:
-    """The frame both files share: FLIR_00002 for FLIR_00002_PreviewData.jpeg / _RGB.jpg."""
-    base = Path(file_name).name
-    for suffix in (s for rule in NAME_RULES for s in rule):
-        if base.endswith(suffix):
-            return base[: -len(suffix)]
-    return Path(base).stem
+    """The frame both files share: FLIR_00002 for FLIR_00002_PreviewData.jpeg / _RGB.jpg / .xml."""
+    stem = Path(file_name).stem
+    for suffix in (Path(s).stem for rule in NAME_RULES for s in rule):
+        if stem.endswith(suffix):
+            return stem[: -len(suffix)]
+    return stem
 
 
 def split_name(path: Path) -> str:
@@ -58,11 +63,22 @@ class FlirDataset(FilePairDataset):
                  skip_bad: bool = False) -> None:
         super().__init__(root, skip_bad)
         files = [Path(annotations)] if annotations else annotation_files(self.root)
+        if files:
+            self._read_coco(files, split)
+        elif (self.root / "Annotations").is_dir():
+            self._read_voc(split)
+        else:
+            raise DataError(f"no FLIR labels in {self.root} (want a COCO json in annotations/, "
+                            f"the root or *thermal*/, or VOC xml in Annotations/)")
+        names = [e.info.name for e in self.entries]
+        if len(set(names)) != len(names):
+            raise DataError(f"the same frame is listed twice in the labels of {self.root}")
+
+    def _read_coco(self, files: list[Path], split: str | None) -> None:
         if split is not None:
             files = [p for p in files if split in split_name(p)]
         if not files:
-            raise DataError(f"no COCO json for FLIR{' split ' + split if split else ''} in "
-                            f"{self.root} (looked in annotations/, the root and *thermal*/)")
+            raise DataError(f"no COCO json for FLIR split {split!r} in {self.root}")
         pair_map = self.root / PAIR_MAP
         mapping = read_json(pair_map) if pair_map.is_file() else {}
         if not isinstance(mapping, dict):
@@ -76,11 +92,33 @@ class FlirDataset(FilePairDataset):
         for coco in cocos:
             for im in coco.images:
                 name = frame_name(str(im.get("file_name", im.get("id"))))
-                items.append((name, partial(self._entry, coco, im, scenes)))
+                items.append((name, partial(self._coco_entry, coco, im, scenes)))
         self._collect(items)
-        names = [e.info.name for e in self.entries]
-        if len(set(names)) != len(names):
-            raise DataError(f"the same frame is listed twice in {', '.join(map(str, files))}")
+
+    def _read_voc(self, split: str | None) -> None:
+        split_of = {}
+        for lst in sorted(self.root.glob("align_*.txt")) + sorted(
+                (self.root / "ImageSets" / "Main").glob("align_*.txt")):
+            split_of.update(dict.fromkeys(map(frame_name, read_name_list(lst)),
+                                          lst.stem.removeprefix("align_")))
+        xmls = {frame_name(p.name): p for p in sorted((self.root / "Annotations").glob("*.xml"))}
+        if split is not None:
+            xmls = {n: p for n, p in xmls.items() if split_of.get(n) == split}
+        parsed = parse_each(xmls, parse_voc)
+        self.class_names = names_in(parsed)
+        scenes, jpeg = self.side_scenes(), self.root / "JPEGImages"
+        thermal_suffix, rgb_suffix = NAME_RULES[0]
+
+        def make(name: str) -> PairFiles:
+            thermal, rgb = jpeg / f"{name}{thermal_suffix}", jpeg / f"{name}{rgb_suffix}"
+            if not thermal.is_file():
+                raise DataError(f"missing image: {thermal} (labelled in {xmls[name]})")
+            if not rgb.is_file():
+                raise missing_partner(thermal, jpeg, rgb.stem)
+            info = ItemInfo(name, scene=scenes.get(name), split=split_of.get(name))
+            return PairFiles(info, rgb, thermal, take(parsed, name))
+
+        self._collect([(n, partial(make, n)) for n in xmls])
 
     def _dirs(self, coco: CocoFile, rgb: bool) -> list[Path]:
         dirs = [coco.path.parent, self.root / "JPEGImages", self.root]
@@ -113,7 +151,7 @@ class FlirDataset(FilePairDataset):
                             f"RGB files from {fname!r}")
         return thermal, rgb
 
-    def _entry(self, coco: CocoFile, im: dict, scenes: dict[str, str]) -> PairFiles:
+    def _coco_entry(self, coco: CocoFile, im: dict, scenes: dict[str, str]) -> PairFiles:
         thermal, rgb = self._names(im, coco)
         t_path, r_path = self._find(thermal, coco, False), self._find(rgb, coco, True)
         name = frame_name(thermal)

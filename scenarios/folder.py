@@ -15,7 +15,7 @@ from typing import Sequence
 from scenarios.dataset import ItemInfo
 from scenarios.errors import DataError
 from scenarios.imageio import list_images
-from scenarios.labels import parse_voc, parse_yolo, read_class_list
+from scenarios.labels import names_in, parse_each, parse_voc, parse_yolo, read_class_list, take
 from scenarios.pairfiles import FilePairDataset, PairFiles, missing_partner
 
 X_DIRS = ("thermal", "x", "ir", "gated")
@@ -65,9 +65,12 @@ class FolderDataset(FilePairDataset):
             raise DataError(f"unknown label format {self.label_format!r} for {self.root}")
         self.label_dir, self.x_dir = label_dir, x_dir
         files = label_files(label_dir, LABEL_SUFFIX[self.label_format])
-        self.class_names = self._classes(files, class_names)
-        parse = (partial(parse_yolo, class_names=self.class_names)
-                 if self.label_format == "yolo" else parse_voc)
+        self.class_names = self._class_list(files, class_names)
+        if self.label_format == "yolo":
+            parsed = parse_each(files, partial(parse_yolo, class_names=self.class_names))
+        else:
+            parsed = parse_each(files, parse_voc)
+            self.class_names = self.class_names or names_in(parsed)
         rgbs, xs = list_images(rgb_dir), list_images(x_dir)
         scenes = self.side_scenes()
 
@@ -76,8 +79,8 @@ class FolderDataset(FilePairDataset):
                 raise missing_partner(xs[name], rgb_dir, name)
             if name not in xs:
                 raise missing_partner(rgbs[name], x_dir, name)
-            objs = parse(files[name]) if name in files else None
-            return PairFiles(ItemInfo(name, scene=scenes.get(name)), rgbs[name], xs[name], objs)
+            info = ItemInfo(name, scene=scenes.get(name))
+            return PairFiles(info, rgbs[name], xs[name], take(parsed, name))
 
         names = sorted(set(rgbs) | set(xs))
         orphans = sorted(set(files) - set(names))
@@ -88,21 +91,14 @@ class FolderDataset(FilePairDataset):
                 raise err
             self.record_skip(n, str(err))
 
-    def _classes(self, files: dict[str, Path], given: Sequence[str] | None) -> list[str]:
-        """Given names, else label_dir/classes.txt; VOC without one: names in first-seen order."""
+    def _class_list(self, files: dict[str, Path], given: Sequence[str] | None) -> list[str]:
+        """Given names, else label_dir/classes.txt, else [] (VOC then uses the names it finds;
+        YOLO labels without a class list are an error)."""
         if given:
             return list(given)
         class_file = self.label_dir / CLASS_FILE
         if class_file.is_file():
             return read_class_list(class_file)
-        if self.label_format == "yolo":
-            if files:
-                raise DataError(f"YOLO labels need a class list: {class_file} is missing")
-            return []
-        names: dict[str, None] = {}
-        for path in files.values():
-            try:
-                names.update(dict.fromkeys(parse_voc(path).names))
-            except DataError:
-                continue  # reported for its own pair when it is indexed
-        return list(names)
+        if self.label_format == "yolo" and files:
+            raise DataError(f"YOLO labels need a class list: {class_file} is missing")
+        return []

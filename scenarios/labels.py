@@ -250,3 +250,32 @@ def coco_objects(coco: CocoFile, image_id: int) -> Objects:
         names.append(coco.categories[cid])
         boxes.append([x, y, x + w, y + h])
     return _objects(names, boxes, coco.path)
+
+
+def parse_each(files: dict[str, Path], parse) -> dict[str, Objects | DataError]:
+    """Parse every label file once, keeping a DataError in place of a bad one (so the class
+    list can be gathered first and each bad file still fails, or is skipped, as its own pair)."""
+    out: dict[str, Objects | DataError] = {}
+    for name, path in files.items():
+        try:
+            out[name] = parse(path)
+        except DataError as e:
+            out[name] = e
+    return out
+
+
+def names_in(parsed: dict[str, Objects | DataError]) -> list[str]:
+    """Class names in first-seen order over the parsed files (bad files ignored)."""
+    seen: dict[str, None] = {}
+    for objs in parsed.values():
+        if isinstance(objs, Objects):
+            seen.update(dict.fromkeys(objs.names))
+    return list(seen)
+
+
+def take(parsed: dict[str, Objects | DataError], name: str) -> Objects | None:
+    """The pair's objects (None: no label file), raising its stored parse error."""
+    objs = parsed.get(name)
+    if isinstance(objs, DataError):
+        raise objs
+    return objs

@@ -183,6 +183,25 @@ def test_flir_aligned_coco(tmp_path):
     assert len(open_dataset(root, split="val")) == 1
 
 
+def test_flir_aligned_release_voc(tmp_path):
+    root = make_flir(tmp_path / "flir")
+    for f in (root / "annotations").iterdir():
+        f.unlink()
+    (root / "annotations").rmdir()
+    (root / "Annotations").mkdir()
+    for f, name in ((1, "car"), (2, "person"), (3, "bicycle")):
+        (root / "Annotations" / f"FLIR_{f:05d}_PreviewData.xml").write_text(
+            f"<annotation><object><name>{name}</name><bndbox><xmin>1</xmin><ymin>2</ymin>"
+            f"<xmax>9</xmax><ymax>8</ymax></bndbox></object></annotation>")
+    (root / "align_train.txt").write_text("FLIR_00001_PreviewData\nFLIR_00002_PreviewData\n")
+    (root / "align_validation.txt").write_text("FLIR_00003_PreviewData\n")
+    ds = open_dataset(root)
+    assert ds.format_name == "flir" and ds.class_names == ["car", "person", "bicycle"]
+    assert [i.split for i in ds.infos] == ["train", "train", "validation"]
+    assert ds[2].labels.tolist() == [2] and ds.entries[2].rgb.name == "FLIR_00003_RGB.jpg"
+    assert len(open_dataset(root, split="validation")) == 1
+
+
 def test_flir_v2_pair_map(tmp_path):
     root = tmp_path / "v2"
     t_name, r_name = "video-a-frame-000001-x.jpg", "video-b-frame-000001-y.jpg"
