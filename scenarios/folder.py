@@ -65,6 +65,9 @@ class FolderDataset(FilePairDataset):
             raise DataError(f"unknown label format {self.label_format!r} for {self.root}")
         self.label_dir, self.x_dir = label_dir, x_dir
         files = label_files(label_dir, LABEL_SUFFIX[self.label_format])
+        if not files and (found := detect_label_format(label_dir)) != self.label_format:
+            raise DataError(f"{label_dir} holds no {LABEL_SUFFIX[self.label_format]} labels "
+                            f"but {LABEL_SUFFIX[found]} ones: use --format {found}")
         self.class_names = self._class_list(files, class_names)
         if self.label_format == "yolo":
             parsed = parse_each(files, partial(parse_yolo, class_names=self.class_names))

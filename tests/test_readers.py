@@ -387,6 +387,8 @@ def test_unknown_format_and_layout(tmp_path):
         open_dataset(tmp_path)
     with pytest.raises(DataError, match="unknown dataset format"):
         open_dataset(tmp_path, format="kitti")
+    with pytest.raises(DataError, match="use --format voc"):
+        open_dataset(make_folder(tmp_path / "v", voc=True), format="yolo")
     with pytest.raises(DataError, match="has no option 'labels'"):
         open_dataset(make_m3fd(tmp_path / "m"), labels="labels_rgb")
 
