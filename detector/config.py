@@ -55,6 +55,9 @@ class ModelConfig:
     fusion: FusionConfig
     class_names: list[str]
     fallback: str = "agnostic"  # the set used when the classifier is not confident
+    # Top-k candidates before NMS. effdet's default 5000 made NMS 6-9 ms/frame on one CPU thread
+    # at 128 px (more than the whole fused network); 1000 took 1.5 ms (torchvision RetinaNet's k).
+    max_detection_points: int = 1000
 
 
 @dataclass

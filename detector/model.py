@@ -390,16 +390,17 @@ class RGBXDetector(nn.Module):
         return b.class_net(maps), b.box_net(maps)
 
     @torch.no_grad()
-    def decode(self, class_out, box_out, img_scale: torch.Tensor | None = None) -> list[Detections]:
-        """Head outputs -> per-frame Detections via effdet's top-k + NMS (max_det_per_image per
-        frame, all scores kept). Boxes are xyxy in input pixels, clipped to the image; with
+    def decode(self, class_out, box_out, img_scale: torch.Tensor | None = None,
+               max_detection_points: int | None = None) -> list[Detections]:
+        """Head outputs -> per-frame Detections via effdet's top-k (``max_detection_points``,
+        default ModelConfig's) + NMS, at most max_det_per_image per frame, all scores kept. Boxes are xyxy in input pixels, clipped to the image; with
         ``img_scale`` (B,) they are multiplied by it (original pixels = input / resize factor)."""
         ec = self.x.config
         batch = class_out[0].shape[0]
         total = sum(c.shape[1] * c.shape[2] * c.shape[3] for c in class_out)
         cls_top, box_top, indices, classes = _post_process(
             [c.float() for c in class_out], [b.float() for b in box_out], num_levels=ec.num_levels,
-            num_classes=ec.num_classes, max_detection_points=min(ec.max_detection_points, total),
+            num_classes=ec.num_classes, max_detection_points=min(max_detection_points or self.config.max_detection_points, total),
         )
         dev = cls_top.device
         scale = torch.ones(batch, device=dev) if img_scale is None else torch.as_tensor(img_scale, device=dev, dtype=torch.float32)

@@ -227,3 +227,23 @@ def test_resolve_device():
     if not torch.cuda.is_available():
         with pytest.raises(ModelError, match="CUDA is not available"):
             resolve_device("cuda")
+
+
+def test_decode_matches_effdet_bench(model):
+    """Our decode is effdet's own post-processing: same boxes as DetBenchPredict on the X branch."""
+    from effdet import DetBenchPredict
+
+    _, x = _images()
+    xn = model.normalize_x(x)
+    with torch.no_grad():
+        cls, box = model.branch_outputs("x", model.bifpn("x", model.backbone("x", xn)))
+        total = sum(c[0].numel() for c in cls)  # at 64 px fewer than effdet's 5000 candidates
+        ours = model.decode(cls, box, max_detection_points=total)
+        info = {"img_scale": torch.ones(2), "img_size": torch.full((2, 2), float(SIZE))}
+        bench = DetBenchPredict(model.x).eval()
+        bench.max_detection_points = total
+        ref = bench(xn, info).numpy()
+    for d, r in zip(ours, ref):
+        r = r[r[:, 4] > 0]
+        assert np.allclose(d.boxes, r[:, :4], atol=1e-4) and np.allclose(d.scores, r[:, 4])
+        assert np.array_equal(d.classes, r[:, 5].astype(np.int64) - 1)
