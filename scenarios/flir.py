@@ -1,6 +1,7 @@
 """FLIR aligned (the RGB-thermal subset of FLIR ADAS with RGB cropped onto the thermal view):
 
-    ROOT/JPEGImages/FLIR_XXXXX_PreviewData.jpeg   thermal      ROOT/JPEGImages/FLIR_XXXXX_RGB.jpg  RGB
+    ROOT/JPEGImages/FLIR_XXXXX_PreviewData.jpeg   thermal
+    ROOT/JPEGImages/FLIR_XXXXX_RGB.jpg            RGB
     ROOT/annotations/*.json or ROOT/*.json         COCO boxes (one file per split: train.json ...)
 
 The json names one image of each pair (``file_name``, or ``file_name_ir`` / ``file_name_rgb``);
@@ -123,7 +124,8 @@ class FlirDataset(FilePairDataset):
     def _dirs(self, coco: CocoFile, rgb: bool) -> list[Path]:
         dirs = [coco.path.parent, self.root / "JPEGImages", self.root]
         if rgb:
-            dirs.insert(0, coco.path.parent.with_name(coco.path.parent.name.replace("thermal", "rgb")))
+            here = coco.path.parent
+            dirs.insert(0, here.with_name(here.name.replace("thermal", "rgb")))
         return dirs
 
     def _find(self, rel: str, coco: CocoFile, rgb: bool) -> Path | None:

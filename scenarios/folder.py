@@ -16,7 +16,7 @@ from scenarios.dataset import ItemInfo
 from scenarios.errors import DataError
 from scenarios.imageio import list_images
 from scenarios.labels import names_in, parse_each, parse_voc, parse_yolo, read_class_list, take
-from scenarios.pairfiles import FilePairDataset, PairFiles, missing_partner
+from scenarios.pairfiles import FilePairDataset, PairFiles, pair_paths
 
 X_DIRS = ("thermal", "x", "ir", "gated")
 CLASS_FILE = "classes.txt"
@@ -78,12 +78,9 @@ class FolderDataset(FilePairDataset):
         scenes = self.side_scenes()
 
         def make(name: str) -> PairFiles:
-            if name not in rgbs:
-                raise missing_partner(xs[name], rgb_dir, name)
-            if name not in xs:
-                raise missing_partner(rgbs[name], x_dir, name)
+            rgb, x = pair_paths(name, rgbs, xs, rgb_dir, x_dir)
             info = ItemInfo(name, scene=scenes.get(name))
-            return PairFiles(info, rgbs[name], xs[name], take(parsed, name))
+            return PairFiles(info, rgb, x, take(parsed, name))
 
         names = sorted(set(rgbs) | set(xs))
         orphans = sorted(set(files) - set(names))

@@ -184,7 +184,8 @@ def boxes_in_image(objs: Objects, height: int, width: int,
         return b.reshape(0, 4)
     if not np.isfinite(b).all():
         raise DataError(f"non-finite box coordinate in {objs.source}")
-    outside = (b[:, 0] < -tol) | (b[:, 1] < -tol) | (b[:, 2] > width + tol) | (b[:, 3] > height + tol)
+    limit = np.array([width, height, width, height], np.float32) + tol
+    outside = (b[:, :2] < -tol).any(axis=1) | (b > limit).any(axis=1)
     if outside.any():
         k = int(np.argmax(outside))
         raise DataError(f"box {k} {b[k].round(1).tolist()} outside the {width}x{height} image "

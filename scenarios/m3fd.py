@@ -15,7 +15,7 @@ from scenarios.dataset import ItemInfo
 from scenarios.errors import DataError
 from scenarios.imageio import list_images
 from scenarios.labels import parse_voc, read_name_list
-from scenarios.pairfiles import FilePairDataset, PairFiles, missing_partner
+from scenarios.pairfiles import FilePairDataset, PairFiles, pair_paths
 
 M3FD_CLASSES = ("People", "Car", "Bus", "Motorcycle", "Lamp", "Truck")
 M3FD_SCENES = ("daytime", "overcast", "night", "challenge")
@@ -60,13 +60,10 @@ class M3fdDataset(FilePairDataset):
         scene_of = {**scene_of, **self.side_scenes()}
 
         def make(name: str) -> PairFiles:
-            if name not in vis:
-                raise missing_partner(ir[name], self.root / "Vis", name)
-            if name not in ir:
-                raise missing_partner(vis[name], self.root / "Ir", name)
+            rgb, x = pair_paths(name, vis, ir, self.root / "Vis", self.root / "Ir")
             xml = ann_dir / f"{name}.xml"
             info = ItemInfo(name, scene=scene_of.get(name), split=split_of.get(name))
-            return PairFiles(info, vis[name], ir[name], parse_voc(xml) if xml.is_file() else None)
+            return PairFiles(info, rgb, x, parse_voc(xml) if xml.is_file() else None)
 
         names = sorted(set(vis) | set(ir))
         if split is not None:

@@ -6,8 +6,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
-import numpy as np
-
 from scenarios.dataset import ItemInfo, PairDataset
 from scenarios.errors import DataError
 from scenarios.imageio import load_pair
@@ -106,6 +104,11 @@ def missing_partner(have: Path, want_dir: Path, name: str) -> DataError:
     return DataError(f"missing partner image: {have} has no {name}.* in {want_dir}")
 
 
-def no_objects(source: Path) -> Objects:
-    """A labelled pair with zero objects."""
-    return Objects((), np.zeros((0, 4), np.float32), Path(source))
+def pair_paths(name: str, rgbs: dict[str, Path], xs: dict[str, Path], rgb_dir: Path,
+               x_dir: Path) -> tuple[Path, Path]:
+    """Both files of pair NAME from the two folder listings, or the missing-partner error."""
+    if name not in rgbs:
+        raise missing_partner(xs[name], rgb_dir, name)
+    if name not in xs:
+        raise missing_partner(rgbs[name], x_dir, name)
+    return rgbs[name], xs[name]

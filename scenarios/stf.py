@@ -20,7 +20,7 @@ from scenarios.dataset import ItemInfo
 from scenarios.errors import DataError
 from scenarios.imageio import list_images
 from scenarios.labels import Objects, parse_kitti, read_name_list
-from scenarios.pairfiles import FilePairDataset, PairFiles, missing_partner
+from scenarios.pairfiles import FilePairDataset, PairFiles, pair_paths
 
 # candidate folders -> stored bit depth, first present wins
 RGB_DIRS = {"cam_stereo_left": 12, "cam_stereo_left_lut": 8}
@@ -84,17 +84,14 @@ class StfDataset(FilePairDataset):
         scene_of = {**scene_of, **self.side_scenes()}
 
         def make(name: str) -> PairFiles:
-            if name not in rgbs:
-                raise missing_partner(xs[name], self.root / rgb_dir, name)
-            if name not in xs:
-                raise missing_partner(rgbs[name], self.root / x_dir, name)
+            rgb, x = pair_paths(name, rgbs, xs, self.root / rgb_dir, self.root / x_dir)
             txt = label_dir / f"{name}.txt"
             drive, _, frame = name.rpartition("_")
             info = ItemInfo(name, scene=scene_of.get(name), split=split_of.get(name),
                             drive=drive or None,
                             frame_index=int(frame) if frame.isdigit() else None)
             objs = parse_stf_labels(txt) if txt.is_file() else None
-            return PairFiles(info, rgbs[name], xs[name], objs)
+            return PairFiles(info, rgb, x, objs)
 
         names = sorted(set(rgbs) | set(xs))
         if split is not None:

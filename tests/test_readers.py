@@ -102,7 +102,8 @@ def test_llvip_partial_voc_labels():
 def make_folder(root: Path, n: int = 4, x_dir: str = "thermal", voc: bool = False) -> Path:
     classes = ["person", "bicycle", "car"]
     (root / "labels").mkdir(parents=True)
-    (root / "labels" / "classes.txt").write_text("\n".join(f"{i} {c}" for i, c in enumerate(classes)))
+    class_lines = [f"{i} {c}" for i, c in enumerate(classes)]
+    (root / "labels" / "classes.txt").write_text("\n".join(class_lines))
     rows = ["name,scene"]
     for i in range(n):
         name = f"f{i:02d}"
@@ -231,7 +232,8 @@ def make_m3fd(root: Path) -> Path:
             f.write(f"{name}\n")
         objs = [("People", 1, 1, 5, 9), ("Car", 10, 4, 30, 20), ("Bus", 2, 2, 8, 8)][: i + 1]
         xml = "".join(f"<object><name>{n}</name><bndbox><xmin>{a}</xmin><ymin>{b}</ymin>"
-                      f"<xmax>{c}</xmax><ymax>{d}</ymax></bndbox></object>" for n, a, b, c, d in objs)
+                      f"<xmax>{c}</xmax><ymax>{d}</ymax></bndbox></object>"
+                      for n, a, b, c, d in objs)
         (root / "Annotation").mkdir(exist_ok=True)
         (root / "Annotation" / f"{name}.xml").write_text(f"<annotation>{xml}</annotation>")
     return root
