@@ -107,7 +107,7 @@ SCENES: dict[str, Scene] = {
                sky_rgb=(0.55, 0.57, 0.6), sky_top_rgb=(0.4, 0.42, 0.46), headlight=0.2,
                headlight_range=12.0, lamp=0.4, glare=0.3, rgb_gain=1.3, rgb_noise=5.0,
                **{**_CLEAR, "fog_beta": 0.02, "fog_rgb": (0.55, 0.57, 0.6),
-                  "fog_beta_thermal": 0.004, "fog_beta_nir": 0.01, "particles": 6.0,
+                  "fog_beta_thermal": 0.004, "fog_beta_nir": 0.01, "particles": 2.5,
                   "particle_length": 0.05, "particle_rgb": 0.75, "particle_thermal": 0.15,
                   "wet": 1.0},
                t_air=12.0, t_sky=9.0, solar=0.0, thermal_noise=0.5, thermal_blur=0.013,

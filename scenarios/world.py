@@ -32,7 +32,7 @@ FACADE = 12.0  # building line
 SEG_LEN = 9.0  # length of one building along the road
 POLE_EVERY = 27.0  # street light spacing
 PARTS_PER_OBJECT = 16  # part ids per object in the id map
-DEFAULT_DENSITY = 5.0  # mean objects placed per still frame (some are then dropped)
+DEFAULT_DENSITY = 6.5  # mean objects placed per still frame (some are then dropped)
 MIN_VISIBLE = 0.35  # drop an object when less of it than this is visible (occlusion)
 MIN_IN_FRAME = 0.5  # ... or when less than this of its box lies inside the image
 
@@ -605,7 +605,8 @@ def _particle_kernel(size: int, length: float) -> np.ndarray:
     ln = max(1, int(round(length * size)))
     r = max(1, int(round(size / 160)))
     k = np.zeros((ln + 2 * r + 1, 2 * r + 3), np.float32)
-    cv2.line(k, (r + 1, r), (r + 1 + (ln // 6), r + ln - 1), 1.0, max(1, r if length > 0 else 2 * r))
+    cv2.line(k, (r + 1, r), (r + 1 + (ln // 6), r + ln - 1), 0.7 if length > 0 else 1.0,
+             1 if length > 0 else 2 * r)
     return k
 
 
