@@ -70,6 +70,7 @@ class StoreConfig:
     max_attempts: int = 3  # claims of one job before an expired lease marks it failed
     seed: int = 0  # reservoir draws
     png_compression: int = 1  # 0-9; 1 keeps logging cheap, PNG is lossless at any level
+    png_rle: bool = True  # zlib RLE strategy: faster and smaller on camera frames
     half_features: bool = True  # store floating feature tensors as float16
     fsync: bool = True  # fsync blob files before rename (power-loss safety)
     busy_timeout_s: float = 10.0  # how long a writer waits for another writer
@@ -302,11 +303,11 @@ class Store:
         c.execute("INSERT OR IGNORE INTO blobs(sha, ext, bytes, created) VALUES (?, ?, ?, ?)",
                   [sha, ext, size, _time.time()])
 
-    def _write_blob(self, data: bytes, ext: str) -> tuple[str, str, int]:
+    def _write_blob(self, data: bytes, ext: str, sync_dir: bool = True) -> tuple[str, str, int]:
         if self.readonly:
             raise StoreError(f"{self.root}: store opened read-only (put blob)")
         ext = normalize_ext(ext)
-        sha, _ = self.blobs.put(data, ext)
+        sha, _ = self.blobs.put(data, ext, sync_dir)
         return sha, ext, len(data)
 
     def put_blob(self, data: bytes, ext: str = ".bin") -> str:
@@ -323,7 +324,10 @@ class Store:
 
     def put_image(self, img: np.ndarray) -> str:
         """Store an HxW or HxWx3 (RGB order) uint8 image as lossless PNG."""
-        return self.put_blob(encode_png(img, self.config.png_compression), ".png")
+        return self.put_blob(self._png(img), ".png")
+
+    def _png(self, img: np.ndarray) -> bytes:
+        return encode_png(img, self.config.png_compression, self.config.png_rle)
 
     def blob_ext(self, sha: str) -> str:
         r = self._read(lambda c: c.execute("SELECT ext FROM blobs WHERE sha = ?",
@@ -370,12 +374,13 @@ class Store:
         for key, img in (("rgb", rgb), ("x", x)):
             if img is not None:
                 hw = np.asarray(img).shape[:2]
-                b = self._write_blob(encode_png(img, self.config.png_compression), ".png")
+                b = self._write_blob(self._png(img), ".png", sync_dir=False)
                 blobs.append(b)
                 shas[key] = b[0]
         feats = [self._npy_blob(name, arr, self.config.half_features)
                  for name, arr in (features or {}).items()]
         blobs += [f[0] for f in feats]
+        self.blobs.sync_dirs([b[0] for b in blobs])
         values = {"drive": drive, "frame_index": None if index is None else int(index),
                   "time": None if time is None else float(time),
                   "predicted_scene": predicted_scene, "probs": _frames.dumps(probs),
@@ -400,7 +405,7 @@ class Store:
         """Write one feature tensor blob: ((sha, ext, bytes), name, shape json, dtype)."""
         arr = np.asarray(arr)
         halved = half and np.issubdtype(arr.dtype, np.floating)
-        b = self._write_blob(encode_npy(arr, half), ".npy")
+        b = self._write_blob(encode_npy(arr, half), ".npy", sync_dir=False)
         return b, str(name), json.dumps(list(arr.shape)), "float16" if halved else arr.dtype.name
 
     def put_features(self, frame_id: int, features: dict[str, np.ndarray],
@@ -408,6 +413,7 @@ class Store:
         """Add or replace cached tensors of a frame (e.g. frozen BiFPN outputs for a job)."""
         half = self.config.half_features if half is None else half
         rows = [self._npy_blob(name, arr, half) for name, arr in features.items()]
+        self.blobs.sync_dirs([r[0][0] for r in rows])
         with self._write("put features") as c:
             _frames.get_many(c, [frame_id])
             for b, name, shape, dtype in rows:
@@ -448,6 +454,16 @@ class Store:
         with self._write("reservoir offer") as c:
             return _res.offer(c, self.policy, scene, frame_id, np.asarray(features),
                               self.config.reservoir_capacity)
+
+    def reservoir_will_keep(self, scene: str) -> bool:
+        """Whether the next offer of ``scene`` will be kept (the draw is deterministic), so the
+        agent can store images only for frames that the reservoir (or a candidate) keeps."""
+        def q(c):
+            r = c.execute("SELECT seen, capacity FROM reservoir_scenes WHERE scene = ?",
+                          [scene]).fetchone()
+            seen, cap = r if r else (0, self.config.reservoir_capacity)
+            return self.policy.slot_for(scene, seen + 1, cap) is not None
+        return self._read(q)
 
     def reservoir_items(self, scene: str | None = None) -> list[ReservoirItem]:
         """Items (scene, slot, frame_id, features, offered_n) of one scene or all."""

@@ -1,0 +1,267 @@
+"""Replay store: API behaviour that the agent relies on (blobs, frames, candidates, jobs, bank,
+annotation round trip, migration, CLI tables)."""
+from __future__ import annotations
+
+import json
+import sqlite3
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from adapt.cli import app
+from memory import Store, StoreConfig, StoreError
+from memory.candidates import choose_evict
+from memory.schema import SCHEMA_VERSION, migrate
+from sqlite_utils import Database
+
+RNG = np.random.default_rng(0)
+
+
+def pair(h=24, w=32, seed=0):
+    r = np.random.default_rng(seed)
+    return r.integers(0, 255, (h, w, 3), dtype=np.uint8), r.integers(0, 255, (h, w), dtype=np.uint8)
+
+
+@pytest.fixture
+def store(tmp_path):
+    s = Store.open(tmp_path / "agent", config=StoreConfig(reservoir_capacity=4,
+                                                          candidate_capacity=5, lease_s=5))
+    yield s
+    s.close()
+
+
+def log(s, i, flagged=False, images=True, **kw):
+    rgb, x = pair(seed=i)
+    return s.log_frame("d0", i, i / 10, "day", {"day": 0.9, "night": 0.1}, 0.1 * i, flagged,
+                       "day", rgb=rgb if images else None, x=x if images else None,
+                       features={"pooled": np.full(8, i, np.float32)}, **kw)
+
+
+def test_blobs_dedupe_roundtrip_and_verify(store):
+    a = store.put_blob(b"hello", "bin")
+    assert store.put_blob(b"hello", ".bin") == a
+    assert store.stats()["blobs"] == 1 and store.get_blob(a) == b"hello"
+    arr = np.linspace(0, 1, 12, dtype=np.float32).reshape(3, 4)
+    got = store.get_array(store.put_array(arr))
+    assert got.dtype == np.float16 and np.allclose(got, arr, atol=1e-3)
+    assert store.get_array(store.put_array(arr, half=False)).dtype == np.float32
+    rgb, _ = pair()
+    assert np.array_equal(store.get_image(store.put_image(rgb)), rgb)  # RGB order kept
+    store.blob_path(a).write_bytes(b"hellO")
+    with pytest.raises(StoreError, match="sha256 mismatch"):
+        store.get_blob(a)
+    store.blob_path(a).unlink()
+    with pytest.raises(StoreError, match="missing"):
+        store.get_blob(a)
+    with pytest.raises(StoreError, match="not in this store"):
+        store.get_blob("0" * 64)
+
+
+def test_log_frame_fields_features_and_queries(store):
+    det = {"boxes": np.array([[1.23456, 2, 3, 4]]), "scores": np.array([0.98765]),
+           "classes": np.array([2])}
+    fid = log(store, 3, flagged=True, detections=det, labels={"boxes": [[0, 0, 5, 5]],
+                                                               "labels": [1]}, true_scene="fog")
+    f = store.frame(fid)
+    assert (f.drive, f.frame_index, f.time, f.flagged, f.true_scene) == ("d0", 3, 0.3, True, "fog")
+    assert (f.width, f.height) == (32, 24) and f.probs == {"day": 0.9, "night": 0.1}
+    assert f.detections == {"boxes": [[1.235, 2.0, 3.0, 4.0]], "scores": [0.988], "classes": [2]}
+    boxes, labels = f.boxes_labels()
+    assert boxes.shape == (1, 4) and labels.tolist() == [1]
+    assert np.array_equal(store.get_image(f.x), pair(seed=3)[1])
+    assert store.get_features(fid)["pooled"].tolist() == [3.0] * 8
+    store.put_features(fid, {"p3": np.ones((2, 4, 4), np.float32)})
+    assert store.get_features(fid, ["p3"])["p3"].shape == (2, 4, 4)
+    with pytest.raises(StoreError, match="no cached feature"):
+        store.get_features(fid, ["p9"])
+    log(store, 4)
+    assert [x.id for x in store.frames(flagged=True)] == [fid]
+    assert [x.frame_index for x in store.frames(since_id=fid)] == [4]
+    with pytest.raises(StoreError, match="do not pair"):
+        store.log_frame("d0", 9, 0.9, "day", None, 0, False, "day", rgb=pair(10, 10)[0],
+                        x=pair(12, 10)[1])
+    assert store.frame_count() == 2  # the refused frame left no row
+    with pytest.raises(StoreError, match="no such frame"):
+        store.frame(999)
+
+
+def test_candidate_eviction_keeps_time_spread():
+    times = np.array([0.0, 1.0, 1.1, 1.2, 5.0, 9.0])
+    assert choose_evict(times) == 2  # 1.1 sits where neighbours are closest
+    assert choose_evict(np.array([0.0, 1.0])) == 1
+
+
+def test_candidate_buffer_capacity_and_span(store):
+    cid = store.candidate_open(0.0, info={"scene": "fog?"})
+    ids = [log(store, i, flagged=True, images=False) for i in range(40)]
+    for i, fid in enumerate(ids):
+        store.candidate_add(cid, fid, float(i), np.full(4, i, np.float32))
+    assert not store.candidate_add(cid, ids[-1], 39.0)  # already there
+    c = store.candidate(cid)
+    assert (c.count, c.seen, c.capacity, c.t_first, c.t_last) == (5, 40, 5, 0.0, 39.0)
+    kept = [it.time for it in store.candidate_frames(cid)]
+    assert kept[0] == 0.0 and kept[-1] == 39.0  # span kept
+    assert max(np.diff(kept)) <= 2 * 39 / 4  # thinned evenly, not the last five frames
+    assert store.candidate_frames(cid)[1].features[0] == kept[1]
+    store.candidate_close(cid)
+    with pytest.raises(StoreError, match="not open"):
+        store.candidate_add(cid, ids[0], 0.0)
+    assert store.candidates("closed")[0].info == {"scene": "fog?"}
+
+
+def test_job_state_machine(store):
+    a = store.enqueue("adapt", None, {"lr": 0.01})
+    b = store.enqueue("adapt", None, {})
+    ja = store.claim("w1")
+    jb = store.claim("w2")
+    assert (ja.id, jb.id, store.claim("w3")) == (a, b, None)
+    with pytest.raises(StoreError, match="held by w1"):
+        store.finish(a, "done", owner="w2")
+    store.heartbeat(a, "w1")
+    store.finish(a, "rejected", {"map50": 0.1}, owner="w1")
+    with pytest.raises(StoreError, match="not running"):
+        store.finish(a, "done", owner="w1")
+    assert store.fail(b, "boom", owner="w2", requeue=True) == "pending"
+    assert store.claim("w2").attempts == 2
+    store.fail(b, "boom again", owner="w2")
+    assert store.job(b).status == "failed" and store.job(b).error == "boom again"
+    store.retry(b)
+    assert (store.job(b).status, store.job(b).attempts) == ("pending", 0)
+    with pytest.raises(StoreError, match="only failed or rejected"):
+        store.retry(b)
+    store.log(a, "gate: map50 0.1 < 0.3")
+    assert "gate: map50 0.1 < 0.3" in [line for _, line in store.job_logs(a)]
+    assert store.job(a).metrics == {"map50": 0.1}
+    # an expired lease is requeued, and failed after max_attempts claims
+    c = store.enqueue("adapt", None, {}, max_attempts=1)
+    store.claim("w9", lease_s=0.01)  # takes b (oldest pending)
+    store.claim("w9", lease_s=0.01)  # takes c
+    assert dict(store.requeue_expired(now=store.job(c).lease_until + 1)) == {b: "pending",
+                                                                             c: "failed"}
+
+
+def test_bank_registry(store, tmp_path):
+    f1 = store.save_set_file(b"weights-1", "fog")
+    e1 = store.register_set("fog", f1, metrics={"map50": 0.5}, parent="agnostic@1")
+    v0 = store.bank_version()
+    f2 = store.save_set_file(b"weights-2", "fog")
+    e2 = store.register_set("fog", f2)
+    assert (e1.version, e2.version, store.bank_version()) == (1, 2, v0 + 1)
+    assert [e.ref for e in store.active_sets()] == ["fog@2"]  # one active version per name
+    assert store.bank_entry("fog", 1).status == "retired"
+    assert store.bank_entry("fog").path == f2 and store.verify(e2) == f2
+    assert not str(store.bank()[0].path).startswith("bank")  # absolute when read back
+    with pytest.raises(StoreError, match="does not match expected"):
+        store.register_set("fog", f1, sha256="0" * 64)
+    with pytest.raises(StoreError, match="already registered"):
+        store.register_set("fog", f1, version=2)
+    with pytest.raises(StoreError, match="missing"):
+        store.register_set("x", tmp_path / "nope.safetensors")
+    assert len(store.bank()) == 2  # refusals added nothing
+    f2.write_bytes(b"weights-X")
+    with pytest.raises(StoreError, match="changed since registration"):
+        store.verify(store.bank_entry("fog"))
+    store.register_set("new-1", f1, parent="fog@2")
+    assert store.rename("fog", "fog2") == 2
+    assert store.bank_entry("new-1").parent == "fog2@2"
+    store.set_status("fog2", None, "retired")
+    assert [e.name for e in store.active_sets()] == ["new-1"]
+
+
+def test_annotation_round_trip(store, tmp_path):
+    store.meta_set("class_names", ["person", "car"])
+    cid = store.candidate_open(0.0)
+    ids = [log(store, i, flagged=True, labels={"boxes": [[1, 1, 5, 6]], "labels": [1]})
+           for i in range(3)]
+    for i, fid in enumerate(ids):
+        store.candidate_add(cid, fid, float(i))
+    out = store.export_candidate(cid, tmp_path / "exp")
+    coco = json.loads((out / "annotations.json").read_text())
+    assert [im["id"] for im in coco["images"]] == ids
+    assert coco["categories"] == [{"id": 1, "name": "person"}, {"id": 2, "name": "car"}]
+    assert coco["annotations"][0]["bbox"] == [1.0, 1.0, 4.0, 5.0]
+    name = coco["images"][0]["file_name"]
+    assert (out / "rgb" / name).read_bytes() == store.get_blob(store.frame(ids[0]).rgb)
+    with pytest.raises(StoreError, match="not an empty directory"):
+        store.export_candidate(cid, out)
+    # a labeller moves a box and adds one
+    coco["annotations"][0]["bbox"] = [2, 2, 4, 4]
+    coco["annotations"].append({"id": 9, "image_id": ids[2], "category_id": 1,
+                                "bbox": [0, 0, 3, 3]})
+    good = tmp_path / "good.json"
+    good.write_text(json.dumps(coco))
+    bad = json.loads(json.dumps(coco))
+    bad["images"][1]["id"] = 12345
+    bad_path = tmp_path / "bad.json"
+    bad_path.write_text(json.dumps(bad))
+    with pytest.raises(StoreError, match="not a frame of candidate"):
+        store.import_labels(cid, bad_path)
+    assert store.stats()["annotated"] == 0  # a mismatched file changed nothing
+    assert store.import_labels(cid, good) == 3
+    f0, f2 = store.frame(ids[0]), store.frame(ids[2])
+    assert f0.annotations == {"boxes": [[2.0, 2.0, 6.0, 6.0]], "labels": [1]}
+    assert f2.boxes_labels("annotations")[1].tolist() == [1, 0]
+    assert f0.labels == {"boxes": [[1, 1, 5, 6]], "labels": [1]}  # stream ground truth kept
+
+
+def test_forward_migration_keeps_data(tmp_path):
+    root = tmp_path / "old"
+    root.mkdir()
+    db = Database(sqlite3.connect(root / "store.db", isolation_level=None))
+    migrate(db, target=1)
+    db.execute("INSERT INTO frames(drive, frame_index, flagged, created) VALUES ('d', 7, 0, 0)")
+    db.conn.close()
+    with pytest.raises(StoreError, match="older"):
+        Store.open(root, readonly=True)
+    with Store.open(root) as s:
+        assert s.frame(1).frame_index == 7 and s.frame(1).annotations is None
+        assert s.db.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()[0] \
+            == str(SCHEMA_VERSION)
+
+
+def test_config_saved_and_readonly(tmp_path):
+    root = tmp_path / "a"
+    Store.open(root, config=StoreConfig(reservoir_capacity=7, seed=3)).close()
+    with Store.open(root, config=StoreConfig(reservoir_capacity=99)) as s:
+        assert (s.config.reservoir_capacity, s.config.seed) == (7, 3)  # saved config wins
+    with Store.open(root, readonly=True) as r:
+        with pytest.raises(StoreError, match="read-only"):
+            r.enqueue("adapt")
+    with pytest.raises(StoreError, match="not a store"):
+        Store.open(tmp_path / "nothing", create=False)
+    assert not (tmp_path / "nothing").exists()
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "notes.txt").write_text("mine")
+    with pytest.raises(StoreError, match="not empty"):
+        Store.open(tmp_path / "full")
+
+
+def test_cli_tables_and_json(store):
+    runner = CliRunner()
+    fid = log(store, 1)
+    store.reservoir_offer("day", fid, np.ones(4))
+    j = store.enqueue("adapt", None, {})
+    store.claim("w")
+    store.fail(j, "oom", owner="w")
+    store.register_set("fog", store.save_set_file(b"w", "fog"), metrics={"map50": 0.4})
+    root = str(store.root)
+    r = runner.invoke(app, ["memory", "stats", root, "--json"])
+    st = json.loads(r.stdout)
+    assert r.exit_code == 0 and st["frames"] == 1 and st["reservoir"]["day"]["items"] == 1
+    assert st["blob_bytes"] > 0 and st["jobs"]["failed"] == 1
+    r = runner.invoke(app, ["memory", "stats", root, "--check"])
+    assert r.exit_code == 0 and "reservoir day" in r.stdout and "integrity" in r.stdout
+    r = runner.invoke(app, ["bank", "list", root, "--json"])
+    assert [s["name"] for s in json.loads(r.stdout)["sets"]] == ["fog"]
+    assert "fog" in runner.invoke(app, ["bank", "list", root]).stdout
+    r = runner.invoke(app, ["bank", "show", root, "fog", "--verify", "--json"])
+    assert json.loads(r.stdout)["verified"] is True
+    r = runner.invoke(app, ["jobs", "show", root, str(j), "--json"])
+    assert json.loads(r.stdout)["error"] == "oom"
+    assert "oom" in runner.invoke(app, ["jobs", "list", root]).stdout
+    assert runner.invoke(app, ["jobs", "retry", root, str(j)]).exit_code == 0
+    assert store.job(j).status == "pending"
+    assert runner.invoke(app, ["bank", "rename", root, "fog", "fog-a"]).exit_code == 0
+    assert runner.invoke(app, ["bank", "retire", root, "fog-a"]).exit_code == 0
+    assert store.active_sets() == []
