@@ -100,7 +100,9 @@ def render(
     from scenarios.drive import DriveSpec, render_drive
     from scenarios.sample import DEFAULT_CLASSES
     from scenarios.scenes import scene_names
-    from scenarios.world import check_classes, check_modality, check_scenes, check_size, render_dataset
+    from scenarios.paired import check_out_dir
+    from scenarios.world import (check_classes, check_modality, check_scenes, check_size,
+                                 dataset_plan, render_dataset)
 
     scene_list = parse_list(scenes)
     class_list = tuple(parse_list(classes) or DEFAULT_CLASSES)
@@ -125,6 +127,7 @@ def render(
         if scene_list is not None or splits is not None:
             raise DataError("--drive takes its scenes from the spec; drop --scenes/--splits")
         spec = DriveSpec.load(drive)
+        check_out_dir(out, force)  # validate everything before the bar appears
         per_seg = max(s.frames for s in spec.segments)
         col = SheetCollector(sheet, stride=max(1, per_seg // max(sheet, 1)))
         with _Bar(f"drive {spec.name}", spec.frames) as bar:
@@ -133,6 +136,9 @@ def render(
     else:
         names = check_scenes(scene_list or scene_names())
         split_map = parse_splits(splits)
+        check_size(size), check_modality(modality), check_classes(class_list)
+        dataset_plan(names, per_scene, seed, split_map)
+        check_out_dir(out, force)
         col = SheetCollector(sheet)
         with _Bar("render", len(names) * max(per_scene, 0)) as bar:
             root = render_dataset(out, names, per_scene, size, modality, seed, split_map,
