@@ -53,6 +53,20 @@ def _short(d: dict, n: int = 60) -> str:
     return s if len(s) <= n else s[: n - 3] + "..."
 
 
+TIME_FIELDS = ("created", "started", "finished", "heartbeat", "lease_until")
+
+
+def _fields_table(title: str, d: dict) -> Table:
+    """One record as a two-column table (dicts as indented JSON, times as dates)."""
+    t = Table(title=title, show_header=False)
+    t.add_column("field")
+    t.add_column("value")
+    for k, v in d.items():
+        t.add_row(k, json.dumps(v, indent=1) if isinstance(v, dict) else
+                  (_when(v) if k in TIME_FIELDS else str(v)))
+    return t
+
+
 # ----------------------------------------------------------------------------- bank
 
 
@@ -92,13 +106,7 @@ def bank_show(agent: Path = AGENT, name: str = typer.Argument(..., help="Set nam
     if as_json:
         _print_json(d)
         return
-    t = Table(title=f"{e.ref}", show_header=False)
-    t.add_column("field")
-    t.add_column("value")
-    for k, v in d.items():
-        t.add_row(k, json.dumps(v, indent=1) if isinstance(v, dict) else
-                  (_when(v) if k == "created" else str(v)))
-    out.print(t)
+    out.print(_fields_table(e.ref, d))
 
 
 @bank_app.command("retire")
@@ -163,16 +171,8 @@ def jobs_show(agent: Path = AGENT, job_id: int = typer.Argument(..., help="Job i
     if as_json:
         _print_json(d)
         return
-    t = Table(title=f"job {j.id} ({j.kind}, {j.status})", show_header=False)
-    t.add_column("field")
-    t.add_column("value")
-    for k, v in d.items():
-        if k == "log":
-            continue
-        t.add_row(k, json.dumps(v, indent=1) if isinstance(v, dict) else
-                  (_when(v) if k in ("created", "started", "finished", "heartbeat",
-                                     "lease_until") else str(v)))
-    out.print(t)
+    out.print(_fields_table(f"job {j.id} ({j.kind}, {j.status})",
+                            {k: v for k, v in d.items() if k != "log"}))
     for tm, line in logs:
         out.print(f"{_when(tm)}  {line}", highlight=False)
 
