@@ -82,37 +82,39 @@ class CocoScorer:
         self.order = [img["id"] for img in gt["images"]]
 
     def _precision(self, positions: Sequence[int]) -> np.ndarray:
-        """COCOeval.accumulate() on the images at ``positions`` (repetition allowed)."""
+        """COCOeval.accumulate() on the images at ``positions`` (repetition allowed), for area
+        "all" and the largest maxDets only (the values reported; 4x less work per resample).
+        Returns precision [T, R, K]."""
         ev, pe = self.ev, self.ev._paramsEval
         k_n, a_n, i_n = len(pe.catIds), len(pe.areaRng), len(pe.imgIds)
+        a_all = list(pe.areaRngLbl).index("all")
         cols = [self._pos_of[self.order[p]] for p in positions]
         sub = copy.copy(ev)
-        sub.evalImgs = [ev.evalImgs[k * a_n * i_n + a * i_n + i]
-                        for k in range(k_n) for a in range(a_n) for i in cols]
+        sub.evalImgs = [ev.evalImgs[k * a_n * i_n + a_all * i_n + i] for k in range(k_n) for i in cols]
         sub_pe = copy.copy(pe)
         sub_pe.imgIds = list(range(len(cols)))
+        sub_pe.areaRng, sub_pe.areaRngLbl = [pe.areaRng[a_all]], ["all"]
+        sub_pe.maxDets = [max(pe.maxDets)]
         sub._paramsEval = sub_pe
         with _quiet():
             sub.accumulate(sub_pe)
-        return sub.eval["precision"]  # [T, R, K, A, M]
+        return sub.eval["precision"][:, :, :, 0, 0]
 
     def stats(self, positions: Sequence[int] | None = None) -> dict:
         """mAP@0.5, mAP@0.75, mAP@[.5:.95] and per-class AP@0.5 (area all, 100 dets), as
         COCOeval.summarize computes them; None where no ground truth defines the value."""
         positions = range(len(self.order)) if positions is None else positions
         prec = self._precision(list(positions))
-        p = self.ev.params
-        m = list(p.maxDets).index(100) if 100 in p.maxDets else len(p.maxDets) - 1
-        t50 = int(np.argmin(np.abs(p.iouThrs - 0.5)))
-        t75 = int(np.argmin(np.abs(p.iouThrs - 0.75)))
+        thr = self.ev.params.iouThrs
+        t50 = int(np.argmin(np.abs(thr - 0.5)))
+        t75 = int(np.argmin(np.abs(thr - 0.75)))
 
         def mean(a):
             a = a[a > -1]
             return float(a.mean()) if a.size else None
 
-        return {"map50": mean(prec[t50, :, :, 0, m]), "map75": mean(prec[t75, :, :, 0, m]),
-                "map": mean(prec[:, :, :, 0, m]),
-                "ap50_per_class": {n: mean(prec[t50, :, k, 0, m]) for k, n in enumerate(self.class_names)}}
+        return {"map50": mean(prec[t50]), "map75": mean(prec[t75]), "map": mean(prec),
+                "ap50_per_class": {n: mean(prec[t50, :, k]) for k, n in enumerate(self.class_names)}}
 
     def bootstrap(self, positions: Sequence[int] | None = None, n: int = 200, seed: int = 0,
                   level: float = 0.95, key: str = "map50") -> tuple[float, float] | None:

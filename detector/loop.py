@@ -43,9 +43,10 @@ class FitResult:
     stopped: str  # patience | max_epochs
     history: list[dict] = field(default_factory=list)
     seconds: float = 0.0
+    score_name: str = "map50"
 
     def as_dict(self) -> dict:
-        return {"best_map50": self.best_score, "best_epoch": self.best_epoch, "epochs": self.epochs,
+        return {f"best_{self.score_name}": self.best_score, "best_epoch": self.best_epoch, "epochs": self.epochs,
                 "stopped": self.stopped, "history": self.history, "seconds": round(self.seconds, 3)}
 
 
@@ -65,7 +66,7 @@ def fit(*, module: torch.nn.Module, params: Iterable[torch.nn.Parameter],
         step_loss: Callable[[object], torch.Tensor], epoch_batches: Callable[[int], list],
         score: Callable[[], float], cfg: TrainConfig, checkpoint: Path | None = None,
         progress: Progress | None = None, label: str = "train",
-        max_steps_per_epoch: int | None = None) -> FitResult:
+        max_steps_per_epoch: int | None = None, score_name: str = "map50") -> FitResult:
     """Train ``params`` of ``module`` until ``score()`` (higher is better) stops improving.
 
     ``step_loss(batch)`` returns the loss of one batch (graph attached); ``epoch_batches(e)``
@@ -100,7 +101,7 @@ def fit(*, module: torch.nn.Module, params: Iterable[torch.nn.Parameter],
         torch.set_rng_state(ck["rng"])
         if ck.get("stopped") == "patience" or start >= cfg.max_epochs:
             module.load_state_dict(best_state)
-            return FitResult(best, best_epoch, start, ck["stopped"], history, ck.get("seconds", 0.0))
+            return FitResult(best, best_epoch, start, ck["stopped"], history, ck.get("seconds", 0.0), score_name)
     t0 = time.perf_counter()
     seconds = 0.0 if checkpoint is None or not history else history[-1].get("seconds_total", 0.0)
     stopped = "max_epochs"
@@ -132,7 +133,7 @@ def fit(*, module: torch.nn.Module, params: Iterable[torch.nn.Parameter],
             bad += 1
         seconds += time.perf_counter() - t0
         t0 = time.perf_counter()
-        history.append({"epoch": epoch, "loss": sum(losses) / len(losses), "val_map50": value,
+        history.append({"epoch": epoch, "loss": sum(losses) / len(losses), f"val_{score_name}": value,
                         "lr": opt.param_groups[0]["lr"], "epoch_seconds": round(epoch_s, 3),
                         "seconds_total": round(seconds, 3)})
         if bad >= cfg.patience:
@@ -145,8 +146,8 @@ def fit(*, module: torch.nn.Module, params: Iterable[torch.nn.Parameter],
                           "best_state": best_state, "rng": torch.get_rng_state(),
                           "stopped": stopped if done else None, "seconds": seconds}, checkpoint)
         if progress is not None:
-            progress(epoch + 1, cfg.max_epochs, f"{label} loss {history[-1]['loss']:.3f} val mAP50 {value:.3f}")
+            progress(epoch + 1, cfg.max_epochs, f"{label} loss {history[-1]['loss']:.3f} val {score_name} {value:.3f}")
         if stopped == "patience":
             break
     module.load_state_dict(best_state)
-    return FitResult(best, best_epoch, len(history), stopped, history, seconds)
+    return FitResult(best, best_epoch, len(history), stopped, history, seconds, score_name)

@@ -1,0 +1,182 @@
+"""Evaluation of every mode on a dataset: COCO mAP@0.5 / @0.75 / @[.5:.95] and per-class AP@0.5
+(pycocotools), per scene and overall, bootstrap intervals over images, classifier top-1 per
+scene, routing counts, and detections in the COCO results format.
+
+The backbones and BiFPNs run once per batch and every mode reuses them (the modes differ only
+in which maps reach which head), so evaluating five modes costs little more than one.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from detector.coco import CocoScorer, ground_truth_dict, results_list
+from detector.data import PreparedSet, make_batch, prepare
+from detector.errors import ModelError
+from detector.loop import Progress
+from detector.model import Features, RGBXDetector
+
+DEFAULT_MODES = ("rgb", "x", "agnostic", "adaptive", "x-adapter")
+ALL = "all"
+
+
+def available_modes(model: RGBXDetector, modes: Sequence[str]) -> list[str]:
+    """The requested modes this model can run (a fusion mode needs its set in the bank)."""
+    out = []
+    for m in modes:
+        need = {"agnostic": "agnostic", "x-adapter": "x-adapter", "adaptive": model.config.fallback}.get(m)
+        if m.startswith("fixed:"):
+            need = m[len("fixed:"):]
+        if need is None or need in model.sets:
+            out.append(m)
+    return out
+
+
+@torch.no_grad()
+def run_modes(model: RGBXDetector, ps: PreparedSet, modes: Sequence[str], batch_size: int = 8,
+              min_confidence: float = 0.5, progress: Progress | None = None) -> dict:
+    """Detections of every mode on ``ps`` plus scene probabilities and chosen sets.
+
+    Returns {"detections": mode -> [Detections], "sets": mode -> [set name or None],
+    "probs": (N, S) array}."""
+    was = model.training
+    model.eval()
+    dets = {m: [] for m in modes}
+    sets = {m: [] for m in modes}
+    probs_all = []
+    try:
+        for start in range(0, len(ps), batch_size):
+            b = make_batch(ps, range(start, min(len(ps), start + batch_size)))
+            r, t = model.inputs(b.rgb.to(model.device), b.x.to(model.device))
+            rb = model.backbone("rgb", r)
+            pooled = model.pool(rb)
+            probs = model.classify(pooled)
+            feats = Features(model.bifpn("rgb", rb), model.bifpn("x", model.backbone("x", t)), pooled)
+            scale = b.target["img_scale"]
+            for m in modes:
+                if m in ("rgb", "x"):
+                    outs, names = model.branch_outputs(m, getattr(feats, m)), [None] * len(b.index)
+                else:
+                    names = model.route(probs, m, min_confidence)
+                    outs = model.head_outputs(model.fuse(feats, names))
+                dets[m] += model.decode(*outs, img_scale=scale)
+                sets[m] += names
+            probs_all.append(probs.float().cpu().numpy())
+            if progress is not None:
+                progress(min(len(ps), start + batch_size), len(ps), "evaluate")
+    finally:
+        model.train(was)
+    return {"detections": dets, "sets": sets, "probs": np.concatenate(probs_all)}
+
+
+def _ci(scorer: CocoScorer, positions, n_boot: int, seed: int):
+    ci = scorer.bootstrap(positions, n=n_boot, seed=seed)
+    return None if ci is None else [round(ci[0], 4), round(ci[1], 4)]
+
+
+def _r(v):
+    return None if v is None else round(float(v), 4)
+
+
+def evaluate(model: RGBXDetector, dataset, modes: Sequence[str] = DEFAULT_MODES, split: str | None = "test",
+             indices: Sequence[int] | None = None, batch_size: int = 8, min_confidence: float = 0.5,
+             n_boot: int = 200, seed: int = 0, progress: Progress | None = None,
+             prepared: PreparedSet | None = None, keep_detections: bool = False) -> dict:
+    """Score ``modes`` on ``dataset`` (items of ``split``, or ``indices``; all when both None).
+
+    Returns a JSON-ready dict: map50 / map75 / map as mode -> scene -> value with an ``all``
+    entry, ap50_per_class (mode -> scene -> class -> AP), ci95_map50 (same shape, seeded
+    bootstrap over images, ``n_boot`` resamples), classifier_top1 (scene -> top-1, ``all``;
+    scenes the classifier does not know are left out), routing (mode -> scene -> set -> count),
+    images per scene, and modes_skipped (fusion modes whose set the bank lacks). With
+    ``keep_detections`` the raw per-mode detections are returned under ``_detections`` (not JSON)."""
+    if list(dataset.class_names) != list(model.class_names):
+        raise ModelError(f"dataset classes {list(dataset.class_names)} differ from the model's {model.class_names}")
+    if prepared is None:
+        if indices is None:
+            indices = dataset.indices(split=split) if split is not None else list(range(len(dataset)))
+            if not indices and split is not None:
+                raise ModelError(f"dataset has no {split!r} split (use --split all, or render splits)")
+        prepared = prepare(dataset, indices, model.image_size)
+    ps = prepared
+    run = available_modes(model, modes)
+    out = run_modes(model, ps, run, batch_size, min_confidence, progress)
+    scenes = [s if s is not None else "(none)" for s in ps.scenes]
+    scene_names = list(dict.fromkeys(scenes))
+    groups = {s: [i for i, x in enumerate(scenes) if x == s] for s in scene_names}
+    groups[ALL] = list(range(len(ps)))
+    gts = [ps.gt_original(i) for i in range(len(ps))]
+    gt = ground_truth_dict(ps.image_ids, ps.orig_size, [g[0] for g in gts], [g[1] for g in gts], ps.class_names)
+    res: dict = {"modes": run, "modes_skipped": [m for m in modes if m not in run], "scenes": scene_names,
+                 "images": {s: len(g) for s, g in groups.items()}, "n_boot": n_boot, "seed": seed,
+                 "min_confidence": min_confidence,
+                 "map50": {}, "map75": {}, "map": {}, "ap50_per_class": {}, "ci95_map50": {}, "routing": {}}
+    for m in run:
+        scorer = CocoScorer(gt, results_list(ps.image_ids, out["detections"][m]))
+        for key in ("map50", "map75", "map", "ap50_per_class", "ci95_map50"):
+            res[key][m] = {}
+        for s, pos in groups.items():
+            st = scorer.stats(pos)
+            res["map50"][m][s], res["map75"][m][s], res["map"][m][s] = _r(st["map50"]), _r(st["map75"]), _r(st["map"])
+            res["ap50_per_class"][m][s] = {c: _r(v) for c, v in st["ap50_per_class"].items()}
+            res["ci95_map50"][m][s] = _ci(scorer, pos, n_boot, seed)
+        res["routing"][m] = {s: _count([out["sets"][m][i] for i in groups[s]]) for s in scene_names}
+    known = list(model.scenes)
+    top = out["probs"].argmax(1) if known else np.zeros(len(ps), np.int64)
+    cls_top1 = {}
+    for s, pos in groups.items():
+        pos = [i for i in pos if scenes[i] in known]
+        if pos and known:
+            cls_top1[s] = _r(np.mean([known[top[i]] == scenes[i] for i in pos]))
+    res["classifier_top1"] = cls_top1
+    if keep_detections:
+        res["_detections"] = out["detections"]
+        res["_image_ids"] = ps.image_ids.tolist()
+    return res
+
+
+def _count(names) -> dict:
+    out: dict = {}
+    for n in names:
+        key = "(own head)" if n is None else n
+        out[key] = out.get(key, 0) + 1
+    return out
+
+
+def write_detections(path: str | Path, image_ids: Sequence[int], dets) -> Path:
+    """Detections as a COCO results JSON list (image ids as in the dataset), written atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(results_list(image_ids, dets)))
+    tmp.replace(path)
+    return path
+
+
+def format_table(res: dict, key: str = "map50") -> str:
+    """A readable mode x scene table of ``key`` with the bootstrap interval beside mAP@0.5."""
+    cols = res["scenes"] + [ALL]
+    width = max([10] + [len(c) + 2 for c in cols])
+    lines = [f"{key} (95% bootstrap CI over images, {res['n_boot']} resamples)" if key == "map50" else key,
+             "mode".ljust(12) + "".join(c.rjust(width + (14 if key == 'map50' else 0)) for c in cols)]
+    for m in res["modes"]:
+        row = m.ljust(12)
+        for c in cols:
+            v = res[key][m].get(c)
+            cell = "-" if v is None else f"{v:.3f}"
+            if key == "map50":
+                ci = res["ci95_map50"][m].get(c)
+                cell += f" [{ci[0]:.2f},{ci[1]:.2f}]" if ci else " " * 12
+            row += cell.rjust(width + (14 if key == "map50" else 0))
+        lines.append(row)
+    top1 = res.get("classifier_top1", {})
+    if top1:
+        lines.append("classifier top-1: " + ", ".join(f"{s} {v:.3f}" for s, v in top1.items()))
+    if res.get("modes_skipped"):
+        lines.append("skipped (set not in bank): " + ", ".join(res["modes_skipped"]))
+    return "\n".join(lines)

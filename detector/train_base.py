@@ -1,0 +1,214 @@
+"""The whole base stack in one call: both single-modal detectors, the agnostic set, the
+x-adapter control, one set per (non-excluded) scene and the scene classifier, written as a
+self-describing model directory (detector/checkpoint.py).
+
+Every stage leaves its result under ``OUT/stages/`` (weights + metrics JSON, and the per-epoch
+training checkpoint while it runs), so a rerun skips finished stages and resumes the running one.
+The dataset is passed in (a ``scenarios.dataset.PairDataset``): ``detector`` reads no file
+formats itself; ``rgbx train base`` opens ``--data`` with the readers.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from detector.bank import AGNOSTIC, X_ADAPTER
+from detector.cache import FeatureCache
+from detector.checkpoint import add_set_file, save_models, save_set
+from detector.config import FusionConfig, TrainConfig, get_preset, to_dict
+from detector.data import prepare
+from detector.errors import ModelError
+from detector.fusion import BLOCKS
+from detector.loop import Progress
+from detector.model import HEAD_SOURCES, RGBXDetector, resolve_device
+from detector.train_classifier import train_classifier
+from detector.train_detector import train_detector
+from detector.train_fusion import holdout_split, scene_split, train_fusion_set
+
+Stage = Callable[[str, str], None]  # (stage name, "start" | "done" | "cached")
+
+
+def _json_write(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str))
+    tmp.replace(path)
+
+
+def _save_part(module: torch.nn.Module, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    save_file({k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}, str(tmp))
+    tmp.replace(path)
+
+
+def _load_part(module: torch.nn.Module, path: Path) -> None:
+    state = load_file(str(path))
+    try:
+        module.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise ModelError(f"{path}: stage weights do not fit this run ({str(e).splitlines()[0]})") from None
+
+
+def split_indices(dataset, scenes: set[str], seed: int, val_fraction: float = 0.15) -> tuple[list[int], list[int]]:
+    """(train, val) indices of ``scenes``: the dataset's train/val splits when present, else a
+    seeded hold-out of whichever items exist (train split, or everything)."""
+    train = dataset.indices(scenes, "train")
+    val = dataset.indices(scenes, "val")
+    if not train:
+        train = dataset.indices(scenes, None)
+    if not val:
+        tr, va = holdout_split(len(train), val_fraction, seed)
+        train, val = [train[i] for i in tr], [train[i] for i in va]
+    if not train or not val:
+        raise ModelError(f"too few samples of scenes {sorted(scenes)} to train and validate ({len(train)} / {len(val)})")
+    return train, val
+
+
+def train_base(data, out: str | Path, preset: str = "tiny", exclude_scene: str | None = None,
+               fusion: str = "cbam", head: str = "x", device: str = "auto",
+               progress: Progress | None = None, stage: Stage | None = None,
+               max_epochs: int | None = None, seed: int = 0) -> dict:
+    """Train the base stack on ``data`` (a PairDataset with ``scene`` per item; ``train``/``val``
+    splits used when present) and write the model directory ``out``. Returns the summary that
+    is also written to ``OUT/train_base.json`` (per-stage metrics, settings, seconds).
+
+    ``max_epochs`` caps the detector and fusion-set stages (tests); ``exclude_scene`` leaves one scene out entirely
+    (leave-one-scene-out base models)."""
+    t_start = time.perf_counter()
+    # ---- validate everything before anything is written
+    p = get_preset(preset)
+    if fusion not in BLOCKS:
+        raise ModelError(f"unknown fusion block {fusion!r}; known: {', '.join(BLOCKS)}")
+    if head not in HEAD_SOURCES:
+        raise ModelError(f"unknown head choice {head!r}; known: {', '.join(HEAD_SOURCES)}")
+    all_scenes = list(data.scenes)
+    if not all_scenes:
+        raise ModelError("dataset has no scene labels: the scene classifier and per-scene sets need them")
+    if exclude_scene is not None and exclude_scene not in all_scenes:
+        raise ModelError(f"--exclude-scene {exclude_scene!r} is not a scene of the dataset ({', '.join(all_scenes)})")
+    scenes = [s for s in all_scenes if s != exclude_scene]
+    if not scenes:
+        raise ModelError("no scene left to train on after --exclude-scene")
+    dev = resolve_device(device)
+    train_idx, val_idx = split_indices(data, set(scenes), seed)
+    caps = {} if max_epochs is None else {"max_epochs": max_epochs}
+    det_cfg = replace(p.train, seed=seed, **caps)
+    set_cfg = replace(p.fusion_train, seed=seed, **caps)
+    # the classifier is a linear layer on cached features (milliseconds per epoch): never capped
+    cls_cfg = TrainConfig(lr=1e-2, batch_size=64, warmup_steps=0, max_epochs=100, patience=10, seed=seed)
+    settings = {"preset": preset, "exclude_scene": exclude_scene, "fusion": fusion, "head": head, "seed": seed,
+                "scenes": scenes, "class_names": list(data.class_names), "max_epochs": max_epochs,
+                "train_images": len(train_idx), "val_images": len(val_idx)}
+    out = Path(out)
+    stages = out / "stages"
+    settings_path = stages / "settings.json"
+    if settings_path.is_file():
+        old = json.loads(settings_path.read_text())
+        if old != settings:
+            diff = sorted(k for k in settings if old.get(k) != settings[k])
+            raise ModelError(f"{out}: holds a base run with other settings ({', '.join(diff)}); use another --out")
+    elif (out / "model.json").exists():
+        raise ModelError(f"{out}: already holds a model directory; use another --out")
+    stages.mkdir(parents=True, exist_ok=True)
+    _json_write(settings_path, settings)
+
+    def note(name: str, what: str) -> None:
+        if stage is not None:
+            stage(name, what)
+
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    model = RGBXDetector.from_preset(p, list(data.class_names), scenes=scenes,
+                                     fusion=replace(p.fusion, block=fusion, head=head)).to(dev)
+    summary: dict = {"settings": settings, "stages": {}}
+    prog = progress
+    train_ps = prepare(data, train_idx, model.image_size)
+    val_ps = prepare(data, val_idx, model.image_size)
+
+    # ---- 1, 2: single-modal detectors
+    for modality in ("rgb", "x"):
+        weights, done = stages / f"{modality}.safetensors", stages / f"{modality}.json"
+        branch = getattr(model, modality)
+        if done.is_file() and weights.is_file():
+            _load_part(branch, weights)
+            summary["stages"][modality] = json.loads(done.read_text())
+            note(f"{modality} detector", "cached")
+            continue
+        note(f"{modality} detector", "start")
+        metrics = train_detector(model, modality, train_ps, val_ps, det_cfg, out_dir=stages, device=str(dev),
+                                 progress=prog)
+        _save_part(branch, weights)
+        _json_write(done, metrics)
+        summary["stages"][modality] = metrics
+        note(f"{modality} detector", "done")
+    model.sync_head()
+    model.to(dev)
+
+    # ---- caches of frozen features (derived from the final branches)
+    caches = {}
+    for split, ps in (("train", train_ps), ("val", val_ps)):
+        path = stages / f"cache_{split}"
+        if (path / "cache.json").is_file():
+            caches[split] = FeatureCache.load(path, mmap=False)
+        else:
+            note(f"cache {split}", "start")
+            caches[split] = FeatureCache.build(model, ps, progress=prog)
+            caches[split].save(path)
+    del train_ps, val_ps
+
+    # ---- 3..: fusion sets: agnostic, x-adapter control, one per scene (init from agnostic)
+    plan = [(AGNOSTIC, None, None), (X_ADAPTER, None, None)] + [(s, s, AGNOSTIC) for s in scenes]
+    for name, scene, init in plan:
+        weights, done = stages / "sets" / f"{name}.safetensors", stages / "sets" / f"{name}.done.json"
+        if done.is_file() and weights.is_file():
+            add_set_file(model, weights, name=name, replace=name in model.sets)
+            summary["stages"][f"set:{name}"] = json.loads(done.read_text())
+            note(f"set {name}", "cached")
+            continue
+        note(f"set {name}", "start")
+        tr = caches["train"] if scene is None else scene_split(caches["train"], scene)
+        va_idx = caches["val"].indices({scene}) if scene is not None else list(range(len(caches["val"])))
+        if va_idx:
+            va = caches["val"].subset(va_idx)
+        else:  # a scene absent from validation: hold part of its training items out
+            a, b = holdout_split(len(tr), 0.2, seed)
+            tr, va = tr.subset(a), tr.subset(b)
+        (stages / "sets").mkdir(exist_ok=True)
+        metrics = train_fusion_set(model, name, tr, va, init_from=init, cfg=set_cfg, progress=prog,
+                                   checkpoint=stages / "sets" / f"{name}.ckpt")
+        model.bank.meta[name] = {"scene": scene, "version": 1, "parent": init,
+                                 "metrics": {"val_map50": metrics["best_map50"]}}
+        save_set(model, name, weights)
+        _json_write(done, metrics)
+        summary["stages"][f"set:{name}"] = metrics
+        note(f"set {name}", "done")
+
+    # ---- classifier on cached pooled RGB features
+    weights, done = stages / "classifier.safetensors", stages / "classifier.json"
+    if done.is_file() and weights.is_file():
+        _load_part(model.classifier, weights)
+        summary["stages"]["classifier"] = json.loads(done.read_text())
+        note("classifier", "cached")
+    else:
+        note("classifier", "start")
+        metrics = train_classifier(model, caches["train"].pooled(), caches["train"].scenes, cls_cfg,
+                                   val_pooled=caches["val"].pooled(), val_labels=caches["val"].scenes, progress=prog)
+        _save_part(model.classifier, weights)
+        _json_write(done, metrics)
+        summary["stages"]["classifier"] = metrics
+        note("classifier", "done")
+
+    model.set_trainable("none")
+    save_models(model.cpu(), out)
+    summary["parameters"] = model.parameter_counts()
+    summary["seconds"] = round(time.perf_counter() - t_start, 2)
+    summary["configs"] = {"detector": to_dict(det_cfg), "fusion": to_dict(set_cfg), "classifier": to_dict(cls_cfg)}
+    _json_write(out / "train_base.json", summary)
+    return summary
