@@ -1,0 +1,80 @@
+"""Reservoir: inclusion is uniform over the stream (chi-square that a biased sampler fails), and
+the store keeps exactly what the policy decides, across a reopen."""
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import chisquare
+
+from memory import Store, StoreConfig
+from memory.reservoir import ReservoirPolicy
+
+N, CAP, TRIALS = 100, 10, 300  # expected inclusions per stream position: 300 * 10 / 100 = 30
+
+
+def simulate(policy: ReservoirPolicy, n: int, cap: int, scene: str = "day") -> list[int]:
+    """Stream positions (1-based) left in the reservoir after ``n`` offers."""
+    kept = [0] * cap
+    for k in range(1, n + 1):
+        slot = policy.slot_for(scene, k, cap)
+        if slot is not None:
+            kept[slot] = k
+    return kept
+
+
+def inclusion_p(policy_of_seed) -> float:
+    counts = np.zeros(N)
+    for seed in range(TRIALS):
+        for pos in simulate(policy_of_seed(seed), N, CAP):
+            counts[pos - 1] += 1
+    assert counts.sum() == TRIALS * CAP
+    return float(chisquare(counts).pvalue)
+
+
+class RecentBiased(ReservoirPolicy):
+    """A plausible bug: replacing with probability 1.5 * cap / n over-keeps recent frames.
+    (Measured power of this test: a factor 1.2 gives p ~ 2e-4, 1.1 is not detected.)"""
+
+    def slot_for(self, scene, n, capacity):
+        if n <= capacity:
+            return n - 1
+        rng = self._rng(scene, n)
+        return int(rng.integers(0, capacity)) if rng.random() < min(1.0, 1.5 * capacity / n) else None
+
+
+def test_inclusion_uniform_chi_square():
+    assert inclusion_p(ReservoirPolicy) > 1e-3
+
+
+def test_biased_sampler_fails_the_same_test():
+    assert inclusion_p(RecentBiased) < 1e-3
+
+
+def test_seeded_and_scene_independent():
+    assert simulate(ReservoirPolicy(1), 200, 10) == simulate(ReservoirPolicy(1), 200, 10)
+    assert simulate(ReservoirPolicy(1), 200, 10) != simulate(ReservoirPolicy(2), 200, 10)
+    assert simulate(ReservoirPolicy(1), 200, 10, "a") != simulate(ReservoirPolicy(1), 200, 10, "b")
+
+
+def test_store_keeps_what_the_policy_decides_across_reopen(tmp_path):
+    cfg = StoreConfig(reservoir_capacity=5, seed=7)
+    root = tmp_path / "agent"
+    pos_of_frame = {}
+
+    def stream(s: Store, start: int, stop: int) -> None:
+        for k in range(start, stop + 1):
+            fid = s.log_frame("d", k, float(k), "day", None, 0.0, False, "day")
+            pos_of_frame[fid] = k
+            will = s.reservoir_will_keep("day")
+            assert s.reservoir_offer("day", fid, np.array([k, -k], np.float32)) == will
+
+    with Store.open(root, config=cfg) as s:
+        stream(s, 1, 40)
+    with Store.open(root) as s:  # a restart in mid-stream does not change the draws
+        stream(s, 41, 90)
+        items = s.reservoir_items("day")
+        assert s.reservoir_counts() == {"day": {"items": 5, "capacity": 5, "seen": 90}}
+    kept = [pos_of_frame[it.frame_id] for it in items]
+    assert kept == simulate(ReservoirPolicy(7), 90, 5)
+    assert [it.offered_n for it in items] == kept
+    assert all(it.features.tolist() == [p, -p] for it, p in zip(items, kept))
+    assert items[0].features.dtype == np.float32  # pooled features kept exactly
