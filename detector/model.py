@@ -431,12 +431,15 @@ class RGBXDetector(nn.Module):
 
         Modes: "rgb" / "x" (that branch alone with its own head; "x" still runs the RGB backbone,
         not its BiFPN, for scene probabilities and pooled features), "agnostic", "adaptive",
-        "x-adapter", "fixed:NAME". Runs in eval mode and restores the training flag.
+        "x-adapter", "fixed:NAME". Runs in eval mode and restores the parts that were training.
         """
         if mode not in MODES and not mode.startswith("fixed:"):
             raise ModelError(f"unknown mode {mode!r}; known: {', '.join(MODES)}, fixed:NAME")
-        was = self.training
-        self.eval()
+        # Only parts in training mode are switched (and switched back): a full train()/eval()
+        # walk of the module tree cost more than the RGB backbone at batch 1.
+        training = [mod for mod in self._parts().values() if mod.training]
+        for mod in training:
+            mod.eval()
         try:
             r, t = self.inputs(rgb, x, normalized)
             rb = self.backbone("rgb", r)
@@ -455,7 +458,8 @@ class RGBXDetector(nn.Module):
                 outs = self.head_outputs(self.fuse(feats, names))
             dets = self.decode(*outs, img_scale=img_scale)
         finally:
-            self.train(was)
+            for mod in training:
+                mod.train()
         probs_np = probs.float().cpu().numpy()
         pooled_np = pooled.float().cpu().numpy()
         return [

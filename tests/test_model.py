@@ -154,6 +154,8 @@ def test_fusion_mode_only_fusion_params_get_grads_and_bn_stats_frozen():
     after = m.state_dict()
     assert all(torch.equal(v, after[k]) for k, v in bn_before.items())
     assert not m.rgb.training and not m.x.training and not m.head.training and m.bank.sets["night"].training
+    m.predict(rgb, x, mode="fixed:night")  # predicts in eval mode, then restores the training set
+    assert m.bank.sets["night"].training and not m.rgb.training
     # control: in "x" mode the X branch's BN statistics do move (the check above can fail)
     m.set_trainable("x")
     m.train()
