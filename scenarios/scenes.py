@@ -69,7 +69,7 @@ SCENES: dict[str, Scene] = {
                sky_top_rgb=(0.35, 0.55, 0.9), headlight=0.0, headlight_range=15.0, lamp=0.0,
                glare=0.0, rgb_gain=0.95, rgb_noise=2.0, **_CLEAR,
                t_air=31.0, t_sky=12.0, solar=0.45, thermal_noise=0.9, thermal_blur=0.012,
-               gated_power=0.5, gated_passive=0.6),
+               gated_power=0.2, gated_passive=0.6),
         _scene(name="overcast", ambient=0.55, light_rgb=(0.95, 0.97, 1.0),
                sky_rgb=(0.72, 0.74, 0.76), sky_top_rgb=(0.55, 0.57, 0.6), headlight=0.0,
                headlight_range=15.0, lamp=0.1, glare=0.0, rgb_gain=1.2, rgb_noise=4.0,

@@ -87,21 +87,43 @@ def role_temperature(role: Role, scene: Scene) -> float:
 
 @dataclass(frozen=True)
 class Geometry:
-    """Scene-independent per-pixel geometry of the camera for one image size (cached)."""
+    """Scene-independent per-pixel geometry of the camera for one image size (cached), plus
+    fixed texture and noise tiles that frames crop at random offsets (cheaper than drawing
+    fresh noise every frame, and still seeded)."""
 
     size: int
     f: float
     cx: float
     yh: float
     zrow: np.ndarray  # (H,) ground distance of each row (inf above the horizon)
-    xg: np.ndarray  # (H, W) lateral position of the ground point
+    ground: np.ndarray  # (H, W) bool: below the horizon
+    ground_f: np.ndarray  # (H, W) float32 version of ``ground``
+    depth: np.ndarray  # (H, W) ground distance, 1e6 above the horizon
+    dash_z: np.ndarray  # (H,) ground distance of each row, 0 above the horizon
+    regions: np.ndarray  # (H, W) uint8 static region label (sky, road, sidewalk, grass)
+    lane: np.ndarray  # (H, W) bool: dashed lane-line positions (before dashing)
+    edge: np.ndarray  # (H, W) bool: solid road-edge lines
     zcol: np.ndarray  # (W,) distance at which a column meets the building line
     ybot: np.ndarray  # (W,) row where the building line meets the ground
+    side: np.ndarray  # (W,) 0 = left building line, 1 = right
     beam: np.ndarray  # (W,) headlight lateral profile
-    hrow: np.ndarray  # (H, W) height above ground at the building line (for windows)
+    win_rows: np.ndarray  # (H, W) bool: window rows on the building line
+    win_hash: np.ndarray  # (H, W) per-floor hash in [0, 1)
+    rows: np.ndarray  # (H, 1) row centres
     sky: np.ndarray  # (H, 1) 0 at horizon .. 1 at top
     tex_hf: np.ndarray  # (2H, 2W) fine texture, unit variance
     tex_lf: np.ndarray  # (2H, 2W) coarse patches, unit variance
+    noise: np.ndarray  # (2H, 2W, 3) unit normal noise
+
+
+# region labels of the background (row index into the per-scene region tables)
+SKY, ROAD, WALK, GRASS, PAINT, FACADE, WINDOW, LIT = range(8)
+REGION_ROLES = ("road", "road", "sidewalk", "grass", "paint", "facade", "window", "window")
+REGION_RGB = np.array([(0, 0, 0), (0.22, 0.22, 0.23), (0.42, 0.4, 0.38), (0.2, 0.32, 0.12),
+                       (0.8, 0.8, 0.78), (0, 0, 0), (0.12, 0.12, 0.13), (0.12, 0.12, 0.13)],
+                      np.float32)
+SNOW_RGB = np.array([0.86, 0.88, 0.9], np.float32)
+GROUND_REGIONS = (ROAD, WALK, GRASS, PAINT)  # these take snow and wetness
 
 
 @lru_cache(maxsize=8)
@@ -113,21 +135,45 @@ def geometry(size: int) -> Geometry:
     us = np.arange(w, dtype=np.float64) + 0.5
     below = ys > yh + 0.5
     zrow = np.where(below, f * CAM_HEIGHT / np.maximum(ys - yh, 1e-6), np.inf)
-    xg = np.where(below[:, None], (us[None, :] - cx) / f * np.where(below, zrow, 0)[:, None], 0)
+    z0 = np.where(below, zrow, 0.0)
+    xg = (us[None, :] - cx) / f * z0[:, None]
+    ax = np.abs(xg)
+    ground = np.broadcast_to(below[:, None], (h, w)).copy()
+    regions = np.full((h, w), SKY, np.uint8)
+    regions[ground] = GRASS
+    regions[ground & (ax < SIDEWALK)] = WALK
+    regions[ground & (ax < ROAD_HALF)] = ROAD
+    lane = ground & (np.abs(ax - 1.75) < 0.09)
+    edge = ground & (np.abs(ax - (ROAD_HALF - 0.2)) < 0.09)
     du = np.maximum(np.abs(us - cx), 0.5)
     zcol = FACADE * f / du
     ybot = yh + f * CAM_HEIGHT / zcol
     beam = np.exp(-(((us - cx) / f) / 0.3) ** 2)
     hrow = CAM_HEIGHT + (yh - ys[:, None]) * zcol[None, :] / f
+    win_rows = ((hrow % 3.2) > 1.2) & ((hrow % 3.2) < 2.6) & (hrow > 2.0)
+    hsh = np.sin(np.floor(hrow / 3.2) * 78.233) * 43758.5453
     sky = np.clip((yh - ys) / max(yh, 1), 0, 1)[:, None]
     rng = np.random.default_rng(12345 + size)
     hf = cv2.GaussianBlur(rng.standard_normal((2 * h, 2 * w)).astype(np.float32), (0, 0), 0.7)
     lf = cv2.GaussianBlur(rng.standard_normal((2 * h, 2 * w)).astype(np.float32), (0, 0),
                           max(2.0, size / 24))
+    noise = rng.standard_normal((2 * h, 2 * w, 3)).astype(np.float32)
     f32 = np.float32
-    return Geometry(size, f, cx, yh, zrow.astype(f32), xg.astype(f32), zcol.astype(f32),
-                    ybot.astype(f32), beam.astype(f32), hrow.astype(f32), sky.astype(f32),
-                    hf / hf.std(), lf / lf.std())
+    return Geometry(size, f, cx, yh, zrow.astype(f32), ground, ground.astype(f32),
+                    np.where(below[:, None], z0[:, None], 1e6).astype(f32) * np.ones((1, w), f32),
+                    z0.astype(f32), regions, lane, edge, zcol.astype(f32), ybot.astype(f32),
+                    (us >= cx).astype(np.int64), beam.astype(f32), win_rows,
+                    (hsh - np.floor(hsh)).astype(f32), ys.astype(f32)[:, None], sky.astype(f32),
+                    hf / hf.std(), lf / lf.std(), noise)
+
+
+def noise_like(geo: Geometry, rng: np.random.Generator, channels: int = 0) -> np.ndarray:
+    """Unit-normal noise for one frame: a random crop (and sign) of the fixed noise tile."""
+    h = geo.size
+    oy, ox, c = rng.integers(0, h), rng.integers(0, h), rng.integers(0, 3)
+    tile = geo.noise[oy:oy + h, ox:ox + h]
+    n = tile if channels else tile[:, :, c]
+    return -n if rng.random() < 0.5 else n
 
 
 # ----------------------------------------------------------------------------- object classes
@@ -427,78 +473,56 @@ def _extent(parts: list[Part]) -> tuple[float, float, float, float]:
     return min(xs), max(xs), min(ys), max(ys)
 
 
+def _region_tables(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-region albedo, NIR reflectance and temperature under ``scene`` (snow, wetness)."""
+    snow = scene.ground_snow
+    rgb = REGION_RGB.copy()
+    nir = np.array([0.0] + [ROLES[r].nir for r in REGION_ROLES[1:]], np.float32)
+    temp = np.array([scene.t_sky] + [role_temperature(ROLES[r], scene) for r in REGION_ROLES[1:]],
+                    np.float32)
+    g = list(GROUND_REGIONS)
+    rgb[[ROAD, WALK]] *= 1.0 - 0.35 * scene.wet
+    rgb[g] = (1 - snow) * rgb[g] + snow * SNOW_RGB
+    nir[g] = (1 - snow) * nir[g] + snow * 0.8
+    temp[g] = (1 - snow) * temp[g] + snow * min(scene.t_air - 1.0, 0.0)
+    return rgb, nir, temp
+
+
 def _background(geo: Geometry, scene: Scene, street: Street, ego: float,
                 rng: np.random.Generator) -> Layers:
+    """Ground, lane marks, buildings with windows and sky as per-pixel layers."""
     h = w = geo.size
     f32 = np.float32
-    ground = np.isfinite(geo.zrow)[:, None] & np.ones((1, w), bool)
-    ax = np.abs(geo.xg)
-    road = ground & (ax < ROAD_HALF)
-    walk = ground & (ax >= ROAD_HALF) & (ax < SIDEWALK)
-    zr = np.where(np.isfinite(geo.zrow), geo.zrow, 0)[:, None]
-    dash = ((zr + ego) % 9.0) < 3.5
-    paint = road & (((np.abs(ax - 1.75) < 0.09) & dash) | (np.abs(ax - (ROAD_HALF - 0.2)) < 0.09))
+    lab = geo.regions.copy()
+    dash = (((geo.dash_z + ego) % 9.0) < 3.5)[:, None]
+    lab[geo.edge | (geo.lane & dash)] = PAINT
     # buildings: one height per segment and side, keyed to the along-road position
-    seg = np.floor((geo.zcol + ego) / SEG_LEN).astype(np.int64) % len(street.heights)
-    side = (np.arange(w) + 0.5 >= geo.cx).astype(np.int64)
-    hb = street.heights[seg, side]
+    zw = geo.zcol + ego
+    seg = np.floor(zw / SEG_LEN).astype(np.int64) % len(street.heights)
+    hb = street.heights[seg, geo.side]
     ytop = geo.yh - geo.f * (hb - CAM_HEIGHT) / geo.zcol
-    rows = (np.arange(h, dtype=f32) + 0.5)[:, None]
-    facade = (rows >= ytop[None, :]) & (rows < geo.ybot[None, :]) & (hb[None, :] > 0)
-    zw = (geo.zcol + ego)[None, :]
-    hw = geo.hrow
-    win = facade & ((zw % 3.0) > 1.0) & ((zw % 3.0) < 2.3) & ((hw % 3.2) > 1.2) & ((hw % 3.2) < 2.6) & (hw > 2.0)
-    hsh = np.sin(np.floor(zw / 3.0) * 12.9898 + np.floor(hw / 3.2) * 78.233) * 43758.5453
-    lit = win & ((hsh - np.floor(hsh)) < street.lit)
-    grass = ground & ~road & ~walk
-    sky = ~ground & ~facade
-    grass &= ~facade
-    walk &= ~facade
+    facade = (geo.rows >= ytop[None, :]) & (geo.rows < geo.ybot[None, :]) & (hb[None, :] > 0)
+    lab[facade] = FACADE
+    win_col = ((zw % 3.0) > 1.0) & ((zw % 3.0) < 2.3)
+    win = facade & geo.win_rows & win_col[None, :]
+    lab[win] = WINDOW
+    col_hash = (np.sin(np.floor(zw / 3.0) * 12.9898) * 43758.5453) % 1.0
+    lab[win & (((geo.win_hash + col_hash[None, :]) % 1.0) < street.lit)] = LIT
 
-    # depth
-    depth = np.where(ground, zr, np.float32(1e6)).astype(f32)
-    depth = np.where(facade, geo.zcol[None, :], depth).astype(f32)
-
-    # visible albedo
+    rgb_t, nir_t, temp_t = _region_tables(scene)
+    depth = np.where(facade, geo.zcol[None, :], geo.depth)
     oy, ox = rng.integers(0, h), rng.integers(0, w)
     hf = geo.tex_hf[oy:oy + h, ox:ox + w]
     lf = geo.tex_lf[oy:oy + h, ox:ox + w]
+    albedo = rgb_t[lab]
+    albedo[facade & ~win] = np.broadcast_to(street.colours[seg, geo.side][None], (h, w, 3))[facade & ~win]
     snow = scene.ground_snow
-    wet = 1.0 - 0.35 * scene.wet
-    region_rgb = [
-        (road, np.array([0.22, 0.22, 0.23]) * wet),
-        (walk, np.array([0.42, 0.4, 0.38]) * wet),
-        (grass, np.array([0.2, 0.32, 0.12])),
-        (paint, np.array([0.8, 0.8, 0.78])),
-    ]
-    albedo = np.zeros((h, w, 3), f32)
-    for mask, col in region_rgb:
-        col = (1 - snow) * col + snow * np.array([0.86, 0.88, 0.9]) if mask is not paint else col
-        albedo[mask] = col
-    fac_col = street.colours[seg, side]  # (W, 3)
-    albedo = np.where(facade[..., None], fac_col[None, :, :], albedo)
-    albedo = np.where(win[..., None], np.float32(0.12), albedo)
-    tex = 1.0 + 0.1 * hf + 0.12 * lf * (1 - 0.7 * snow)
-    albedo *= tex[..., None]
-
-    # NIR and temperature per role region
-    nir = np.zeros((h, w), f32)
-    temp = np.full((h, w), scene.t_sky, f32)
-    snow_t = scene.t_air - 1.0
-    for mask, name in ((road, "road"), (walk, "sidewalk"), (grass, "grass"), (paint, "paint"),
-                       (facade, "facade"), (win, "window")):
-        role = ROLES[name]
-        t = role_temperature(role, scene)
-        if name in ("road", "sidewalk", "grass", "paint"):
-            t = (1 - snow) * t + snow * min(snow_t, 0.0)
-            nir[mask] = role.nir * (1 - snow) + 0.8 * snow
-        else:
-            nir[mask] = role.nir
-        temp[mask] = t
-    temp += lf * (0.5 + 2.0 * max(scene.solar, 0.0)) * (1 - 0.7 * snow) * ground
+    albedo *= (1.0 + 0.1 * hf + 0.12 * (1 - 0.7 * snow) * lf)[..., None]
+    nir = nir_t[lab]
+    temp = temp_t[lab] + lf * ((0.5 + 2.0 * max(scene.solar, 0.0)) * (1 - 0.7 * snow)) * geo.ground_f
     emit = np.zeros((h, w, 3), f32)
-    emit[lit] = (0.6, 0.5, 0.3)
-    return Layers(depth, albedo, nir, temp, emit, sky, np.zeros((h, w), np.uint16))
+    emit[lab == LIT] = (0.6, 0.5, 0.3)
+    return Layers(depth, albedo, nir, temp, emit, lab == SKY, np.zeros((h, w), np.uint16))
 
 
 @dataclass
@@ -610,23 +634,38 @@ def _particle_kernel(size: int, length: float) -> np.ndarray:
     return k
 
 
+@lru_cache(maxsize=64)
+def _sky_gradient(scene: Scene, size: int) -> np.ndarray:
+    g = geometry(size).sky[:, :, None]
+    lo, hi = np.asarray(scene.sky_rgb, np.float32), np.asarray(scene.sky_top_rgb, np.float32)
+    return np.broadcast_to((1 - g) * lo + g * hi, (size, size, 3))
+
+
 def render_rgb(geo: Geometry, scene: Scene, L: Layers, part: np.ndarray,
                rng: np.random.Generator) -> np.ndarray:
+    """Visible camera: lit albedo + lamps, sky, Koschmieder fog, particles, glare, gain, noise.
+    (Terms whose scene weight is zero are skipped: a shortcut, not a per-scene branch.)"""
     d = L.depth
-    hl = scene.headlight * np.exp(-d / scene.headlight_range) * geo.beam[None, :]
-    illum = scene.ambient * np.asarray(scene.light_rgb, np.float32)[None, None, :] + hl[..., None]
-    J = L.albedo * illum + L.emit * scene.lamp
-    sky = (1 - geo.sky) * np.asarray(scene.sky_rgb, np.float32) + geo.sky * np.asarray(scene.sky_top_rgb, np.float32)
-    J = np.where(L.sky[..., None], sky[:, None, :], J)
-    t = np.exp(-scene.fog_beta * d)[..., None]
-    A = np.asarray(scene.fog_rgb, np.float32) * max(scene.ambient, 0.02) / 0.6 if scene.fog_beta > 0 else 0.0
-    J = J * t + A * (1 - t)
-    J = J * (1 - part[..., None]) + part[..., None] * scene.particle_rgb
-    if scene.glare > 0:
-        bloom = cv2.GaussianBlur(L.emit * (scene.lamp * scene.glare * 4.0), (0, 0), geo.size * 0.02)
-        J = J + bloom
-    J = cv2.GaussianBlur(J.astype(np.float32), (0, 0), 0.5)
-    img = J * (255.0 * scene.rgb_gain) + rng.standard_normal(J.shape, np.float32) * scene.rgb_noise
+    illum = scene.ambient * np.asarray(scene.light_rgb, np.float32)
+    if scene.headlight > 0:
+        hl = (scene.headlight * np.exp(-d / scene.headlight_range)) * geo.beam[None, :]
+        J = L.albedo * (illum + hl[..., None])
+    else:
+        J = L.albedo * illum
+    if scene.lamp > 0:
+        J += L.emit * scene.lamp
+    J[L.sky] = _sky_gradient(scene, geo.size)[L.sky]
+    if scene.fog_beta > 0:
+        t = np.exp(-scene.fog_beta * d)[..., None]
+        A = np.asarray(scene.fog_rgb, np.float32) * (max(scene.ambient, 0.02) / 0.6)
+        J = J * t + A * (1 - t)
+    if scene.particles > 0:
+        pp = part[..., None]
+        J = J * (1 - pp) + pp * scene.particle_rgb
+    if scene.glare > 0 and scene.lamp > 0:
+        J += cv2.GaussianBlur(L.emit * (scene.lamp * scene.glare * 4.0), (0, 0), geo.size * 0.02)
+    J = cv2.GaussianBlur(J, (0, 0), 0.5)
+    img = J * (255.0 * scene.rgb_gain) + noise_like(geo, rng, 3) * scene.rgb_noise
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
@@ -641,11 +680,12 @@ def render_thermal(geo: Geometry, scene: Scene, L: Layers, part: np.ndarray,
     # not saturate), with a minimum span so sensor noise is not blown up
     lo, hi = float(np.percentile(T[::3, ::3], 1.0)), float(T.max())
     span = max(hi - lo, 8.0)
-    T = T + rng.standard_normal(T.shape, np.float32) * scene.thermal_noise
+    T = T + noise_like(geo, rng) * scene.thermal_noise
     return np.clip((T - lo) * (255.0 / span), 0, 255).astype(np.uint8)
 
 
-GATE = (6.0, 12.0, 55.0, 95.0)  # range gate: opens, full, starts closing, closed (m)
+GATE = (2.5, 6.0, 55.0, 95.0)  # range gate: opens, full, starts closing, closed (m)
+GATED_GAIN = 1.6
 
 
 def render_gated(geo: Geometry, scene: Scene, L: Layers, part: np.ndarray,
@@ -659,9 +699,11 @@ def render_gated(geo: Geometry, scene: Scene, L: Layers, part: np.ndarray,
     back = scene.gated_power * 0.25 * (np.exp(-2 * scene.fog_beta_nir * a) - np.exp(-2 * scene.fog_beta_nir * e))
     tf = np.exp(-scene.fog_beta_nir * d)
     G = active + passive * tf + back + (1 - tf) * scene.ambient * scene.gated_passive * 0.4
-    G = G * (1 - part * 0.5)
+    G = G * (1 - part * 0.2)  # the gate rejects most of the light scattered by near flakes
     G = cv2.GaussianBlur(G.astype(np.float32), (0, 0), 0.6)
-    img = G * 255.0 + rng.standard_normal(G.shape, np.float32) * 3.0
+    # shot noise of the passive background: sunlight swamps the laser return by day
+    sigma = 3.0 + 14.0 * scene.ambient * scene.gated_passive
+    img = G * (255.0 * GATED_GAIN) + noise_like(geo, rng) * sigma
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
