@@ -379,6 +379,15 @@ class RGBXDetector(nn.Module):
         order; a mixed batch is split by set name and each group runs its own set."""
         return self.bank.run(features.rgb, features.x, set_names)
 
+    @torch.no_grad()
+    def channel_attention(self, features: Features, set_name: str) -> np.ndarray:
+        """Channel weights set ``set_name`` gives these frames: (num_levels, B, 2C) in (0, 1),
+        columns [:C] the RGB channels and [C:] the X channels (the paper's attention plot; the
+        plot normalises them, e.g. divides by the per-level maximum)."""
+        fs = self.bank[set_name]
+        fs(features.rgb, features.x)
+        return np.stack([a.float().cpu().numpy() for a in fs.channel_attention()])
+
     # ---- head and decoding ------------------------------------------------------------------
     def head_outputs(self, fused: list[torch.Tensor]) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """Fused maps -> (class_out, box_out): per level (B, A*num_classes, H_l, W_l), (B, A*4, H_l, W_l)."""
@@ -426,12 +435,14 @@ class RGBXDetector(nn.Module):
         min_confidence: float = 0.5,
         img_scale: torch.Tensor | None = None,
         normalized: bool = False,
+        amp: bool = False,
     ) -> list[FrameOutput]:
         """rgb (B, 3, H, W), x (B, 1, H, W) in [0, 1] -> one FrameOutput per frame.
 
         Modes: "rgb" / "x" (that branch alone with its own head; "x" still runs the RGB backbone,
         not its BiFPN, for scene probabilities and pooled features), "agnostic", "adaptive",
         "x-adapter", "fixed:NAME". Runs in eval mode and restores the parts that were training.
+        ``amp``: float16 autocast when the model is on CUDA (ignored on CPU); decoding is float32.
         """
         if mode not in MODES and not mode.startswith("fixed:"):
             raise ModelError(f"unknown mode {mode!r}; known: {', '.join(MODES)}, fixed:NAME")
@@ -440,22 +451,24 @@ class RGBXDetector(nn.Module):
         training = [mod for mod in self._parts().values() if mod.training]
         for mod in training:
             mod.eval()
+        use_amp = amp and self.device.type == "cuda"
         try:
-            r, t = self.inputs(rgb, x, normalized)
-            rb = self.backbone("rgb", r)
-            pooled = self.pool(rb)
-            probs = self.classify(pooled)
-            names: list[str | None]
-            if mode == "rgb":
-                outs = self.branch_outputs("rgb", self.bifpn("rgb", rb))
-                names = [None] * len(pooled)
-            elif mode == "x":
-                outs = self.branch_outputs("x", self.bifpn("x", self.backbone("x", t)))
-                names = [None] * len(pooled)
-            else:
-                names = self.route(probs, mode, min_confidence)
-                feats = Features(self.bifpn("rgb", rb), self.bifpn("x", self.backbone("x", t)), pooled)
-                outs = self.head_outputs(self.fuse(feats, names))
+            with torch.autocast("cuda", dtype=torch.float16, enabled=use_amp):
+                r, t = self.inputs(rgb, x, normalized)
+                rb = self.backbone("rgb", r)
+                pooled = self.pool(rb)
+                probs = self.classify(pooled.float())
+                names: list[str | None]
+                if mode == "rgb":
+                    outs = self.branch_outputs("rgb", self.bifpn("rgb", rb))
+                    names = [None] * len(pooled)
+                elif mode == "x":
+                    outs = self.branch_outputs("x", self.bifpn("x", self.backbone("x", t)))
+                    names = [None] * len(pooled)
+                else:
+                    names = self.route(probs, mode, min_confidence)
+                    feats = Features(self.bifpn("rgb", rb), self.bifpn("x", self.backbone("x", t)), pooled)
+                    outs = self.head_outputs(self.fuse(feats, names))
             dets = self.decode(*outs, img_scale=img_scale)
         finally:
             for mod in training:

@@ -249,3 +249,12 @@ def test_decode_matches_effdet_bench(model):
         r = r[r[:, 4] > 0]
         assert np.allclose(d.boxes, r[:, :4], atol=1e-4) and np.allclose(d.scores, r[:, 4])
         assert np.array_equal(d.classes, r[:, 5].astype(np.int64) - 1)
+
+
+def test_channel_attention_profile(model):
+    rgb, x = _images(3)
+    f = model.frozen_features(rgb, x)
+    att = model.channel_attention(f, "day")
+    assert att.shape == (5, 3, 2 * model.channels) and (att > 0).all() and (att < 1).all()
+    g = f.index([0])
+    assert np.allclose(model.channel_attention(g, "day")[:, 0], att[:, 0], atol=1e-6)
