@@ -80,6 +80,10 @@ class ModuleBank(nn.Module):
             groups.setdefault(name, []).append(i)
         for name in groups:
             self[name]  # unknown name -> ModelError before any compute
+        # cached features may be float16; the sets compute in their own dtype (autocast still applies)
+        dtype = next(self[set_names[0]].parameters()).dtype
+        rgb = [r.to(dtype) for r in rgb]
+        x = [m.to(dtype) for m in x]
         if len(groups) == 1:
             return self[set_names[0]](rgb, x)
         out = [r.new_empty(r.shape) for r in x]

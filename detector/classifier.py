@@ -29,7 +29,7 @@ class SceneClassifier(nn.Module):
     def forward(self, pooled: torch.Tensor) -> torch.Tensor:
         if pooled.ndim != 2 or pooled.shape[1] != self.in_features:
             raise ModelError(f"scene classifier expects pooled features (B, {self.in_features}), got {tuple(pooled.shape)}")
-        return self.linear(pooled)[:, : self.num_scenes]
+        return self.linear(pooled.to(self.linear.weight.dtype))[:, : self.num_scenes]  # fp16 caches welcome
 
     def probs(self, pooled: torch.Tensor) -> torch.Tensor:
         return torch.softmax(self.forward(pooled), dim=1)

@@ -175,6 +175,10 @@ class RGBXDetector(nn.Module):
     and "x"), ``head`` (FusedHead copied from a branch per FusionConfig.head), ``bank``
     (ModuleBank of FusionSets), ``classifier`` (SceneClassifier), ``anchors`` (effdet Anchors).
     Everything starts frozen (``set_trainable("none")``); pick what trains with set_trainable.
+
+    With FusionConfig.head == "trained" there is ONE trainable head shared by all sets: training
+    a later set changes the head the earlier sets were trained with (fine for the paper's
+    agnostic-only ablation; the product default is the frozen X head).
     """
 
     def __init__(

@@ -85,6 +85,8 @@ def test_mixed_batch_routing_equals_per_frame(model):
     assert not torch.allclose(model.fuse(f, ["day"] * 4)[0], model.fuse(f, ["night"] * 4)[0])
     with pytest.raises(ModelError, match="unknown fusion set"):
         model.fuse(f, ["fog"] * 4)
+    half = model.fuse(f.to(dtype=torch.float16), names)  # a float16 cache feeds the float32 sets
+    assert half[0].dtype == torch.float32 and torch.allclose(half[0], fused[0], atol=2e-2)
 
 
 def test_route_modes(model):
