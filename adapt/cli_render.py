@@ -128,7 +128,7 @@ def render(
             raise DataError("--drive takes its scenes from the spec; drop --scenes/--splits")
         spec = DriveSpec.load(drive)
         check_out_dir(out, force)  # validate everything before the bar appears
-        per_seg = max(s.frames for s in spec.segments)
+        per_seg = min(s.frames for s in spec.segments)
         col = SheetCollector(sheet, stride=max(1, per_seg // max(sheet, 1)))
         with _Bar(f"drive {spec.name}", spec.frames) as bar:
             root = render_drive(spec, out, progress=bar, force=force, keep=col)

@@ -24,7 +24,7 @@ from scenarios.sample import DEFAULT_CLASSES, Sample
 from scenarios.scenes import Scene, get_scene, scene_names
 
 CAM_HEIGHT = 1.5  # metres
-FOCAL = 1.07  # focal length in image widths (about 50 degrees horizontal field of view)
+FOCAL = 1.3  # focal length in image widths (about 42 degrees horizontal field of view)
 HORIZON = 0.42  # horizon row as a fraction of image height
 ROAD_HALF = 5.25  # road half width (two lanes each way of 3.5 m, ego in the middle lane)
 SIDEWALK = 8.0  # sidewalk outer edge
@@ -32,7 +32,7 @@ FACADE = 12.0  # building line
 SEG_LEN = 9.0  # length of one building along the road
 POLE_EVERY = 27.0  # street light spacing
 PARTS_PER_OBJECT = 16  # part ids per object in the id map
-DEFAULT_DENSITY = 6.5  # mean objects placed per still frame (some are then dropped)
+DEFAULT_DENSITY = 8.0  # mean objects placed per still frame (some are then dropped)
 MIN_VISIBLE = 0.35  # drop an object when less of it than this is visible (occlusion)
 MIN_IN_FRAME = 0.5  # ... or when less than this of its box lies inside the image
 
@@ -299,12 +299,13 @@ class ObjectClass:
 CLASSES: dict[str, ObjectClass] = {
     c.name: c
     for c in (
-        ObjectClass("person", _person, ((6.2, 1.2), (-6.2, 1.2), (0.0, 4.5), (0.0, 4.5)), (4.0, 26.0),
+        ObjectClass("person", _person, ((6.2, 1.2), (-6.2, 1.2), (0.0, 4.5), (0.0, 4.5)), (4.0, 22.0),
                     (0.8, 1.6), 0.8, 0.35),
         ObjectClass("car", _car, ((0.0, 0.3), (3.5, 0.3), (-3.5, 0.3), (6.2, 0.2), (-6.2, 0.2)),
-                    (6.0, 36.0), (5.0, 12.0), 5.0, 1.0),
-        ObjectClass("bicycle", _bicycle, ((5.9, 0.6), (-5.9, 0.6), (4.6, 0.3), (-4.6, 0.3)),
-                    (4.0, 20.0), (2.5, 5.0), 2.0, 0.9),
+                    (5.0, 30.0), (5.0, 12.0), 5.0, 1.0),
+        ObjectClass("bicycle", _bicycle, ((5.9, 0.6), (-5.9, 0.6), (4.6, 0.3), (-4.6, 0.3),
+                                          (0.0, 3.0), (0.0, 3.0)),
+                    (4.0, 17.0), (2.5, 5.0), 2.0, 0.9),
     )
 }
 
