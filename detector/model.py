@@ -349,7 +349,7 @@ class RGBXDetector(nn.Module):
         """pooled (B, D) -> scene probabilities (B, S), columns in ``self.scenes`` order."""
         return self.classifier.probs(pooled)
 
-    def route(self, probs: torch.Tensor | None, mode: str = "adaptive", min_confidence: float = 0.5) -> list[str]:
+    def route(self, probs: torch.Tensor, mode: str = "adaptive", min_confidence: float = 0.5) -> list[str]:
         """Per-frame set names. mode "adaptive": the top scene's set when its probability is at
         least ``min_confidence`` and the bank has a set of that name, else the fallback set;
         "agnostic"; "x-adapter"; "fixed:NAME". probs: (B, S) (only "adaptive" reads values; the

@@ -260,3 +260,13 @@ def test_channel_attention_profile(model):
     assert att.shape == (5, 3, 2 * model.channels) and (att > 0).all() and (att < 1).all()
     g = f.index([0])
     assert np.allclose(model.channel_attention(g, "day")[:, 0], att[:, 0], atol=1e-6)
+
+
+def test_single_channel_x_branch():
+    torch.manual_seed(0)
+    m = RGBXDetector.from_preset("tiny", CLASSES, ["day"], image_size=SIZE, x_in_chans=1)
+    m.add_set("agnostic")
+    assert m.x.backbone.conv_stem.weight.shape[1] == 1 and m.rgb.backbone.conv_stem.weight.shape[1] == 3
+    assert m.normalize_x(_images()[1]).shape == (2, 1, SIZE, SIZE)
+    out = m.predict(*_images(), mode="agnostic")
+    assert len(out) == 2 and out[0].set_name == "agnostic"
