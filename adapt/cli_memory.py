@@ -229,7 +229,9 @@ def memory_stats(agent: Path = AGENT, check: bool = typer.Option(False, "--check
             t.add_row("blob problems", "\n".join(st["blob_problems"]) or "none")
         out.print(t)
     if check and (st["integrity"] != "ok" or st["blob_problems"]):
-        raise typer.Exit(1)
+        # SystemExit, not typer.Exit: adapt.cli.main runs click with standalone_mode=False,
+        # which turns typer.Exit into a return value that main() drops
+        raise SystemExit(1)
 
 
 @memory_app.command("export-candidate")

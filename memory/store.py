@@ -159,6 +159,8 @@ class Store:
             raise StoreError(f"{db_path}: store schema version {version} is newer than this "
                              f"rgbx supports ({SCHEMA_VERSION}); upgrade rgbx")
         if readonly:
+            if version == 0:
+                raise StoreError(f"{db_path}: not a store (empty database)")
             if version < SCHEMA_VERSION:
                 raise StoreError(f"{db_path}: store schema version {version} is older than "
                                  f"{SCHEMA_VERSION}; open it writable once to migrate")
@@ -167,26 +169,44 @@ class Store:
             cfg = StoreConfig.from_dict(json.loads(saved[0])) if saved else cfg_in
             return cls(root, conn, True, cfg)
         conn = cls._connect(db_path, timeout, readonly=False)
-        try:
-            conn.execute("PRAGMA journal_mode=WAL")
-            conn.execute("PRAGMA synchronous=NORMAL")
-            migrate(Database(conn))
-            conn.execute("BEGIN IMMEDIATE")
-            conn.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('config', ?)",
-                         [json.dumps(asdict(cfg_in))])
-            conn.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('created', ?)",
-                         [str(_time.time())])
-            conn.execute("COMMIT")
-            saved = conn.execute("SELECT value FROM meta WHERE key = 'config'").fetchone()
-        except sqlite3.DatabaseError as e:
-            conn.close()
-            raise StoreError(f"{db_path}: cannot open store ({e})") from None
+        deadline = _time.monotonic() + timeout
+        while True:  # two processes creating one store at once: the loser waits and retries
+            try:
+                saved = cls._setup(conn, cfg_in)
+                break
+            except sqlite3.OperationalError as e:
+                if _busy(e) and _time.monotonic() < deadline:
+                    _time.sleep(0.02)
+                    continue
+                conn.close()
+                raise StoreError(f"{db_path}: cannot open store ({e})") from None
+            except sqlite3.DatabaseError as e:
+                conn.close()
+                raise StoreError(f"{db_path}: cannot open store ({e})") from None
         cfg = StoreConfig.from_dict(json.loads(saved[0]))
         (root / BLOB_DIR).mkdir(exist_ok=True)
         (root / BANK_DIR).mkdir(exist_ok=True)
         store = cls(root, conn, False, cfg)
         store.blobs.clean_tmp()
         return store
+
+    @staticmethod
+    def _setup(conn: sqlite3.Connection, cfg: StoreConfig) -> tuple[str]:
+        """WAL, migrations and the saved config; returns the saved config row."""
+        conn.execute("PRAGMA journal_mode=WAL")
+        conn.execute("PRAGMA synchronous=NORMAL")
+        migrate(Database(conn))
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            conn.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('config', ?)",
+                         [json.dumps(asdict(cfg))])
+            conn.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('created', ?)",
+                         [str(_time.time())])
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+        return conn.execute("SELECT value FROM meta WHERE key = 'config'").fetchone()
 
     @staticmethod
     def _connect(db_path: Path, timeout: float, readonly: bool) -> sqlite3.Connection:

@@ -1,0 +1,337 @@
+"""Replay store reliability, done for real: kill -9 mid-write, kill -9 a lease holder, concurrent
+writers and CLI readers, and bad input that must change nothing."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import random
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from memory import Store, StoreConfig, StoreError
+
+PY = sys.executable
+REPO = Path(__file__).resolve().parents[1]
+
+WRITER = """
+import sys, numpy as np
+from memory import Store
+s = Store.open(sys.argv[1])
+rng = np.random.default_rng(int(sys.argv[2]))
+i = 0
+while True:
+    rgb = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    x = rng.integers(0, 255, (48, 64), dtype=np.uint8)
+    fid = s.log_frame("d", i, i / 10, "day", {"day": 1.0}, 0.0, False, "day", rgb=rgb, x=x,
+                      features={"pooled": rng.normal(size=64)})
+    print(fid, flush=True)  # printed only after log_frame returned
+    s.reservoir_offer("day", fid, rng.normal(size=8))
+    i += 1
+"""
+
+
+def child(script: str, *args: str, **kw) -> subprocess.Popen:
+    return subprocess.Popen([PY, "-c", script, *map(str, args)], cwd=REPO, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, **kw)
+
+
+def kill9(p: subprocess.Popen) -> tuple[str, str]:
+    os.kill(p.pid, signal.SIGKILL)
+    out, err = p.communicate(timeout=20)
+    assert p.returncode == -signal.SIGKILL
+    return out, err
+
+
+def test_kill9_mid_write_loses_no_returned_frame(tmp_path):
+    root = tmp_path / "agent"
+    Store.open(root).close()
+    returned: list[int] = []
+    rnd = random.Random(0)
+    for round_ in range(3):
+        p = child(WRITER, root, round_)
+        want = 15 + 10 * round_
+        got = []
+        while len(got) < want:
+            line = p.stdout.readline()
+            assert line, p.stderr.read()
+            got.append(int(line))
+        time.sleep(rnd.uniform(0, 0.01))  # land somewhere inside the next write
+        out, _ = kill9(p)
+        got += [int(v) for v in out.split()]
+        returned += got
+    with Store.open(root) as s:
+        present = {f.id for f in s.frames()}
+        assert set(returned) <= present  # every frame whose insert returned is there
+        assert len(present) - len(returned) <= 3  # at most one committed-but-unprinted per kill
+        assert s.integrity_check() == "ok"
+        assert s.db.execute("PRAGMA foreign_key_check").fetchall() == []
+        assert s.verify_blobs() == []  # no row names a missing or partial blob
+        seen = s.reservoir_counts()["day"]["seen"]
+        assert len(returned) - 3 <= seen <= len(present)
+        assert all(it.frame_id in present for it in s.reservoir_items())
+        last = s.frames()[-1]
+        assert s.get_image(last.rgb).shape == (48, 64, 3)  # readable after the crash
+        s.log_frame("d", 999, 99.9, "day", None, 0.0, False, "day")  # and writable
+
+
+WORKER = """
+import sys, time
+from memory import Store
+s = Store.open(sys.argv[1], create=False)
+job = s.claim("worker-A")
+path = s.save_set_file(b"set bytes from worker A", "new")
+e = s.register_set("new-1", path, job_id=job.id, owner="worker-A", parent="agnostic@1",
+                   metrics={"map50": 0.4})
+print(job.id, e.id, job.lease_until, flush=True)
+time.sleep(60)  # dies here holding the lease, before finish()
+"""
+
+
+def test_kill9_worker_lease_expires_job_runs_once(tmp_path):
+    root = tmp_path / "agent"
+    with Store.open(root, config=StoreConfig(lease_s=1.0)) as s:
+        job_id = s.enqueue("adapt", None, {"steps": 10})
+    p = child(WORKER, root)
+    line = p.stdout.readline()
+    assert line, p.stderr.read()
+    jid, entry_id, lease_until = line.split()
+    assert int(jid) == job_id
+    kill9(p)
+    with Store.open(root) as s:
+        if time.time() < float(lease_until) - 0.1:
+            assert s.claim("worker-B") is None  # lease still held by the dead worker
+        deadline = time.time() + 15
+        job = None
+        while job is None and time.time() < deadline:
+            job = s.claim("worker-B")
+            time.sleep(0.05)
+        assert job is not None and job.id == job_id and job.attempts == 2
+        assert time.time() >= float(lease_until)
+        # the re-run registers again: it gets the entry back, no duplicate
+        path = s.save_set_file(b"set bytes from worker B", "new")
+        e = s.register_set("new-1", path, job_id=job.id, owner="worker-B")
+        assert e.id == int(entry_id)
+        s.finish(job.id, "done", {"map50": 0.41}, owner="worker-B")
+        assert len(s.bank()) == 1 and [x.ref for x in s.active_sets()] == ["new-1@1"]
+        assert Store.verify(s.active_sets()[0])
+        assert s.job(job_id).status == "done" and s.claim("worker-C") is None
+        with pytest.raises(StoreError, match="not running"):
+            s.finish(job_id, "done", owner="worker-A")  # the dead owner cannot finish twice
+        with pytest.raises(StoreError):
+            s.heartbeat(job_id, "worker-A")
+        lines = [line for _, line in s.job_logs(job_id)]
+        assert any("lease of worker-A expired" in ln for ln in lines)
+
+
+CONC_WRITER = """
+import sys, time, numpy as np
+from memory import Store
+s = Store.open(sys.argv[1], create=False)
+rng = np.random.default_rng(0)
+ids, t0 = [], time.time()
+while time.time() - t0 < float(sys.argv[2]):
+    fid = s.log_frame("d", len(ids), len(ids) / 10, "day", None, 0.0, len(ids) % 5 == 0, "day",
+                      rgb=rng.integers(0, 255, (32, 32, 3), dtype=np.uint8),
+                      x=rng.integers(0, 255, (32, 32), dtype=np.uint8))
+    s.reservoir_offer("day", fid, rng.normal(size=4))
+    ids.append(fid)
+print(" ".join(map(str, ids)))
+"""
+
+CONC_JOBS = """
+import sys, time
+from memory import Store
+s = Store.open(sys.argv[1], create=False)
+n, t0 = 0, time.time()
+while time.time() - t0 < float(sys.argv[2]):
+    s.enqueue("adapt", None, {"n": n})
+    j = s.claim("w")
+    s.heartbeat(j.id, "w")
+    s.log(j.id, "step")
+    s.finish(j.id, "done", {"n": n}, owner="w")
+    n += 1
+print(n)
+"""
+
+CONC_READER = """
+import contextlib, io, json, sys, time
+from adapt.cli import main
+from memory import Store
+counts, t0 = [], time.time()
+while time.time() - t0 < float(sys.argv[2]):
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        main(["memory", "stats", sys.argv[1], "--json"])
+        main(["jobs", "list", sys.argv[1], "--json"])
+    stats = json.loads(buf.getvalue().splitlines()[0])
+    with Store.open(sys.argv[1], readonly=True) as r:
+        frames = r.frames(since_id=max(0, stats["frames"] - 20))
+        r.bank_version()
+    counts.append(stats["frames"])
+assert counts == sorted(counts), counts
+print(len(counts), counts[-1])
+"""
+
+
+def test_concurrent_writers_and_cli_readers(tmp_path):
+    root = tmp_path / "agent"
+    Store.open(root).close()
+    secs = 3.0
+    procs = [child(CONC_WRITER, root, secs), child(CONC_JOBS, root, secs),
+             child(CONC_READER, root, secs), child(CONC_READER, root, secs)]
+    results = [p.communicate(timeout=60) for p in procs]
+    for p, (out, err) in zip(procs, results):
+        assert p.returncode == 0, err
+        assert "locked" not in err and "busy" not in err, err
+    ids = [int(v) for v in results[0][0].split()]
+    n_jobs = int(results[1][0])
+    reads = [int(r[0].split()[0]) for r in results[2:]]
+    assert len(ids) > 20 and n_jobs > 5 and min(reads) >= 3
+    with Store.open(root, readonly=True) as s:
+        assert [f.id for f in s.frames()] == ids  # no lost (or extra) row
+        assert s.stats()["jobs"]["done"] == n_jobs
+        assert s.reservoir_counts()["day"]["seen"] == len(ids)
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+def snapshot(root: Path) -> dict[str, tuple[str, int]]:
+    """Content hash and mtime of every file (SQLite's -wal/-shm sidecars aside)."""
+    out = {}
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and not p.name.endswith(("-wal", "-shm")):
+            out[str(p.relative_to(root))] = (hashlib.sha256(p.read_bytes()).hexdigest(),
+                                             p.stat().st_mtime_ns)
+    return out
+
+
+def rgbx(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([PY, "-m", "adapt", *map(str, args)], cwd=REPO, text=True,
+                          capture_output=True, timeout=60)
+
+
+def assert_one_line_error(r: subprocess.CompletedProcess, *words: str) -> None:
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("rgbx: error:"), r
+    for w in words:
+        assert w in lines[0], lines[0]
+
+
+@pytest.fixture
+def small_store(tmp_path):
+    root = tmp_path / "agent"
+    rng = np.random.default_rng(0)
+    with Store.open(root) as s:
+        cid = s.candidate_open(0.0)
+        for i in range(2):
+            fid = s.log_frame("d", i, float(i), "fog", None, 0.9, True, "agnostic",
+                              rgb=rng.integers(0, 255, (16, 16, 3), dtype=np.uint8),
+                              x=rng.integers(0, 255, (16, 16), dtype=np.uint8))
+            s.candidate_add(cid, fid, float(i))
+        s.register_set("new-1", s.save_set_file(b"weights", "new-1"))
+        frame = s.frame(1)
+        paths = s.blob_path(frame.rgb), s.blob_path(frame.x)
+    return root, cid, paths
+
+
+def test_corrupt_and_missing_blob(small_store, tmp_path):
+    root, cid, (rgb_path, x_path) = small_store
+    original = rgb_path.read_bytes()
+    data = bytearray(original)
+    data[len(data) // 2] ^= 0xFF
+    rgb_path.write_bytes(bytes(data))
+    before = snapshot(root)
+    r = rgbx("memory", "export-candidate", root, cid, "--out", tmp_path / "exp")
+    assert_one_line_error(r, "corrupt", "sha256 mismatch", rgb_path.name)
+    assert not (tmp_path / "exp").exists() and not list(tmp_path.glob(".exp.tmp-*"))
+    r = rgbx("memory", "stats", root, "--check")
+    assert r.returncode == 1 and "sha256 mismatch" in r.stdout
+    assert snapshot(root) == before
+    rgb_path.write_bytes(original)
+    x_path.unlink()
+    before = snapshot(root)
+    r = rgbx("memory", "export-candidate", root, cid, "--out", tmp_path / "exp")
+    assert_one_line_error(r, "missing", x_path.name)
+    assert snapshot(root) == before and not (tmp_path / "exp").exists()
+
+
+def test_newer_schema_refused_and_untouched(small_store):
+    root, _, _ = small_store
+    conn = sqlite3.connect(root / "store.db")
+    conn.execute("UPDATE meta SET value = '99' WHERE key = 'schema_version'")
+    conn.commit()
+    conn.close()
+    before = snapshot(root)
+    for args in (("memory", "stats", root), ("jobs", "list", root, "--json"),
+                 ("bank", "retire", root, "new-1")):
+        assert_one_line_error(rgbx(*args), "schema version 99 is newer")
+    with pytest.raises(StoreError, match="newer"):
+        Store.open(root)
+    assert snapshot(root) == before
+
+
+def test_not_sqlite_or_not_a_store(tmp_path):
+    bogus = tmp_path / "bogus"
+    bogus.mkdir()
+    (bogus / "store.db").write_bytes(b"this is not a database, just text\n" * 10)
+    plain = tmp_path / "notes.txt"
+    plain.write_text("hello")
+    before, before_plain = snapshot(bogus), plain.read_bytes()
+    assert_one_line_error(rgbx("memory", "stats", bogus), "not a SQLite database")
+    assert_one_line_error(rgbx("bank", "list", bogus / "store.db"), "not a SQLite database")
+    assert_one_line_error(rgbx("jobs", "retry", bogus, 1), "not a SQLite database")
+    assert_one_line_error(rgbx("memory", "stats", plain), "not a store")
+    assert_one_line_error(rgbx("memory", "stats", tmp_path / "nowhere"), "not a store")
+    with pytest.raises(StoreError, match="not a SQLite database"):
+        Store.open(bogus)
+    assert snapshot(bogus) == before and plain.read_bytes() == before_plain
+    assert not (tmp_path / "nowhere").exists()  # a read command never creates a store
+    other = sqlite3.connect(tmp_path / "other.db")
+    other.execute("CREATE TABLE t(a)")
+    other.commit()
+    other.close()
+    (tmp_path / "o").mkdir()
+    (tmp_path / "other.db").rename(tmp_path / "o" / "store.db")
+    assert_one_line_error(rgbx("memory", "stats", tmp_path / "o"), "not an rgbx store")
+
+
+def test_mismatched_labels_change_nothing(small_store, tmp_path):
+    root, cid, _ = small_store
+    with Store.open(root, readonly=True) as s:
+        out = s.export_candidate(cid, tmp_path / "exp")
+    coco = json.loads((out / "annotations.json").read_text())
+    coco["annotations"] = [{"id": 1, "image_id": coco["images"][0]["id"], "category_id": 1,
+                            "bbox": [1, 1, 4, 4]}]
+    coco["images"][1]["file_name"] = "someone_else.png"
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(coco))
+    before = snapshot(root)
+    assert_one_line_error(rgbx("memory", "import-labels", root, cid, bad), "file_name",
+                          "nothing imported")
+    (tmp_path / "junk.json").write_text("{not json")
+    assert_one_line_error(rgbx("memory", "import-labels", root, cid, tmp_path / "junk.json"),
+                          "not valid JSON")
+    assert snapshot(root) == before
+    with Store.open(root, readonly=True) as s:
+        assert s.stats()["annotated"] == 0
+
+
+def test_processes_creating_one_store_at_once(tmp_path):
+    root = tmp_path / "agent"
+    script = ("import sys\nfrom memory import Store\ns = Store.open(sys.argv[1])\n"
+              "print(s.enqueue('adapt'))\n")
+    procs = [child(script, root) for _ in range(3)]
+    results = [p.communicate(timeout=60) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [r[1] for r in results]
+    assert sorted(int(r[0]) for r in results) == [1, 2, 3]
+    with Store.open(root, readonly=True) as s:
+        assert s.integrity_check() == "ok" and len(s.jobs()) == 3
