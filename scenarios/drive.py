@@ -172,7 +172,7 @@ def iter_drive(spec: DriveSpec) -> Iterator[Sample]:
             rng = np.random.default_rng(_seed_of(spec.seed, spec.name, fi))
             name = f"{spec.name}_{fi:06d}"
             s = render_frame(scene, things, street, ego, rng, spec.size, spec.modality,
-                             classes, name).sample
+                             classes, name)
             s.drive, s.frame_index, s.time = spec.name, fi, round(fi * dt, 6)
             yield s
             fi += 1

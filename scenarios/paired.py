@@ -22,6 +22,7 @@ from scenarios.sample import Sample
 
 ANNOTATIONS = "annotations.json"
 Progress = Callable[[int, int, str], None]
+PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
 
 
 # ----------------------------------------------------------------------------- writer
@@ -57,8 +58,9 @@ def _coco_annotations(sample: Sample, image_id: int, first_id: int) -> list[dict
 def _imwrite(path: Path, img: np.ndarray) -> None:
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    # compression 1: PNG stays lossless, encoding stays off the renderer's critical path
-    if not cv2.imwrite(str(path), img, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+    # fast lossless settings: sensor noise defeats LZ matching, so run-length + Huffman at
+    # level 1 is both the smallest and about twice as fast as the default (measured)
+    if not cv2.imwrite(str(path), img, PNG_PARAMS):
         raise DataError(f"{path}: could not write image")
 
 

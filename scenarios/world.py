@@ -11,7 +11,7 @@ map, and looked up into every layer, so boxes are identical in both modalities b
 from __future__ import annotations
 
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
@@ -726,18 +726,9 @@ def check_size(size: int) -> int:
 # ----------------------------------------------------------------------------- frames
 
 
-@dataclass
-class Frame:
-    """A rendered frame with what ``scenarios.stats`` needs beyond the Sample."""
-
-    sample: Sample
-    ids: np.ndarray  # part-id map
-    kept_bases: list[int] = field(default_factory=list)  # id base of each kept box's object
-
-
 def render_frame(scene: Scene, things: list[Thing], street: Street, ego: float,
                  rng: np.random.Generator, size: int, modality: str,
-                 classes: Sequence[str], name: str) -> Frame:
+                 classes: Sequence[str], name: str) -> Sample:
     """Render the world as seen from along-road position ``ego`` under ``scene``."""
     geo = geometry(size)
     L, drawn = build_layers(geo, scene, street, things, ego, rng)
@@ -747,7 +738,7 @@ def render_frame(scene: Scene, things: list[Thing], street: Street, ego: float,
     obj = np.where(L.ids > 0, (L.ids.astype(np.int32) - 1) // PARTS_PER_OBJECT, -1)
     counts = np.bincount(obj[obj >= 0].ravel(), minlength=len(drawn) + 1)
     min_h = max(4.0, 0.04 * size)
-    boxes, labels, tracks, bases = [], [], [], []
+    boxes, labels, tracks = [], [], []
     cls_index = {c: i for i, c in enumerate(classes)}
     for d in drawn:
         if d.thing.cls is None or d.thing.cls not in cls_index:
@@ -760,11 +751,10 @@ def render_frame(scene: Scene, things: list[Thing], street: Street, ego: float,
         boxes.append(d.box)
         labels.append(cls_index[d.thing.cls])
         tracks.append(d.thing.track_id)
-        bases.append(d.base)
     sample = Sample(name=name, rgb=rgb, x=x, boxes=np.asarray(boxes, np.float32).reshape(-1, 4),
                     labels=np.asarray(labels, np.int64), scene=scene.name,
                     track_ids=np.asarray(tracks, np.int64))
-    return Frame(sample, L.ids, bases)
+    return sample
 
 
 def _seed_of(*parts) -> int:
@@ -773,10 +763,12 @@ def _seed_of(*parts) -> int:
     return int(np.random.SeedSequence(ints).generate_state(2, np.uint64)[0] >> np.uint64(1))
 
 
-def still_frame(scene: str, seed: int, size: int = 256, modality: str = "thermal",
-                density: float | None = None, classes: Sequence[str] = DEFAULT_CLASSES,
-                name: str | None = None) -> Frame:
-    """Render one still frame (a random world) and keep the id map (for contrast stats)."""
+def render_sample(scene: str, seed: int, size: int = 256, modality: str = "thermal",
+                  density: float | None = None, classes: Sequence[str] = DEFAULT_CLASSES,
+                  name: str | None = None) -> Sample:
+    """One still RGB-X pair of ``scene`` (a fresh random world); the same arguments always give
+    the same pixels. ``density`` is the mean number of objects placed (some are then dropped as
+    too small, occluded or out of frame); ``name`` defaults to ``SCENE_SEED``."""
     sc = get_scene(scene)
     size, modality, classes = check_size(size), check_modality(modality), check_classes(classes)
     dens = DEFAULT_DENSITY if density is None else float(density)
@@ -787,16 +779,10 @@ def still_frame(scene: str, seed: int, size: int = 256, modality: str = "thermal
     ego = float(rng.uniform(0, 2000))
     n = int(min(rng.poisson(dens), 4 * dens + 4))
     things = place(rng, classes, max(n, 1 if dens > 0 else 0), ego, [], 1, moving=False)
-    fr = render_frame(sc, things, street, ego, rng, size, modality, classes,
-                      name or f"{scene}_{int(seed)}")
-    fr.sample.track_ids = None
-    return fr
-
-
-def render_sample(scene: str, seed: int, size: int = 256, modality: str = "thermal",
-                  density: float | None = None, classes: Sequence[str] = DEFAULT_CLASSES) -> Sample:
-    """One still RGB-X pair of ``scene``; the same arguments always give the same pixels."""
-    return still_frame(scene, seed, size, modality, density, classes).sample
+    s = render_frame(sc, things, street, ego, rng, size, modality, classes,
+                     name or f"{scene}_{int(seed)}")
+    s.track_ids = None
+    return s
 
 
 def split_counts(n: int, splits: dict[str, float] | None) -> list[tuple[str | None, int]]:
@@ -863,7 +849,7 @@ def render_dataset(out: str | Path, scenes: Sequence[str], per_scene: int, size:
 
     def gen():
         for sc, _split, s, name in plan:
-            smp = still_frame(sc, s, size, modality, density, classes, name).sample
+            smp = render_sample(sc, s, size, modality, density, classes, name)
             if keep is not None:
                 keep(smp)
             yield smp
