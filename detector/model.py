@@ -25,7 +25,7 @@ detector; ``in_chans=1`` in the X BranchConfig feeds the single channel as is.
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
