@@ -76,6 +76,7 @@ def run_bench(frames: int = 200, size: int = 256, frame_ms: float = DEFAULT_FRAM
         t0 = time.perf_counter()
         full = _log_stream(store, pairs, feats, rng, size, True, progress, "full")
         total = time.perf_counter() - t0
+        store.conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")  # database size, not WAL size
         st = store.stats()
         meta = _log_stream(store, pairs, feats, rng, size, False, progress, "meta")
     finally:

@@ -451,6 +451,23 @@ class Store:
             raise StoreError(f"frame {frame_id}: no cached feature {missing[0]!r}")
         return {n: self.get_array(fmap[n]) for n in want}
 
+    def feature_batch(self, frame_ids: list[int], name: str) -> np.ndarray:
+        """One cached tensor per frame, stacked in ``frame_ids`` order: (N, *shape).
+        StoreError names the first frame that lacks it (or whose shape differs)."""
+        ids = [int(i) for i in frame_ids]
+        fmap = self._read(lambda c: _frames.feature_map(c, ids))
+        arrays = []
+        for fid in ids:
+            if name not in fmap[fid]:
+                raise StoreError(f"frame {fid}: no cached feature {name!r}")
+            arrays.append(self.get_array(fmap[fid][name]))
+            if arrays[-1].shape != arrays[0].shape:
+                raise StoreError(f"frame {fid}: feature {name!r} has shape {arrays[-1].shape}, "
+                                 f"not {arrays[0].shape} like frame {ids[0]}")
+        if not arrays:
+            raise StoreError(f"feature {name!r}: no frames given")
+        return np.stack(arrays)
+
     def frame(self, frame_id: int) -> Frame:
         return self._read(lambda c: _frames.get_many(c, [frame_id]))[0]
 

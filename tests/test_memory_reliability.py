@@ -50,9 +50,11 @@ def kill9(p: subprocess.Popen) -> tuple[str, str]:
     return out, err
 
 
-def test_kill9_mid_write_loses_no_returned_frame(tmp_path):
+@pytest.mark.parametrize("fsync", [True, False])
+def test_kill9_mid_write_loses_no_returned_frame(tmp_path, fsync):
+    """fsync=False too: surviving a process crash must not depend on fsync (only power loss)."""
     root = tmp_path / "agent"
-    Store.open(root).close()
+    Store.open(root, config=StoreConfig(fsync=fsync)).close()
     returned: list[int] = []
     rnd = random.Random(0)
     for round_ in range(3):

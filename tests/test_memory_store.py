@@ -75,7 +75,10 @@ def test_log_frame_fields_features_and_queries(store):
     assert store.get_features(fid, ["p3"])["p3"].shape == (2, 4, 4)
     with pytest.raises(StoreError, match="no cached feature"):
         store.get_features(fid, ["p9"])
-    log(store, 4)
+    f4 = log(store, 4)
+    assert store.feature_batch([f4, fid], "pooled")[:, 0].tolist() == [4.0, 3.0]
+    with pytest.raises(StoreError, match="no cached feature 'p3'"):
+        store.feature_batch([fid, f4], "p3")
     assert [x.id for x in store.frames(flagged=True)] == [fid]
     assert [x.frame_index for x in store.frames(since_id=fid)] == [4]
     with pytest.raises(StoreError, match="do not pair"):
