@@ -43,6 +43,7 @@ class Scene:
     # --- ground
     ground_snow: float  # 0 = bare ground, 1 = fully snow-covered (white, cold)
     wet: float  # wet road: darker, lower thermal contrast
+    shadow: float  # darkening of the ground under objects (strong in direct sun, faint if diffuse)
     # --- thermal
     t_air: float  # air temperature
     t_sky: float  # apparent sky temperature (clear sky is very cold)
@@ -60,14 +61,14 @@ def _scene(**kw) -> Scene:
 
 _CLEAR = dict(fog_beta=0.0, fog_rgb=(0.8, 0.8, 0.8), fog_beta_thermal=0.0, fog_beta_nir=0.0,
               particles=0.0, particle_length=0.0, particle_rgb=0.0, particle_thermal=0.0,
-              ground_snow=0.0, wet=0.0)
+              ground_snow=0.0, wet=0.0, shadow=0.2)
 
 SCENES: dict[str, Scene] = {
     s.name: s
     for s in (
         _scene(name="day", ambient=1.0, light_rgb=(1.0, 0.97, 0.9), sky_rgb=(0.75, 0.85, 0.95),
                sky_top_rgb=(0.35, 0.55, 0.9), headlight=0.0, headlight_range=15.0, lamp=0.0,
-               glare=0.0, rgb_gain=0.95, rgb_noise=2.0, **_CLEAR,
+               glare=0.0, rgb_gain=0.95, rgb_noise=2.0, **{**_CLEAR, "shadow": 0.6},
                t_air=31.0, t_sky=12.0, solar=0.45, thermal_noise=0.9, thermal_blur=0.012,
                gated_power=0.2, gated_passive=0.6),
         _scene(name="overcast", ambient=0.55, light_rgb=(0.95, 0.97, 1.0),
@@ -84,7 +85,8 @@ SCENES: dict[str, Scene] = {
                gated_power=0.8, gated_passive=0.1),
         _scene(name="night", ambient=0.012, light_rgb=(0.8, 0.85, 1.0),
                sky_rgb=(0.03, 0.035, 0.06), sky_top_rgb=(0.005, 0.005, 0.015), headlight=0.8,
-               headlight_range=9.0, lamp=1.0, glare=0.6, rgb_gain=2.0, rgb_noise=12.0, **_CLEAR,
+               headlight_range=9.0, lamp=1.0, glare=0.6, rgb_gain=2.0, rgb_noise=12.0,
+               **{**_CLEAR, "shadow": 0.0},
                t_air=9.0, t_sky=-12.0, solar=-0.1, thermal_noise=0.4, thermal_blur=0.012,
                gated_power=1.0, gated_passive=0.0),
         _scene(name="fog", ambient=0.6, light_rgb=(1.0, 1.0, 1.0), sky_rgb=(0.78, 0.78, 0.8),

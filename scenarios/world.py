@@ -431,6 +431,7 @@ class Layers:
     emit: np.ndarray
     sky: np.ndarray  # bool mask
     ids: np.ndarray  # uint16 part-id map (0 = background)
+    shade: np.ndarray  # uint8 contact-shadow mask on the ground (1 = in an object's shadow)
 
 
 SHIFT = 4  # sub-pixel bits for cv2 drawing
@@ -523,7 +524,8 @@ def _background(geo: Geometry, scene: Scene, street: Street, ego: float,
     temp = temp_t[lab] + lf * ((0.5 + 2.0 * max(scene.solar, 0.0)) * (1 - 0.7 * snow)) * geo.ground_f
     emit = np.zeros((h, w, 3), f32)
     emit[lab == LIT] = (0.6, 0.5, 0.3)
-    return Layers(depth, albedo, nir, temp, emit, lab == SKY, np.zeros((h, w), np.uint16))
+    return Layers(depth, albedo, nir, temp, emit, lab == SKY, np.zeros((h, w), np.uint16),
+                  np.zeros((h, w), np.uint8))
 
 
 @dataclass
@@ -553,6 +555,13 @@ def _draw_things(geo: Geometry, layers: Layers, things: list[Thing], ego: float)
         if bx1 < 0 or bx0 > size or by1 < 0 or by0 > size or (bx1 - bx0) < 1:
             continue
         base = 1 + k * PARTS_PER_OBJECT
+        # contact shadow: an ellipse on the ground under the object (dimmed where the scene's
+        # light is diffuse; see Scene.shadow)
+        half_depth = (CLASSES[t.cls].footprint / 2) if t.cls else 0.3
+        ry = geo.f * CAM_HEIGHT * half_depth / max(z * z - half_depth ** 2, 1.0)
+        cv2.ellipse(layers.shade, (int(round(u0 + (x0 + x1) / 2 * s)), int(round(yg))),
+                    (max(1, int(round((x1 - x0) / 2 * s * 1.15))), max(1, int(round(ry)))),
+                    0, 0, 360, 1, -1)
         _raster(ids, t.parts, base, u0, yg, s)
         cx0, cy0 = max(int(np.floor(bx0)), 0), max(int(np.floor(by0)), 0)
         cx1, cy1 = min(int(np.ceil(bx1)) + 1, size), min(int(np.ceil(by1)) + 1, size)
@@ -598,6 +607,9 @@ def build_layers(geo: Geometry, scene: Scene, street: Street, things: list[Thing
     lut = _object_luts(drawn, scene, ego, n_ids)
     ids = layers.ids
     m = ids > 0
+    shade = (layers.shade > 0) & geo.ground & ~m
+    layers.albedo[shade] *= 1.0 - scene.shadow
+    layers.temp[shade] -= max(scene.solar, 0.0) * SOLAR_LOAD * 0.3  # shaded ground stays cooler
     if m.any():
         sel = ids[m]
         layers.depth[m] = lut[0][sel]

@@ -93,6 +93,8 @@ def test_each_modality_wins_somewhere():
     assert t["night"]["x"] > 1.3 * t["night"]["rgb"], t
     assert t["fog"]["x"] > 2.0 * t["fog"]["rgb"], t
     assert t["day"]["winner"] == "rgb" and t["night"]["winner"] == "x"
+    g = contrast_table(["night"], per_scene=6, size=96, seed=3, modality="gated")
+    assert g["night"]["x"] > 1.3 * g["night"]["rgb"], g  # active illumination sees in the dark
 
 
 def test_render_dataset_splits_coco_and_no_shared_frames(tmp_path):
