@@ -101,8 +101,8 @@ def render(
     from scenarios.sample import DEFAULT_CLASSES
     from scenarios.scenes import scene_names
     from scenarios.paired import check_out_dir
-    from scenarios.world import (check_classes, check_modality, check_scenes, check_size,
-                                 dataset_plan, render_dataset)
+    from scenarios.world import (check_classes, check_density, check_modality, check_scenes,
+                                 check_size, dataset_plan, render_dataset)
 
     scene_list = parse_list(scenes)
     class_list = tuple(parse_list(classes) or DEFAULT_CLASSES)
@@ -110,6 +110,7 @@ def render(
         from scenarios.stats import contrast_table, format_table
 
         check_size(size), check_modality(modality), check_classes(class_list)
+        check_density(density)
         names = check_scenes(scene_list or scene_names())
         if per_scene < 1:
             raise DataError(f"--per-scene must be >= 1, got {per_scene}")
@@ -137,6 +138,7 @@ def render(
         names = check_scenes(scene_list or scene_names())
         split_map = parse_splits(splits)
         check_size(size), check_modality(modality), check_classes(class_list)
+        check_density(density)
         dataset_plan(names, per_scene, seed, split_map)
         check_out_dir(out, force)
         col = SheetCollector(sheet)

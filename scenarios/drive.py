@@ -63,6 +63,10 @@ class DriveSpec:
         d["classes"] = list(self.classes)
         return d
 
+    def validated(self) -> "DriveSpec":
+        """This spec checked like a file (a spec built in code skips ``from_dict``)."""
+        return DriveSpec.from_dict(self.to_dict(), f"drive {self.name!r}")
+
     @classmethod
     def from_dict(cls, d: dict, source: str = "drive spec") -> "DriveSpec":
         """Validate and build; every problem is one DataError line naming ``source``."""
@@ -155,6 +159,7 @@ def _step(things: list[Thing], ego: float, dt: float) -> list[Thing]:
 def iter_drive(spec: DriveSpec) -> Iterator[Sample]:
     """Render the drive frame by frame (no disk): frames carry drive, frame_index, time and
     track_ids; objects persist across frames and scene boundaries, new ones appear ahead."""
+    spec = spec.validated()
     world = np.random.default_rng(_seed_of(spec.seed, "drive", spec.name))
     street = Street.random(world)
     ego = 0.0
@@ -194,8 +199,7 @@ def render_drive(spec: DriveSpec | str | Path, out: str | Path,
     """Write the drive as a paired-COCO dataset at ``out`` (atomically); ``spec`` may be a path."""
     from scenarios.paired import check_out_dir, write_paired
 
-    if not isinstance(spec, DriveSpec):
-        spec = DriveSpec.load(spec)
+    spec = spec.validated() if isinstance(spec, DriveSpec) else DriveSpec.load(spec)
     check_out_dir(out, force)
 
     def gen():

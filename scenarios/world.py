@@ -735,6 +735,15 @@ def check_size(size: int) -> int:
     return int(size)
 
 
+def check_density(density: float | None) -> float:
+    """The mean object count to place (None = DEFAULT_DENSITY); must be in 0..100."""
+    if density is None:
+        return DEFAULT_DENSITY
+    if isinstance(density, bool) or not isinstance(density, (int, float)) or not 0 <= density <= 100:
+        raise DataError(f"density must be a number in 0..100, got {density!r}")
+    return float(density)
+
+
 # ----------------------------------------------------------------------------- frames
 
 
@@ -783,9 +792,7 @@ def render_sample(scene: str, seed: int, size: int = 256, modality: str = "therm
     too small, occluded or out of frame); ``name`` defaults to ``SCENE_SEED``."""
     sc = get_scene(scene)
     size, modality, classes = check_size(size), check_modality(modality), check_classes(classes)
-    dens = DEFAULT_DENSITY if density is None else float(density)
-    if not 0 <= dens <= 100:
-        raise DataError(f"density must be in 0..100, got {density!r}")
+    dens = check_density(density)
     rng = np.random.default_rng(_seed_of(int(seed), scene))
     street = Street.random(rng)
     ego = float(rng.uniform(0, 2000))
@@ -855,9 +862,8 @@ def render_dataset(out: str | Path, scenes: Sequence[str], per_scene: int, size:
 
     size, modality, classes = check_size(size), check_modality(modality), check_classes(classes)
     plan = dataset_plan(scenes, per_scene, seed, splits)
+    check_density(density)
     check_out_dir(out, force)
-    if density is not None and not 0 <= float(density) <= 100:
-        raise DataError(f"density must be in 0..100, got {density!r}")
 
     def gen():
         for sc, _split, s, name in plan:

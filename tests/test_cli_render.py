@@ -51,6 +51,8 @@ def test_refuses_non_empty_out_unless_force(tmp_path, capsys):
     (["--per-scene", "0"], "per-scene"),
     (["--splits", "0.5,x"], "--splits"),
     (["--modality", "sonar"], "modality"),
+    (["--density", "-1"], "density"),
+    (["--classes", "person,tank"], "unknown class 'tank'"),
 ])
 def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, args, msg):
     out = tmp_path / "ds"

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scenarios.drive import DriveSpec, iter_drive, render_drive
+from scenarios.drive import DriveSpec, Segment, iter_drive, render_drive
 from scenarios.errors import DataError
 from scenarios.paired import PairedDataset
 
@@ -66,6 +66,10 @@ def test_bad_specs(tmp_path):
         spec(name="a/b")
     with pytest.raises(DataError, match="not found"):
         DriveSpec.load(tmp_path / "none.json")
+    coded = DriveSpec("c", segments=[Segment("dawn", 3)])  # built in code: checked when used
+    with pytest.raises(DataError, match="unknown scene 'dawn'"):
+        render_drive(coded, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
 
 
 def test_same_spec_same_frames_and_metadata():
