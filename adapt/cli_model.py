@@ -1,8 +1,295 @@
-"""CLI commands for the model part (placeholder until its issue lands)."""
+"""CLI of the model part: `rgbx train base|detector|fusion|classifier`, `rgbx eval`, `rgbx bench`.
+
+Datasets are opened here (``scenarios.readers.open_dataset``) and handed to the detector
+library, which reads no file format itself. Progress goes to stderr, so ``--json`` stdout stays
+one parseable object.
+"""
 from __future__ import annotations
 
+import json
+import sys
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Optional
+
 import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from detector.errors import ModelError
+
+train_app = typer.Typer(help="Train the base stack or one part of it.", no_args_is_help=True)
+err = Console(stderr=True)
+
+
+@contextmanager
+def _bar(label: str):
+    """A rich progress bar on stderr; yields a ``progress(done, total, info)`` callback."""
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=err,
+                  transient=False, disable=not err.is_terminal) as bar:
+        task = bar.add_task(label, total=None, info="")
+
+        def progress(done: int, total: int, info: str) -> None:
+            bar.update(task, completed=done, total=total or None, info=info)
+
+        progress.set_label = lambda text: bar.update(task, description=text, completed=0, total=None)  # type: ignore[attr-defined]
+        yield progress
+
+
+def _open(data: Path, class_names=None):
+    from scenarios.readers import open_dataset
+
+    kw = {} if class_names is None else {"classes": list(class_names)}
+    return open_dataset(data, **kw)
+
+
+def _emit(obj: dict, as_json: bool, text: str) -> None:
+    if as_json:
+        sys.stdout.write(json.dumps(obj, default=str) + "\n")
+    else:
+        typer.echo(text)
+
+
+def _threads(threads: Optional[int]) -> None:
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
+# ------------------------------------------------------------------------------------ train
+@train_app.command("base")
+def train_base_cmd(
+    data: Path = typer.Option(..., "--data", help="dataset folder (any registered format) with scenes"),
+    out: Path = typer.Option(..., "--out", help="model directory to write (a rerun resumes it)"),
+    preset: str = typer.Option("tiny", "--preset", help="tiny | demo | paper"),
+    exclude_scene: Optional[str] = typer.Option(None, "--exclude-scene", help="leave this scene out entirely"),
+    fusion: str = typer.Option("cbam", "--fusion", help="cbam | eca | shuffle"),
+    head: str = typer.Option("x", "--head", help="x | rgb | trained: which head decodes fused maps"),
+    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+    max_epochs: Optional[int] = typer.Option(None, "--max-epochs", help="cap detector and set epochs"),
+    seed: int = typer.Option(0, "--seed"),
+    threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads"),
+    as_json: bool = typer.Option(False, "--json", help="print the summary as one JSON object"),
+) -> None:
+    """Train both detectors, agnostic, x-adapter, one set per scene and the classifier."""
+    from detector.config import get_preset
+    from detector.train_base import train_base
+
+    _threads(threads)
+    get_preset(preset)
+    ds = _open(data)
+    with _bar("train base") as progress:
+        summary = train_base(ds, out, preset=preset, exclude_scene=exclude_scene, fusion=fusion, head=head,
+                             device=device, max_epochs=max_epochs, seed=seed, progress=progress,
+                             stage=lambda name, what: progress.set_label(f"{name} ({what})"))
+    lines = [f"wrote {out} in {summary['seconds']} s"]
+    for name, m in summary["stages"].items():
+        best = m.get("best_map50", m.get("best_top1"))
+        lines.append(f"  {name:<16} best {'top-1' if 'best_top1' in m else 'val mAP50'} {best:.3f} "
+                     f"after {m['epochs']} epochs ({m['stopped']})")
+    _emit(summary, as_json, "\n".join(lines))
+
+
+@train_app.command("detector")
+def train_detector_cmd(
+    data: Path = typer.Option(..., "--data"),
+    out: Path = typer.Option(..., "--out", help="folder for MODALITY.safetensors, metrics and the checkpoint"),
+    modality: str = typer.Option(..., "--modality", help="rgb | x"),
+    preset: str = typer.Option("tiny", "--preset"),
+    device: str = typer.Option("auto", "--device"),
+    max_epochs: Optional[int] = typer.Option(None, "--max-epochs"),
+    seed: int = typer.Option(0, "--seed"),
+    threads: Optional[int] = typer.Option(None, "--threads"),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Train one single-modal detector (early stopping on val mAP@0.5). Under torchrun it runs
+    data-parallel (gloo on CPU, nccl on CUDA): torchrun --nproc_per_node 2 -m adapt train detector ..."""
+    from dataclasses import replace
+
+    from safetensors.torch import save_file
+
+    from detector.config import get_preset, save_json
+    from detector.data import prepare
+    from detector.model import RGBXDetector
+    from detector.train_base import split_indices
+    from detector.train_detector import MODALITIES, train_detector
+
+    _threads(threads)
+    if modality not in MODALITIES:
+        raise ModelError(f"--modality {modality!r}: choose one of {', '.join(MODALITIES)}")
+    p = get_preset(preset)
+    cfg = replace(p.train, seed=seed, **({} if max_epochs is None else {"max_epochs": max_epochs}))
+    ds = _open(data)
+    tr, va = split_indices(ds, set(ds.scenes) or None, seed)
+    model = RGBXDetector.from_preset(p, list(ds.class_names), scenes=list(ds.scenes))
+    with _bar(f"{modality} detector") as progress:
+        metrics = train_detector(model, modality, prepare(ds, tr, model.image_size), prepare(ds, va, model.image_size),
+                                 cfg, out_dir=out, device=device, progress=progress)
+    import torch.distributed as dist
+
+    if not dist.is_initialized() or dist.get_rank() == 0:
+        branch = getattr(model, modality)
+        save_file({k: v.detach().cpu().contiguous() for k, v in branch.state_dict().items()},
+                  str(out / f"{modality}.safetensors"))
+        save_json(getattr(model.config, modality), out / f"{modality}.branch.json", "branch")
+        (out / f"{modality}.metrics.json").write_text(json.dumps(metrics, indent=2))
+        _emit(metrics, as_json, f"{modality} detector: best val mAP50 {metrics['best_map50']:.3f} at epoch "
+                                f"{metrics['best_epoch']} ({metrics['epochs']} epochs, {metrics['stopped']}, "
+                                f"{metrics['world_size']} process(es)); wrote {out}")
+    if dist.is_initialized():
+        dist.destroy_process_group()
+
+
+@train_app.command("fusion")
+def train_fusion_cmd(
+    models: Path = typer.Option(..., "--models", help="model directory (updated in place)"),
+    data: Path = typer.Option(..., "--data"),
+    name: str = typer.Option(..., "--name", help="set name (a scene name, agnostic, x-adapter, ...)"),
+    scene: Optional[str] = typer.Option(None, "--scene", help="train on this scene only (default: all)"),
+    init_from: Optional[str] = typer.Option(None, "--init-from", help="start from a copy of this set"),
+    max_epochs: Optional[int] = typer.Option(None, "--max-epochs"),
+    device: str = typer.Option("auto", "--device"),
+    seed: int = typer.Option(0, "--seed"),
+    threads: Optional[int] = typer.Option(None, "--threads"),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Train (or retrain) one fusion set on cached features and save it into the model directory."""
+    from dataclasses import replace
+
+    from detector.cache import FeatureCache
+    from detector.checkpoint import load_models, save_models
+    from detector.config import get_preset
+    from detector.data import prepare
+    from detector.train_base import split_indices
+    from detector.train_fusion import train_fusion_set
+
+    _threads(threads)
+    model = load_models(models, device=device)
+    ds = _open(data, model.class_names)
+    if scene is not None and scene not in ds.scenes:
+        raise ModelError(f"--scene {scene!r} is not a scene of {data} ({', '.join(ds.scenes)})")
+    if init_from is not None and init_from not in model.sets:
+        raise ModelError(f"--init-from {init_from!r}: no such set in {models} ({', '.join(model.sets)})")
+    tr, va = split_indices(ds, {scene} if scene else set(ds.scenes), seed)
+    p = get_preset(model.config.preset)
+    cfg = replace(p.fusion_train, seed=seed, **({} if max_epochs is None else {"max_epochs": max_epochs}))
+    with _bar(f"set {name}") as progress:
+        caches = [FeatureCache.build(model, prepare(ds, idx, model.image_size), progress=progress) for idx in (tr, va)]
+        if name in model.sets:
+            model.remove_set(name)
+        metrics = train_fusion_set(model, name, caches[0], caches[1], init_from=init_from, cfg=cfg, progress=progress)
+    model.bank.meta[name] = {"scene": scene, "parent": init_from, "metrics": {"val_map50": metrics["best_map50"]}}
+    save_models(model.cpu(), models)
+    _emit(metrics, as_json, f"set {name}: best val mAP50 {metrics['best_map50']:.3f} after {metrics['epochs']} epochs; saved in {models}")
+
+
+@train_app.command("classifier")
+def train_classifier_cmd(
+    models: Path = typer.Option(..., "--models"),
+    data: Path = typer.Option(..., "--data"),
+    device: str = typer.Option("auto", "--device"),
+    seed: int = typer.Option(0, "--seed"),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Retrain the scene classifier on pooled features of the dataset's train/val items."""
+    from detector.cache import FeatureCache
+    from detector.checkpoint import load_models, save_models
+    from detector.data import prepare
+    from detector.train_base import split_indices
+    from detector.train_classifier import train_classifier
+
+    model = load_models(models, device=device)
+    ds = _open(data, model.class_names)
+    unknown = [s for s in ds.scenes if s not in model.scenes]
+    if unknown:
+        raise ModelError(f"scenes {unknown} of {data} are not classifier scenes ({', '.join(model.scenes)})")
+    tr, va = split_indices(ds, set(ds.scenes), seed)
+    with _bar("classifier") as progress:
+        caches = [FeatureCache.build(model, prepare(ds, idx, model.image_size), progress=progress) for idx in (tr, va)]
+        metrics = train_classifier(model, caches[0].pooled(), caches[0].scenes, val_pooled=caches[1].pooled(),
+                                   val_labels=caches[1].scenes, progress=progress)
+    save_models(model.cpu(), models)
+    _emit(metrics, as_json, f"classifier: val top-1 {metrics['val_top1']:.3f}; saved in {models}")
+
+
+# ------------------------------------------------------------------------------------ eval
+def eval_cmd(
+    models: Path = typer.Option(..., "--models", help="model directory"),
+    data: Path = typer.Option(..., "--data", help="dataset folder"),
+    split: str = typer.Option("test", "--split", help="split to score (all = every item)"),
+    modes: str = typer.Option("rgb,x,agnostic,adaptive,x-adapter", "--modes", help="comma-separated modes (fixed:NAME too)"),
+    detections: Optional[Path] = typer.Option(None, "--detections", help="write this mode's detections (COCO results)"),
+    mode: str = typer.Option("adaptive", "--mode", help="mode whose detections --detections writes"),
+    min_confidence: float = typer.Option(0.5, "--min-confidence", help="adaptive: route to a scene set only above this"),
+    n_boot: int = typer.Option(200, "--n-boot", help="bootstrap resamples for the 95 % intervals (0 = none)"),
+    seed: int = typer.Option(0, "--seed"),
+    device: str = typer.Option("auto", "--device"),
+    threads: Optional[int] = typer.Option(None, "--threads"),
+    as_json: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
+) -> None:
+    """COCO mAP per scene and mode (pycocotools), bootstrap intervals, classifier top-1."""
+    from detector.checkpoint import load_models
+    from detector.evaluate import available_modes, evaluate, format_table, write_detections
+    from detector.model import MODES
+
+    _threads(threads)
+    mode_list = [m.strip() for m in modes.split(",") if m.strip()]
+    if detections is not None and mode not in mode_list:
+        mode_list.append(mode)
+    model = load_models(models, device=device)
+    bad = [m for m in mode_list if m not in MODES and not m.startswith("fixed:")]
+    if bad:
+        raise ModelError(f"unknown mode {bad[0]!r}; known: {', '.join(MODES)}, fixed:NAME")
+    if detections is not None and mode not in available_modes(model, [mode]):
+        raise ModelError(f"--mode {mode!r}: the model in {models} has no set for it ({', '.join(model.sets)})")
+    ds = _open(data, model.class_names)
+    with _bar("evaluate") as progress:
+        res = evaluate(model, ds, mode_list, split=None if split == "all" else split, min_confidence=min_confidence,
+                       n_boot=n_boot, seed=seed, progress=progress, keep_detections=detections is not None)
+    if detections is not None:
+        write_detections(detections, res.pop("_image_ids"), res.pop("_detections")[mode])
+        res["detections_file"] = str(detections)
+        res["detections_mode"] = mode
+    res["models"], res["data"], res["split"] = str(models), str(data), split
+    text = format_table(res) + (f"\nwrote {mode} detections to {detections}" if detections else "")
+    _emit(res, as_json, text)
+
+
+# ------------------------------------------------------------------------------------ bench
+def bench_cmd(
+    models: Path = typer.Option(..., "--models"),
+    data: Path = typer.Option(..., "--data"),
+    split: str = typer.Option("test", "--split"),
+    frames: int = typer.Option(32, "--frames", help="mixed-scene frames timed"),
+    repeats: int = typer.Option(5, "--repeats"),
+    train_items: int = typer.Option(64, "--train-items", help="items of the fusion-epoch timing"),
+    device: str = typer.Option("auto", "--device"),
+    threads: Optional[int] = typer.Option(None, "--threads"),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Latency per mode, adaptive/agnostic and agnostic/single vs the sequential bound, fusion
+    training per epoch from cache vs full forward, peak memory: one run, same frames."""
+    import torch
+
+    from detector.bench import bench, format_bench
+    from detector.checkpoint import load_models
+    from detector.data import prepare
+
+    _threads(threads)
+    model = load_models(models, device=device)
+    ds = _open(data, model.class_names)
+    idx = ds.indices(split=None if split == "all" else split) or list(range(len(ds)))
+    ps = prepare(ds, idx[: max(frames, train_items) * 4], model.image_size)
+    with _bar("bench") as progress:
+        res = bench(model, ps, frames=frames, repeats=repeats, train_items=train_items, progress=progress)
+    res["torch"] = torch.__version__
+    _emit(res, as_json, format_bench(res))
 
 
 def register(app: typer.Typer) -> None:
     """Add this part's commands to the `rgbx` app."""
+    app.add_typer(train_app, name="train")
+    app.command("eval")(eval_cmd)
+    app.command("bench")(bench_cmd)

@@ -159,21 +159,20 @@ def write_detections(path: str | Path, image_ids: Sequence[int], dets) -> Path:
 
 
 def format_table(res: dict, key: str = "map50") -> str:
-    """A readable mode x scene table of ``key`` with the bootstrap interval beside mAP@0.5."""
+    """A readable mode x scene table of ``key``; mAP@0.5 cells carry the bootstrap interval."""
     cols = res["scenes"] + [ALL]
-    width = max([10] + [len(c) + 2 for c in cols])
-    lines = [f"{key} (95% bootstrap CI over images, {res['n_boot']} resamples)" if key == "map50" else key,
-             "mode".ljust(12) + "".join(c.rjust(width + (14 if key == 'map50' else 0)) for c in cols)]
+    with_ci = key == "map50"
+    width = max([18 if with_ci else 7] + [len(c) + 1 for c in cols])
+    title = f"{key} (95% bootstrap CI over images, {res['n_boot']} resamples)" if with_ci else key
+    lines = [title, "mode".ljust(11) + "".join(c.rjust(width) for c in cols)]
     for m in res["modes"]:
-        row = m.ljust(12)
+        cells = []
         for c in cols:
             v = res[key][m].get(c)
             cell = "-" if v is None else f"{v:.3f}"
-            if key == "map50":
-                ci = res["ci95_map50"][m].get(c)
-                cell += f" [{ci[0]:.2f},{ci[1]:.2f}]" if ci else " " * 12
-            row += cell.rjust(width + (14 if key == "map50" else 0))
-        lines.append(row)
+            ci = res["ci95_map50"][m].get(c) if with_ci else None
+            cells.append((cell + (f" [{ci[0]:.2f},{ci[1]:.2f}]" if ci else "")).rjust(width))
+        lines.append(m.ljust(11) + "".join(cells))
     top1 = res.get("classifier_top1", {})
     if top1:
         lines.append("classifier top-1: " + ", ".join(f"{s} {v:.3f}" for s, v in top1.items()))
