@@ -63,6 +63,7 @@ ROLES: dict[str, Role] = {
     "tyre": Role(absorb=0.9, core=45.0, coupling=0.25, nir=0.05),
     "glass": Role(absorb=0.2, core=25.0, coupling=0.15, sky_reflect=0.6, nir=0.08),
     "metal": Role(absorb=0.5, sky_reflect=0.45),
+    "plastic": Role(absorb=0.6),
     "lamp": Role(absorb=0.2, core=60.0, coupling=0.3, nir=0.6, lamp=True),
     "road": Role(absorb=0.85, nir=0.18),
     "paint": Role(absorb=0.45, nir=0.7),
@@ -277,7 +278,7 @@ def _bicycle(rng) -> list[Part]:
         Part("metal", frame, [("line", rear, seat, tube), ("line", rear, bb, tube), ("line", bb, seat, tube),
                               ("line", bb, head, tube), ("line", seat, head, tube), ("line", head, front, tube),
                               ("line", head, bar, tube)], nir=0.5),
-        Part("clothes", (0.05, 0.05, 0.05), [("poly", [(seat[0] - 0.12, seat[1]), (seat[0] + 0.12, seat[1]),
+        Part("plastic", (0.05, 0.05, 0.05), [("poly", [(seat[0] - 0.12, seat[1]), (seat[0] + 0.12, seat[1]),
                                                      (seat[0] + 0.12, seat[1] + 0.06), (seat[0] - 0.12, seat[1] + 0.06)]),
                                             ("line", (bar[0] - 0.15, bar[1]), (bar[0] + 0.15, bar[1]), 0.05)]),
     ]
@@ -294,15 +295,18 @@ class ObjectClass:
     speed: tuple[float, float]  # along-road speed range (m/s), sign from the lane side
     footprint: float  # along-road extent for collision-free placement (m)
     half_width: float  # lateral half extent (m)
+    parks_off_road: bool = False  # standing still when placed beside the road
+    crosses_road: bool = False  # moves across the road when placed on it
+    keeps_right: bool = False  # direction set by the lane side (traffic), else either way
 
 
 CLASSES: dict[str, ObjectClass] = {
     c.name: c
     for c in (
         ObjectClass("person", _person, ((6.2, 1.2), (-6.2, 1.2), (0.0, 4.5), (0.0, 4.5)), (4.0, 22.0),
-                    (0.8, 1.6), 0.8, 0.35),
+                    (0.8, 1.6), 0.8, 0.35, crosses_road=True),
         ObjectClass("car", _car, ((0.0, 0.3), (3.5, 0.3), (-3.5, 0.3), (6.2, 0.2), (-6.2, 0.2)),
-                    (5.0, 30.0), (5.0, 12.0), 5.0, 1.0),
+                    (5.0, 30.0), (5.0, 12.0), 5.0, 1.0, parks_off_road=True, keeps_right=True),
         ObjectClass("bicycle", _bicycle, ((5.9, 0.6), (-5.9, 0.6), (4.6, 0.3), (-4.6, 0.3),
                                           (0.0, 3.0), (0.0, 3.0)),
                     (4.0, 17.0), (2.5, 5.0), 2.0, 0.9),
@@ -365,12 +369,12 @@ def spawn(rng: np.random.Generator, cls: str, track_id: int, z_range: tuple[floa
     vx = vz = 0.0
     if moving:
         speed = rng.uniform(*oc.speed)
-        parked = abs(lane) > ROAD_HALF and cls == "car"
-        crossing = cls == "person" and abs(lane) < ROAD_HALF
-        if crossing:
+        on_road = abs(lane) < ROAD_HALF
+        if oc.crosses_road and on_road:
             vx = speed * (1 if rng.random() < 0.5 else -1)
-        elif not parked:
-            vz = speed * (-1.0 if lane < 0 else 1.0) * (1 if cls == "car" else rng.choice([-1, 1]))
+        elif not (oc.parks_off_road and not on_road):
+            direction = (-1.0 if lane < 0 else 1.0) if oc.keeps_right else rng.choice([-1.0, 1.0])
+            vz = speed * direction
     return Thing(track_id, cls, float(x), float(z), float(vx), float(vz), oc.build(rng),
                  float(rng.normal(0, 1.2)))
 
