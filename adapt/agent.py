@@ -1,0 +1,243 @@
+"""The driving agent: per frame, one RGB backbone pass feeds the classifier, the novelty monitor
+and the detector; unknown frames use the fallback set and are buffered; a full buffer becomes an
+adaptation job; new bank entries are picked up between frames (hot reload)."""
+from __future__ import annotations
+
+import copy
+import os
+import socket
+import time as _time
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from adapt.bankfiles import BankSync
+from adapt.basefit import load_base_monitor
+from adapt.conditions import find_conditions
+from adapt.config import ADAPT_MODES, AgentConfig
+from adapt.sources import Source
+from detector.checkpoint import load_models
+from detector.data import prepare_samples, to_unit
+from detector.errors import ModelError
+from detector.model import Features, resolve_device
+from memory.store import Store
+from scenarios.sample import Sample
+
+JOB_KIND = "adapt"
+
+
+@dataclass
+class FrameResult:
+    """What the agent did with one frame."""
+
+    frame_id: int
+    index: int | None
+    time: float
+    scene: str | None
+    confidence: float
+    novelty: float
+    smoothed: float
+    state: str
+    event: str | None
+    set_name: str
+    detections: int
+    candidate: int | None
+    jobs: list[int] = field(default_factory=list)
+
+
+def owner_name() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+class Agent:
+    """One agent = a base models directory + an agent directory (its replay store and bank)."""
+
+    def __init__(self, models_dir: str | Path, agent_dir: str | Path, config: AgentConfig | None = None,
+                 adapt: str = "inline", device: str = "auto", log: Callable[[str], None] | None = None):
+        if adapt not in ADAPT_MODES:
+            raise ValueError(f"unknown adapt mode {adapt!r}; choose from {', '.join(ADAPT_MODES)}")
+        self.models_dir = Path(models_dir).resolve()
+        self.device = resolve_device(device)
+        self.model = load_models(self.models_dir, self.device)  # validates before the store is touched
+        self.model.eval()
+        base_monitor = load_base_monitor(self.models_dir)
+        if self.model.config.fallback not in self.model.sets:
+            raise ModelError(f"{self.models_dir}: fallback set {self.model.config.fallback!r} missing from the bank")
+        self.store = Store.open(agent_dir, create=True)
+        saved = self.store.meta_get("agent_config")
+        if config is None:
+            config = AgentConfig.from_dict(saved) if saved else AgentConfig()
+        self.store.meta_set("agent_config", config.to_dict())
+        self.store.meta_set("class_names", list(self.model.class_names))
+        self.store.meta_set("models_dir", str(self.models_dir))
+        self.config = config
+        self.adapt = adapt
+        self.log = log or (lambda line: None)
+        self.bank = BankSync(self.model, base_monitor)
+        self.bank.sync(self.store, force=True)
+        self._new_stream()
+
+    # ---- state --------------------------------------------------------------------------------
+    @property
+    def monitor(self):
+        return self.bank.monitor
+
+    def _new_stream(self) -> None:
+        self.tracker = self.monitor.hysteresis()
+        self.recent: deque = deque(maxlen=max(self.tracker.config.n, 1) + 1)
+        self.candidate: int | None = None
+        self.candidate_queued = False
+
+    def reload(self) -> bool:
+        """Pick up bank changes (another process's job, a retire); resets the novelty tracker
+        when the monitor changed, since its threshold and known scenes did."""
+        before = self.bank.state.classifier_ref
+        changed = self.bank.sync(self.store)
+        if changed and self.bank.state.classifier_ref != before:
+            self.log(f"bank reloaded: sets {', '.join(self.model.sets)}; classifier knows {', '.join(self.model.scenes)}")
+            self._new_stream()
+        return changed
+
+    # ---- one frame ----------------------------------------------------------------------------
+    @torch.no_grad()
+    def _infer(self, s: Sample):
+        m = self.model
+        ps = prepare_samples([s], 1, m.image_size, m.class_names)
+        r, t = m.inputs(to_unit(ps.rgb).to(self.device), to_unit(ps.x).to(self.device))
+        rb = m.backbone("rgb", r)
+        pooled = m.pool(rb)
+        logits = m.classifier(pooled)
+        probs = torch.softmax(logits, dim=1)
+        score = float(self.monitor.score(logits=logits.float().cpu().numpy(), features=pooled.float().cpu().numpy())[0])
+        status = self.tracker.step(score)
+        if status.state == "unknown":
+            set_name = self.config.fallback
+        else:
+            set_name = m.route(probs, "adaptive", self.config.min_confidence)[0]
+        feats = Features(m.bifpn("rgb", rb), m.bifpn("x", m.backbone("x", t)), pooled)
+        scale = torch.as_tensor([1.0 / float(ps.scale[0])], device=self.device)
+        det = m.decode(*m.head_outputs(m.fuse(feats, [set_name])), img_scale=scale)[0]
+        return probs[0].cpu().numpy(), pooled[0].float().cpu().numpy(), status, set_name, det
+
+    def step(self, s: Sample) -> FrameResult:
+        self.reload()
+        probs, pooled, st, set_name, det = self._infer(s)
+        scenes = list(self.model.scenes)
+        top = int(probs.argmax()) if len(scenes) else 0
+        scene = scenes[top] if scenes else None
+        conf = float(probs[top]) if scenes else 0.0
+        t = float(s.time if s.time is not None else (s.frame_index or 0))
+        unknown = st.state == "unknown"
+        keep_images = unknown or st.over
+        labels = ({"boxes": np.asarray(s.boxes), "labels": np.asarray(s.labels)} if s.labelled else None)
+        fid = self.store.log_frame(
+            s.drive, s.frame_index, t, scene, {k: float(v) for k, v in zip(scenes, probs)}, st.raw, unknown, set_name,
+            rgb=s.rgb if keep_images else None, x=s.x if keep_images else None,
+            features={"pooled": pooled} if keep_images else None,
+            detections={"boxes": det.boxes, "scores": det.scores, "classes": det.classes},
+            labels=labels, true_scene=s.scene)
+        if not unknown and not st.over and scene is not None and conf >= self.config.min_confidence:
+            self.store.reservoir_offer(scene, fid, pooled)
+        self.recent.append((st.index, fid, t, pooled, keep_images))
+        jobs = self._buffer(st, fid, t, pooled)
+        return FrameResult(fid, s.frame_index, t, scene, conf, st.raw, st.smoothed, st.state, st.event, set_name,
+                           len(det), self.candidate, jobs)
+
+    # ---- candidates and jobs ------------------------------------------------------------------
+    def _buffer(self, st, fid: int, t: float, pooled: np.ndarray) -> list[int]:
+        jobs: list[int] = []
+        if st.event == "enter":
+            onset = st.onset if st.onset is not None else st.index
+            first = [r for r in self.recent if r[0] >= onset and r[4]]
+            self.candidate = self.store.candidate_open(first[0][2] if first else t)
+            self.candidate_queued = False
+            self.log(f"frame {st.index}: entered an unknown scene; candidate {self.candidate} opened")
+            for _, f, tt, p, _ in first:
+                self.store.candidate_add(self.candidate, f, tt, p)
+        elif st.state == "unknown" and self.candidate is not None and not self.candidate_queued:
+            self.store.candidate_add(self.candidate, fid, t, pooled)
+        if self.candidate is not None and not self.candidate_queued:
+            c = self.store.candidate(self.candidate)
+            full = c.count >= self.config.trigger_frames and c.span >= self.config.min_span_s
+            ended = st.event == "exit"
+            if full or (ended and c.count >= self.config.min_frames and c.span >= self.config.min_span_s):
+                jobs = self._enqueue(self.candidate)
+                self.candidate_queued = True
+            elif ended:
+                self.store.candidate_close(self.candidate, "discarded", {"reason": f"only {c.count} frames"})
+                self.log(f"frame {st.index}: left the unknown scene; candidate {self.candidate} discarded ({c.count} frames)")
+        if st.event == "exit":
+            self.candidate, self.candidate_queued = None, False
+        return jobs
+
+    def _enqueue(self, cand_id: int) -> list[int]:
+        """Close the candidate and enqueue one job per condition it holds (GMM split)."""
+        items = self.store.candidate_frames(cand_id)
+        feats = np.stack([it.features for it in items]).astype(np.float32)
+        times = np.asarray([it.time for it in items])
+        split = find_conditions(feats, times, max_clusters=self.config.max_clusters, min_size=self.config.min_frames,
+                                seed=self.config.job.seed)
+        params = {"job": asdict(self.config.job), "fallback": self.config.fallback}
+        groups = [cand_id]
+        if split.n_conditions > 1:
+            self.store.candidate_close(cand_id, "split", {"conditions": split.n_conditions, "reason": split.reason})
+            groups = []
+            for k in range(split.n_conditions):
+                mine = [it for it, lab in zip(items, split.labels) if lab == k]
+                cid = self.store.candidate_open(mine[0].time, info={"parent": cand_id, "condition": k})
+                for it in mine:
+                    self.store.candidate_add(cid, it.frame_id, it.time, it.features)
+                groups.append(cid)
+        jobs = []
+        for cid in groups:
+            self.store.candidate_close(cid, "queued")
+            jid = self.store.enqueue(JOB_KIND, cid, params)
+            jobs.append(jid)
+            self.log(f"candidate {cid}: {self.store.candidate(cid).count} frames buffered; adaptation job {jid} queued")
+        if self.adapt == "inline":
+            for jid in jobs:
+                self.run_job_inline(jid)
+        return jobs
+
+    def run_job_inline(self, job_id: int) -> None:
+        from adapt.job import run_claimed
+
+        job = self.store.claim(owner_name(), kinds=[JOB_KIND])
+        if job is None:
+            return
+        run_claimed(self.store, job, owner_name(), copy.deepcopy(self.model), self.models_dir, log=self.log)
+        self.reload()
+
+    # ---- a whole stream -----------------------------------------------------------------------
+    def run(self, source: Source, on_frame: Callable[[FrameResult], None] | None = None,
+            max_frames: int | None = None) -> dict:
+        """Stream a source through the agent; returns the summary (also for the CLI's --json)."""
+        self._new_stream()
+        started = _time.perf_counter()
+        n = flagged = 0
+        for s in source.frames:
+            r = self.step(s)
+            n += 1
+            flagged += r.state == "unknown"
+            if on_frame is not None:
+                on_frame(r)
+            if max_frames is not None and n >= max_frames:
+                break
+        seconds = _time.perf_counter() - started
+        return self.summary(n, flagged, seconds)
+
+    def summary(self, frames: int, flagged: int, seconds: float) -> dict:
+        jobs = [{"id": j.id, "status": j.status, "candidate": j.candidate_id,
+                 "scene": (j.metrics or {}).get("scene"), "error": j.error} for j in self.store.jobs()]
+        return {"frames": frames, "flagged": flagged, "seconds": round(seconds, 3),
+                "fps": round(frames / seconds, 2) if seconds > 0 else None,
+                "candidates": [{"id": c.id, "status": c.status, "count": c.count, "span": round(c.span, 3)}
+                               for c in self.store.candidates()],
+                "jobs": jobs, "bank": list(self.model.sets), "scenes": list(self.model.scenes)}
+
+    def close(self) -> None:
+        self.store.close()

@@ -1,0 +1,117 @@
+"""After the base stack is trained: the novelty monitor and the classifier replay set.
+
+Both live in the models directory beside the detector, so a models directory is everything an
+agent needs: ``monitor.json`` (+ arrays) is calibrated on known-scene validation frames, and
+``replay.safetensors`` holds pooled RGB features of training/validation frames per scene, so the
+first adaptation job can grow the classifier with replay even before the agent has driven
+through any known scene.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.numpy import load_file, save_file
+
+from adapt.novelty import MonitorConfig, NoveltyMonitor
+from detector.data import PreparedSet, prepare, to_unit
+from detector.errors import ModelError
+from detector.model import RGBXDetector
+
+REPLAY_FILE = "replay.safetensors"
+MONITOR_NAME = "monitor"
+
+
+@torch.no_grad()
+def pooled_and_logits(model: RGBXDetector, ps: PreparedSet, batch_size: int = 32) -> tuple[np.ndarray, np.ndarray]:
+    """Pooled RGB features (N, D) and classifier logits (N, S): RGB backbone only."""
+    model.eval()
+    pooled, logits = [], []
+    for a in range(0, len(ps), batch_size):
+        rgb = to_unit(ps.rgb[a:a + batch_size]).to(model.device)
+        x = to_unit(ps.x[a:a + batch_size]).to(model.device)
+        r, _ = model.inputs(rgb, x)
+        p = model.pool(model.backbone("rgb", r))
+        pooled.append(p.float().cpu().numpy())
+        logits.append(model.classifier(p).float().cpu().numpy())
+    return np.concatenate(pooled), np.concatenate(logits)
+
+
+@dataclass
+class Replay:
+    """Pooled features of known scenes: ``train`` fits, ``val`` calibrates and gates."""
+
+    scenes: list[str]
+    train_pooled: np.ndarray
+    train_scene: np.ndarray  # int index into scenes
+    val_pooled: np.ndarray
+    val_scene: np.ndarray
+
+    def save(self, path: Path) -> None:
+        tmp = path.with_name(path.name + ".tmp")
+        save_file({"train_pooled": self.train_pooled.astype(np.float16), "train_scene": self.train_scene.astype(np.int64),
+                   "val_pooled": self.val_pooled.astype(np.float16), "val_scene": self.val_scene.astype(np.int64)},
+                  str(tmp), metadata={"scenes": json.dumps(self.scenes)})
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: Path) -> "Replay":
+        if not path.is_file():
+            raise ModelError(f"{path}: replay features missing (run `rgbx train base` or `rgbx monitor fit`)")
+        from safetensors import safe_open
+
+        with safe_open(str(path), "np") as f:
+            scenes = json.loads(f.metadata()["scenes"])
+        d = load_file(str(path))
+        return cls(scenes, d["train_pooled"].astype(np.float32), d["train_scene"], d["val_pooled"].astype(np.float32),
+                   d["val_scene"])
+
+
+def _cap(idx: list[int], scenes: list[str | None], cap: int, seed: int) -> list[int]:
+    """At most ``cap`` items per scene, seeded, in index order."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for s in dict.fromkeys(scenes[i] for i in idx):
+        mine = [i for i in idx if scenes[i] == s]
+        if len(mine) > cap:
+            mine = sorted(rng.choice(mine, cap, replace=False).tolist())
+        out += mine
+    return sorted(out)
+
+
+def fit_base_monitor(model: RGBXDetector, models_dir: str | Path, dataset, config: MonitorConfig | None = None,
+                     per_scene_cap: int = 300, seed: int = 0, progress=None) -> dict:
+    """Fit + calibrate the monitor on the model's known scenes (train split fits, val split
+    calibrates) and write ``monitor.json`` and ``replay.safetensors`` into ``models_dir``."""
+    models_dir = Path(models_dir)
+    known = set(model.scenes)
+    if not known:
+        raise ModelError("the model's classifier knows no scenes; train it first")
+    scenes_of = [inf.scene for inf in dataset.infos]
+    train = [i for i in dataset.indices(known, "train")]
+    val = [i for i in dataset.indices(known, "val")]
+    if not train or not val:
+        raise ModelError(f"{getattr(dataset, 'root', 'dataset')}: need train and val splits of the known scenes "
+                         f"({', '.join(sorted(known))}) to fit the novelty monitor")
+    train, val = _cap(train, scenes_of, per_scene_cap, seed), _cap(val, scenes_of, per_scene_cap, seed + 1)
+    tp, tl = pooled_and_logits(model, prepare(dataset, train, model.image_size, progress))
+    vp, vl = pooled_and_logits(model, prepare(dataset, val, model.image_size, progress))
+    ty = np.asarray([model.scenes.index(scenes_of[i]) for i in train])
+    vy = np.asarray([model.scenes.index(scenes_of[i]) for i in val])
+    monitor = NoveltyMonitor(config or MonitorConfig(), info={"scenes": list(model.scenes)})
+    monitor.fit(logits=tl, features=tp, labels=ty)
+    threshold = monitor.calibrate(logits=vl, features=vp)
+    monitor.save(models_dir, MONITOR_NAME)
+    Replay(list(model.scenes), tp, ty, vp, vy).save(models_dir / REPLAY_FILE)
+    return {"score": monitor.config.score, "threshold": float(threshold), "train_frames": len(train),
+            "val_frames": len(val), **{k: v for k, v in monitor.calibration_.items() if k != "frames"}}
+
+
+def load_base_monitor(models_dir: str | Path) -> NoveltyMonitor:
+    models_dir = Path(models_dir)
+    if not (models_dir / f"{MONITOR_NAME}.json").is_file():
+        raise ModelError(f"{models_dir}: no novelty monitor (monitor.json); run `rgbx monitor fit` or `rgbx train base`")
+    return NoveltyMonitor.load(models_dir, MONITOR_NAME)

@@ -1,0 +1,49 @@
+"""The agent's typed config: saved in the agent's store so a restarted agent behaves the same."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+LABEL_SOURCES = ("gt", "pseudo", "import", "none")
+ADAPT_MODES = ("inline", "worker", "off")
+
+
+@dataclass
+class JobConfig:
+    """How an adaptation job labels, trains and gates a new fusion set."""
+
+    labels: str = "gt"  # gt | pseudo | import | none (none: buffer only, never train)
+    # Pseudo-labels: detections of the fallback set above this score (unbiased-teacher style
+    # detectors use about 0.7; our small CPU detectors are less confident, see README).
+    pseudo_threshold: float = 0.5
+    pseudo_stable: bool = True  # keep a pseudo box only if a same-class box overlaps in a neighbour frame
+    pseudo_iou: float = 0.5
+    holdout_fraction: float = 0.25  # last part of the candidate in time: early stopping + gate
+    gate_margin: float = 0.0  # new set must beat the fallback's held-out mAP@0.5 by more than this
+    gate_max_cls_drop: float = 0.02  # old-scene classifier top-1 may drop at most this much
+    epochs: int | None = None  # None: the preset's fusion_train.max_epochs
+    seed: int = 0
+
+
+@dataclass
+class AgentConfig:
+    """Routing and trigger policy of the driving agent (the novelty score, its threshold and the
+    hysteresis k/n/m live with the monitor, which is saved beside the models)."""
+
+    fallback: str = "agnostic"  # the set used while a frame is unknown or the classifier unsure
+    min_confidence: float = 0.8  # route to a scene's set only this confident (misrouting is costly)
+    trigger_frames: int = 150  # buffered frames that enqueue an adaptation job
+    min_frames: int = 60  # a candidate that ends (scene left) with at least this many still adapts
+    min_span_s: float = 3.0  # buffered frames must span this much stream time
+    max_clusters: int = 3  # a buffer holding several new conditions is split (scikit-learn GMM)
+    job: JobConfig = field(default_factory=JobConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "AgentConfig":
+        d = dict(d)
+        job = JobConfig(**(d.pop("job", {}) or {}))
+        known = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known}, job=job)

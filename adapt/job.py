@@ -1,0 +1,328 @@
+"""The adaptation job: labels -> cached frozen features -> a new fusion set -> grown classifier
+-> recalibrated monitor -> gate -> bank.
+
+Each step writes its result into the job's work folder (``AGENT/jobs/ID/``) before the next
+starts, so a crashed or failed job resumes where it stopped when retried. Nothing reaches the
+bank until the last step registers ONE entry (set file + classifier + monitor, all hashed), so a
+crash anywhere leaves the bank as it was.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import time as _time
+from collections import Counter
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from adapt.basefit import REPLAY_FILE, Replay, load_base_monitor
+from adapt.bankfiles import SET_KIND, load_classifier, save_classifier
+from adapt.config import JobConfig
+from adapt.labels import ground_truth, pseudo_labels
+from adapt.novelty import NoveltyMonitor
+from detector.cache import FeatureCache
+from detector.checkpoint import add_set_file, file_sha256, save_set
+from detector.config import get_preset
+from detector.data import prepare_samples
+from detector.errors import ModelError
+from detector.model import RGBXDetector
+from detector.train_classifier import classifier_top1, train_classifier
+from detector.train_fusion import evaluate_set_on_cache, train_fusion_set
+from memory.store import Job, Store
+from scenarios.sample import Sample
+
+STEPS = ("labels", "cache", "train", "classifier", "monitor", "gate", "register")
+
+# Test hook: called with the step name before each step runs (tests inject crashes here).
+BEFORE_STEP: Callable[[str], None] | None = None
+
+
+class JobRejected(Exception):
+    pass
+
+
+def _dump(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+    tmp.replace(path)
+
+
+def _load(path: Path):
+    return json.loads(path.read_text())
+
+
+class AdaptationJob:
+    """Runs one claimed job against a model that holds the current bank (it is modified)."""
+
+    def __init__(self, store: Store, job: Job, owner: str, model: RGBXDetector, models_dir: Path,
+                 log: Callable[[str], None] | None = None):
+        self.store, self.job, self.owner, self.model = store, job, owner, model
+        self.models_dir = Path(models_dir)
+        self.cfg = JobConfig(**job.params.get("job", {}))
+        self.fallback = job.params.get("fallback", model.config.fallback)
+        self.name = f"new-{job.id}"
+        self.dir = store.root / "jobs" / str(job.id)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self._log = log or (lambda line: None)
+        self._beat = 0.0
+        self.seconds: dict[str, float] = {}
+
+    # ---- plumbing ---------------------------------------------------------------------------
+    def log(self, line: str) -> None:
+        self.store.log(self.job.id, line)
+        self._log(f"job {self.job.id}: {line}")
+
+    def heartbeat(self, *_args) -> None:
+        now = _time.monotonic()
+        if now - self._beat > min(5.0, self.store.config.lease_s / 3):
+            self.store.heartbeat(self.job.id, self.owner)
+            self._beat = now
+
+    def run(self) -> dict:
+        metrics: dict = {"scene": self.name}
+        for step in STEPS:
+            if BEFORE_STEP is not None:
+                BEFORE_STEP(step)
+            self.heartbeat()
+            t0 = _time.perf_counter()
+            out = getattr(self, f"step_{step}")()
+            self.seconds[step] = round(_time.perf_counter() - t0, 3)
+            if out:
+                metrics.update(out)
+        metrics["seconds"] = self.seconds
+        return metrics
+
+    # ---- 1. labels ----------------------------------------------------------------------------
+    def frames(self):
+        items = self.store.candidate_frames(self.job.candidate_id, with_features=False)
+        frames = self.store.frames([it.frame_id for it in items])
+        return sorted(frames, key=lambda f: (f.time if f.time is not None else 0.0, f.id))
+
+    def step_labels(self) -> dict:
+        path = self.dir / "labels.json"
+        if not path.exists():
+            frames = [f for f in self.frames() if f.rgb and f.x]
+            source = self.cfg.labels
+            if source == "pseudo":
+                got = pseudo_labels(frames, self.cfg.pseudo_threshold, self.cfg.pseudo_stable, self.cfg.pseudo_iou)
+            elif source in ("gt", "import"):
+                got = [ground_truth(f, "labels" if source == "gt" else "annotations") for f in frames]
+            else:
+                raise ModelError(f"job {self.job.id}: label source {source!r} cannot train a set")
+            rows = [{"frame": f.id, "time": f.time, "boxes": g[0], "labels": g[1], "predicted": f.predicted_scene}
+                    for f, g in zip(frames, got) if g is not None]
+            if len(rows) < 4:
+                raise ModelError(f"job {self.job.id}: only {len(rows)} of {len(frames)} buffered frames have "
+                                 f"{source} labels (need at least 4)")
+            _dump(path, {"source": source, "rows": rows})
+        rows = _load(path)["rows"]
+        boxes = sum(len(r["labels"]) for r in rows)
+        self.log(f"labels: {len(rows)} frames, {boxes} boxes ({self.cfg.labels})")
+        return {"labels": self.cfg.labels, "frames_labelled": len(rows), "boxes": boxes}
+
+    # ---- 2. cache -----------------------------------------------------------------------------
+    def step_cache(self) -> dict:
+        path = self.dir / "cache"
+        rows = _load(self.dir / "labels.json")["rows"]
+        if not (path / "cache.json").exists():
+            by_id = {f.id: f for f in self.store.frames([r["frame"] for r in rows])}
+
+            def samples():
+                for r in rows:
+                    f = by_id[r["frame"]]
+                    yield Sample(f"frame{f.id}", self.store.get_image(f.rgb), self.store.get_image(f.x),
+                                 np.asarray(r["boxes"], np.float32).reshape(-1, 4),
+                                 np.asarray(r["labels"], np.int64), scene=self.name, image_id=f.id, time=f.time)
+
+            ps = prepare_samples(samples(), len(rows), self.model.image_size, self.model.class_names,
+                                 progress=self.heartbeat)
+            FeatureCache.build(self.model, ps, progress=self.heartbeat).save(path)
+        cache = FeatureCache.load(path)
+        self.log(f"cache: {len(cache)} frames, {cache.nbytes() / 1e6:.1f} MB")
+        return {"cache_mb": round(cache.nbytes() / 1e6, 2)}
+
+    def splits(self) -> tuple[FeatureCache, FeatureCache]:
+        """Train on the earlier part of the buffer, hold out the latest (split by time)."""
+        cache = FeatureCache.load(self.dir / "cache")
+        n = len(cache)
+        k = min(n - 1, max(1, round(n * self.cfg.holdout_fraction)))
+        return cache.subset(range(n - k)), cache.subset(range(n - k, n))
+
+    # ---- 3. train -----------------------------------------------------------------------------
+    def init_from(self) -> str:
+        rows = _load(self.dir / "labels.json")["rows"]
+        votes = Counter(r["predicted"] for r in rows if r["predicted"] in self.model.sets)
+        return votes.most_common(1)[0][0] if votes else self.fallback
+
+    def step_train(self) -> dict:
+        path = self.dir / "set.safetensors"
+        result = self.dir / "train.json"
+        if not result.exists():
+            train, held = self.splits()
+            init = self.init_from()
+            cfg = get_preset(self.model.config.preset).fusion_train
+            if self.cfg.epochs is not None:
+                cfg.max_epochs = self.cfg.epochs
+            cfg.seed = self.cfg.seed
+            self.log(f"train: set {self.name} from {init} on {len(train)} frames, {len(held)} held out")
+            m = train_fusion_set(self.model, self.name, train, held, init_from=init, cfg=cfg,
+                                 progress=self.heartbeat)
+            save_set(self.model, self.name, path, {"scene": self.name, "parent": init, "job": self.job.id})
+            _dump(result, {"init_from": init, "best_map50": m.get("best_map50"), "epochs": m.get("epochs"),
+                           "train_frames": len(train), "held_frames": len(held)})
+        elif self.name not in self.model.sets:
+            add_set_file(self.model, path, name=self.name)
+        r = _load(result)
+        return {"init_from": r["init_from"], "train_frames": r["train_frames"], "held_frames": r["held_frames"],
+                "epochs": r["epochs"]}
+
+    # ---- 4. classifier ------------------------------------------------------------------------
+    def replay(self) -> tuple[np.ndarray, list[str], np.ndarray, list[str]]:
+        """Old scenes' features: (train pooled, train scenes, val pooled, val scenes).
+
+        Base replay (from the models directory) + the agent's reservoir for training; base
+        validation frames for the old-scene accuracy. Scenes added by earlier jobs that have no
+        replay yet are represented by their own candidate's frames."""
+        base = Replay.load(self.models_dir / REPLAY_FILE)
+        tp, ts = [base.train_pooled], [base.scenes[i] for i in base.train_scene]
+        vp, vs = [base.val_pooled], [base.scenes[i] for i in base.val_scene]
+        known = set(self.model.scenes) - {self.name}
+        res = [it for it in self.store.reservoir_items() if it.scene in known]
+        if res:
+            tp.append(np.stack([it.features for it in res]).astype(np.float32))
+            ts += [it.scene for it in res]
+        covered = set(ts)
+        for e in self.store.active_sets(SET_KIND):
+            cand = e.metrics.get("candidate")
+            if e.name in known and e.name not in covered and cand is not None:
+                feats = [it.features for it in self.store.candidate_frames(cand) if it.features is not None]
+                if feats:
+                    f = np.stack(feats).astype(np.float32)
+                    cut = max(1, int(len(f) * 0.75))
+                    tp.append(f[:cut]); ts += [e.name] * cut
+                    vp.append(f[cut:]); vs += [e.name] * (len(f) - cut)
+        return np.concatenate(tp), ts, np.concatenate(vp), vs
+
+    def step_classifier(self) -> dict:
+        path = self.dir / "classifier.safetensors"
+        result = self.dir / "classifier.json"
+        if not result.exists():
+            train, held = self.splits()
+            tp, ts, vp, vs = self.replay()
+            old_val = [self.model.scenes.index(s) for s in vs]
+            before = classifier_top1(self.model, vp, np.asarray(old_val))
+            if self.name not in self.model.scenes:
+                self.model.grow_classifier(self.name)
+            x = np.concatenate([tp, train.pooled().astype(np.float32)])
+            y = ts + [self.name] * len(train)
+            xv = np.concatenate([vp, held.pooled().astype(np.float32)])
+            yv = vs + [self.name] * len(held)
+            train_classifier(self.model, x, y, val_pooled=xv, val_labels=yv, progress=self.heartbeat)
+            after = classifier_top1(self.model, vp, np.asarray(old_val))
+            new_acc = classifier_top1(self.model, held.pooled().astype(np.float32),
+                                      np.full(len(held), self.model.scenes.index(self.name)))
+            save_classifier(self.model.classifier, path)
+            _dump(result, {"old_before": before, "old_after": after, "new_held": new_acc,
+                           "replay_frames": len(ts), "scenes": list(self.model.scenes)})
+        else:
+            self.model.classifier = load_classifier(path, self.model.pooled_dim).to(self.model.device)
+            self.model.set_trainable("none")
+        r = _load(result)
+        self.log(f"classifier: old-scene top-1 {r['old_before']:.3f} -> {r['old_after']:.3f}, "
+                 f"new scene {r['new_held']:.3f} on held-out")
+        return {"old_scene_cls_acc": {"before": r["old_before"], "after": r["old_after"]},
+                "new_scene_cls_acc": r["new_held"], "replay_frames": r["replay_frames"]}
+
+    # ---- 5. monitor ---------------------------------------------------------------------------
+    @torch.no_grad()
+    def _logits(self, pooled: np.ndarray) -> np.ndarray:
+        t = torch.as_tensor(pooled, dtype=torch.float32, device=self.model.device)
+        return self.model.classifier(t).float().cpu().numpy()
+
+    def step_monitor(self) -> dict:
+        if not (self.dir / "monitor.json").exists():
+            train, held = self.splits()
+            tp, ts, vp, vs = self.replay()
+            x = np.concatenate([tp, train.pooled().astype(np.float32)])
+            y = np.asarray([self.model.scenes.index(s) for s in ts + [self.name] * len(train)])
+            xv = np.concatenate([vp, held.pooled().astype(np.float32)])
+            base = load_base_monitor(self.models_dir)
+            mon = NoveltyMonitor(base.config, info={"scenes": list(self.model.scenes), "job": self.job.id})
+            mon.fit(logits=self._logits(x), features=x, labels=y)
+            mon.calibrate(logits=self._logits(xv), features=xv)
+            mon.save(self.dir, "monitor")
+        mon = NoveltyMonitor.load(self.dir, "monitor")
+        self.log(f"monitor: {mon.config.score} threshold {mon.threshold_:.4g} with {self.name} known")
+        return {"monitor_threshold": float(mon.threshold_)}
+
+    # ---- 6. gate ------------------------------------------------------------------------------
+    def step_gate(self) -> dict:
+        result = self.dir / "gate.json"
+        if not result.exists():
+            _, held = self.splits()
+            new = evaluate_set_on_cache(self.model, self.name, held)
+            fb = evaluate_set_on_cache(self.model, self.fallback, held)
+            cls = _load(self.dir / "classifier.json")
+            drop = cls["old_before"] - cls["old_after"]
+            reasons = []
+            if not new > fb + self.cfg.gate_margin:
+                reasons.append(f"held-out mAP@0.5 {new:.3f} does not beat the fallback's {fb:.3f}")
+            if drop > self.cfg.gate_max_cls_drop:
+                reasons.append(f"old-scene classifier top-1 drops {drop:.3f} (> {self.cfg.gate_max_cls_drop})")
+            _dump(result, {"map50_new": new, "map50_fallback": fb, "cls_drop": drop, "accepted": not reasons,
+                           "reasons": reasons})
+        g = _load(result)
+        self.log(f"gate: new {g['map50_new']:.3f} vs fallback {g['map50_fallback']:.3f}, classifier drop "
+                 f"{g['cls_drop']:.3f} -> {'accepted' if g['accepted'] else 'rejected: ' + '; '.join(g['reasons'])}")
+        out = {"gate": g}
+        if not g["accepted"]:
+            raise JobRejected(out)
+        return out
+
+    # ---- 7. register --------------------------------------------------------------------------
+    def step_register(self) -> dict:
+        dest = self.store.bank_dir / f"{self.name}-job{self.job.id}"
+        dest.mkdir(parents=True, exist_ok=True)
+        mon = _load(self.dir / "monitor.json")
+        files = ["set.safetensors", "set.json", "classifier.safetensors", "monitor.json"]
+        files.append(mon["arrays"]["file"])  # the monitor JSON names its content-hashed arrays file
+        for name in files:
+            tmp = dest / f".{name}.tmp"
+            shutil.copyfile(self.dir / name, tmp)
+            tmp.replace(dest / name)
+        rel = lambda p: str(p.relative_to(self.store.root))  # noqa: E731
+        train = _load(self.dir / "train.json")
+        g = _load(self.dir / "gate.json")
+        entry = self.store.register_set(
+            self.name, dest / "set.safetensors", parent=train["init_from"], kind=SET_KIND, scene=self.name,
+            job_id=self.job.id, owner=self.owner,
+            metrics={"map50_held": g["map50_new"], "map50_fallback_held": g["map50_fallback"],
+                     "cls_drop": g["cls_drop"], "candidate": self.job.candidate_id,
+                     "classifier_file": rel(dest / "classifier.safetensors"),
+                     "classifier_sha256": file_sha256(dest / "classifier.safetensors"),
+                     "monitor_file": rel(dest / "monitor.json"), "monitor_sha256": file_sha256(dest / "monitor.json")})
+        self.log(f"registered {entry.ref} in the bank")
+        return {"bank_entry": entry.ref}
+
+
+def run_claimed(store: Store, job: Job, owner: str, model: RGBXDetector, models_dir: Path,
+                log: Callable[[str], None] | None = None) -> str:
+    """Run a job this owner holds; ends it done / rejected / failed. Returns the final status."""
+    runner = AdaptationJob(store, job, owner, model, models_dir, log)
+    try:
+        metrics = runner.run()
+    except JobRejected as r:
+        metrics = {"scene": runner.name, "seconds": runner.seconds, **r.args[0]}
+        store.finish(job.id, "rejected", metrics, owner=owner)
+        runner.log("rejected")
+        return "rejected"
+    except Exception as e:  # noqa: BLE001 - any failure must end the job, visibly, and leave the bank alone
+        msg = f"{type(e).__name__}: {e}"
+        store.fail(job.id, msg, owner=owner)
+        runner.log(f"failed: {msg}")
+        return "failed"
+    store.finish(job.id, "done", metrics, owner=owner)
+    return "done"
