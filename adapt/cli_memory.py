@@ -269,14 +269,16 @@ def memory_bench(frames: int = typer.Option(200, help="Frames to log."),
                      "assumption, 10 frames/s: pass the detector's measured figure).")),
                  feature_dim: int = typer.Option(576, help="Pooled feature length."),
                  fsync: bool = typer.Option(True, help="fsync blob files (power-loss safety)."),
+                 paced: int = typer.Option(50, help="Frames for the background-logger run, "
+                                                    "paced at --frame-ms by sleeping."),
                  as_json: bool = JSON) -> None:
     """Frames logged per second with images and features, blob bytes per frame, and store time
     per frame as a fraction of inference time (goal: at most 5 %)."""
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), console=err, transient=True) as bar:
-        task = bar.add_task("logging", total=frames * 2)
-        done = {"full": 0, "meta": frames}
-        r = run_bench(frames, size, frame_ms, feature_dim, fsync=fsync,
+        task = bar.add_task("logging", total=frames * 2 + min(frames, paced))
+        done = {"full": 0, "meta": frames, "background": 2 * frames}
+        r = run_bench(frames, size, frame_ms, feature_dim, fsync=fsync, paced_frames=paced,
                       progress=lambda i, n, label: bar.update(
                           task, completed=done[label] + i, description=f"logging ({label})"))
     if as_json:
@@ -289,13 +291,17 @@ def memory_bench(frames: int = typer.Option(200, help="Frames to log."),
     t.add_row("frames/s (images + features)", f"{r['frames_per_s']:.1f}")
     t.add_row("ms per frame (mean / p95)", f"{r['ms_per_frame']:.2f} / {r['ms_per_frame_p95']:.2f}")
     t.add_row("ms per frame, metadata only", f"{r['ms_per_frame_meta_only']:.2f}")
+    t.add_row("ms per frame the loop waits, background logger",
+              f"{r['ms_per_frame_background_submit']:.2f} ({r['background_paced_frames']} frames "
+              f"paced at {frame_ms:g} ms)")
     t.add_row("blob bytes per frame", f"{r['blob_bytes_per_frame']:,}")
     t.add_row("database bytes per frame", f"{r['db_bytes_per_frame']:,}")
     t.add_row("inference ms per frame", f"{frame_ms:g}" + (" (assumed default)"
                                                           if r["frame_ms_assumed"] else ""))
     t.add_row("store / inference", f"{r['ratio_to_inference'] * 100:.1f} % with images, "
                                    f"{r['ratio_to_inference_meta_only'] * 100:.2f} % metadata "
-                                   f"only (goal <= {r['goal_ratio'] * 100:.0f} %)")
+                                   f"only, {r['ratio_to_inference_background'] * 100:.1f} % "
+                                   f"background (goal <= {r['goal_ratio'] * 100:.0f} %)")
     out.print(t)
 
 

@@ -256,6 +256,12 @@ class Store:
         write_atomic(path, data, fsync=True)
         return path
 
+    def background_logger(self, max_pending: int = 64):
+        """A ``BackgroundLogger`` on this store: ``submit`` frames from the drive loop and let
+        one writer thread pay for encoding and fsync (see memory.logger)."""
+        from memory.logger import BackgroundLogger
+        return BackgroundLogger(self, max_pending)
+
     # ------------------------------------------------------------------ transactions
 
     def _retry(self, fn, what: str):

@@ -268,3 +268,31 @@ def test_cli_tables_and_json(store):
     assert runner.invoke(app, ["bank", "rename", root, "fog", "fog-a"]).exit_code == 0
     assert runner.invoke(app, ["bank", "retire", root, "fog-a"]).exit_code == 0
     assert store.active_sets() == []
+
+
+def test_background_logger_commits_in_order_and_reports_errors(store):
+    cid = store.candidate_open(0.0)
+    with store.background_logger(max_pending=4) as lg:
+        futs = []
+        for i in range(6):
+            rgb, x = pair(seed=i)
+            futs.append(lg.submit("d0", i, float(i), "day", None, 0.0, i >= 3, "day", rgb=rgb,
+                                  x=x, features={"pooled": np.full(4, i, np.float32)},
+                                  reservoir=None if i >= 3 else ("day", np.ones(2)),
+                                  candidate=(cid, float(i), None) if i >= 3 else None))
+            rgb[:] = 0  # the caller reuses its buffer: the logger copied it
+        lg.flush()
+        ids = [f.result() for f in futs]
+    assert [store.frame(i).frame_index for i in ids] == list(range(6))
+    assert np.array_equal(store.get_image(store.frame(ids[5]).rgb), pair(seed=5)[0])
+    assert store.reservoir_counts()["day"]["seen"] == 3 and store.candidate(cid).count == 3
+    lg = store.background_logger()
+    bad = lg.submit("d0", 9, 9.0, "day", None, 0.0, False, "day", rgb=pair(8, 8)[0],
+                    x=pair(9, 8)[1])
+    with pytest.raises(StoreError, match="do not pair"):
+        bad.result(timeout=10)
+    with pytest.raises(StoreError, match="do not pair"):
+        lg.submit("d0", 10, 10.0, "day", None, 0.0, False, "day")
+    with pytest.raises(StoreError):
+        lg.close()
+    assert store.frame_count() == 6
