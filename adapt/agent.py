@@ -194,6 +194,10 @@ class Agent:
                 groups.append(cid)
         jobs = []
         for cid in groups:
+            if self.config.job.labels == "none":  # buffer only: export, label, import, then `rgbx jobs`
+                self.store.candidate_close(cid, "closed", {"awaiting": "labels"})
+                self.log(f"candidate {cid}: {self.store.candidate(cid).count} frames buffered for labelling")
+                continue
             self.store.candidate_close(cid, "queued")
             jid = self.store.enqueue(JOB_KIND, cid, params)
             jobs.append(jid)

@@ -115,3 +115,45 @@ def load_base_monitor(models_dir: str | Path) -> NoveltyMonitor:
     if not (models_dir / f"{MONITOR_NAME}.json").is_file():
         raise ModelError(f"{models_dir}: no novelty monitor (monitor.json); run `rgbx monitor fit` or `rgbx train base`")
     return NoveltyMonitor.load(models_dir, MONITOR_NAME)
+
+
+def monitor_evidence(model: RGBXDetector, dataset, novel: list[str] | None = None, split: str = "test",
+                     per_scene_cap: int = 300, seed: int = 0) -> dict:
+    """AUROC / FPR@95TPR of every novelty score: fitted on the known scenes' train split, scored
+    on ``split`` frames of known scenes vs frames of ``novel`` scenes (default: every scene of
+    the dataset the classifier does not know). Per novel scene and pooled over them."""
+    from adapt.novelty import compare_scores
+
+    known = list(model.scenes)
+    scenes_of = [inf.scene for inf in dataset.infos]
+    novel = [s for s in dataset.scenes if s not in known] if novel is None else list(novel)
+    if not novel:
+        raise ModelError("no novel scene to evaluate against: the classifier knows every scene of the dataset")
+    bad = [s for s in novel if s in known or s not in dataset.scenes]
+    if bad:
+        raise ModelError(f"scene {bad[0]!r} is not a novel scene of this dataset (known: {', '.join(known)}; "
+                         f"dataset: {', '.join(dataset.scenes)})")
+
+    def feats(idx):
+        return pooled_and_logits(model, prepare(dataset, _cap(idx, scenes_of, per_scene_cap, seed), model.image_size))
+
+    train = dataset.indices(set(known), "train") or dataset.indices(set(known))
+    test_known = dataset.indices(set(known), split)
+    if not test_known:
+        raise ModelError(f"dataset has no {split!r} frames of the known scenes")
+    tp, tl = feats(train)
+    ty = np.asarray([known.index(scenes_of[i]) for i in _cap(train, scenes_of, per_scene_cap, seed)])
+    kp, kl = feats(test_known)
+    out: dict = {"known": known, "split": split, "per_scene": {}}
+    pooled_p, pooled_l = [], []
+    for s in novel:
+        idx = dataset.indices({s}, split) or dataset.indices({s})
+        p, lg = feats(idx)
+        pooled_p.append(p)
+        pooled_l.append(lg)
+        out["per_scene"][s] = compare_scores(train_logits=tl, train_features=tp, train_labels=ty, known_logits=kl,
+                                             known_features=kp, novel_logits=lg, novel_features=p)
+    out["all"] = compare_scores(train_logits=tl, train_features=tp, train_labels=ty, known_logits=kl,
+                                known_features=kp, novel_logits=np.concatenate(pooled_l),
+                                novel_features=np.concatenate(pooled_p))
+    return out

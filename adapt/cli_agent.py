@@ -1,8 +1,185 @@
-"""CLI commands for the agent part (placeholder until its issue lands)."""
+"""CLI of the agent: `rgbx drive`, `rgbx worker`, `rgbx monitor fit|eval`, `rgbx demo`.
+
+Everything that can be checked before the store is touched (models, monitor, drive spec or
+source folder) is opened first, so a bad input changes nothing on disk. Progress goes to stderr;
+``--json`` prints one object on stdout.
+"""
 from __future__ import annotations
 
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
 import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from adapt.config import ADAPT_MODES, LABEL_SOURCES, AgentConfig, JobConfig
+
+err = Console(stderr=True)
+monitor_app = typer.Typer(help="Fit the novelty monitor of a models directory, or compare scores.",
+                          no_args_is_help=True)
+
+
+def _emit(obj: dict, as_json: bool, text: str) -> None:
+    if as_json:
+        sys.stdout.write(json.dumps(obj, default=str) + "\n")
+    else:
+        typer.echo(text)
+
+
+def _choice(value: str, allowed, what: str) -> str:
+    if value not in allowed:
+        raise typer.BadParameter(f"{what} must be one of {', '.join(allowed)} (got {value!r})")
+    return value
+
+
+def _log(line: str) -> None:
+    err.print(f"[dim]{line}[/dim]", highlight=False)
+
+
+# ------------------------------------------------------------------------------------- drive
+def drive(
+    models: Path = typer.Option(..., "--models", help="base models directory (rgbx train base)"),
+    agent: Path = typer.Option(..., "--agent", help="agent directory: replay store + bank (created if new)"),
+    drive_spec: Optional[Path] = typer.Option(None, "--drive", help="drive spec (JSON/YAML), rendered on the fly"),
+    source: Optional[Path] = typer.Option(None, "--source", help="folder of pairs in any dataset format, in frame order"),
+    labels: str = typer.Option("gt", "--labels", help="gt | pseudo | import | none: labels for adaptation jobs"),
+    adapt: str = typer.Option("inline", "--adapt", help="inline (run jobs here) | worker (enqueue only) | off"),
+    trigger_frames: Optional[int] = typer.Option(None, "--trigger-frames", help="buffered frames that start a job"),
+    min_confidence: Optional[float] = typer.Option(None, "--min-confidence", help="classifier confidence to use a scene set"),
+    max_frames: Optional[int] = typer.Option(None, "--max-frames", help="stop after this many frames"),
+    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+    as_json: bool = typer.Option(False, "--json", help="print the summary as one JSON object"),
+) -> None:
+    """Stream a drive or a folder through the agent: route, flag unknown scenes, buffer, adapt."""
+    from adapt.agent import Agent
+    from adapt.sources import open_source
+
+    _choice(labels, LABEL_SOURCES, "--labels")
+    _choice(adapt, ADAPT_MODES, "--adapt")
+    if (drive_spec is None) == (source is None):
+        raise typer.BadParameter("give exactly one of --drive SPEC or --source ROOT")
+    from detector.checkpoint import load_models
+
+    # validate models and source before the agent directory is created
+    class_names = load_models(models).class_names
+    src = open_source(drive_spec, source, classes=class_names)
+    cfg = None
+    if agent.exists() and (agent / "store.db").exists():
+        from memory.store import Store
+
+        with Store.open(agent, create=False) as st:
+            saved = st.meta_get("agent_config")
+        cfg = AgentConfig.from_dict(saved) if saved else None
+    cfg = cfg or AgentConfig()
+    cfg.job = JobConfig(**{**cfg.job.__dict__, "labels": labels})
+    if trigger_frames is not None:
+        cfg.trigger_frames = trigger_frames
+        cfg.min_frames = min(cfg.min_frames, trigger_frames)
+    if min_confidence is not None:
+        cfg.min_confidence = min_confidence
+    ag = Agent(models, agent, cfg, adapt=adapt, device=device, log=_log)
+    try:
+        with Progress(TextColumn("[bold]drive {task.fields[name]}"), BarColumn(), MofNCompleteColumn(),
+                      TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=err,
+                      disable=not err.is_terminal) as bar:
+            task = bar.add_task("drive", total=src.total, name=src.name, info="")
+            import time
+
+            t0 = time.perf_counter()
+            buffered = {"n": 0}
+
+            def on_frame(r) -> None:
+                if r.candidate is not None:
+                    buffered["n"] = ag.store.candidate(r.candidate).count
+                n = bar.tasks[0].completed + 1
+                fps = n / max(time.perf_counter() - t0, 1e-9)
+                bar.update(task, advance=1, info=f"{fps:5.1f} fps  scene {r.scene} ({r.confidence:.2f})  "
+                                                 f"{r.state}  set {r.set_name}  buffered {buffered['n']}")
+
+            summary = ag.run(src, on_frame=on_frame, max_frames=max_frames)
+    finally:
+        ag.close()
+    jobs = ", ".join(f"{j['id']}:{j['status']}" for j in summary["jobs"]) or "none"
+    text = (f"{summary['frames']} frames in {summary['seconds']:.1f} s ({summary['fps']} fps); "
+            f"{summary['flagged']} flagged unknown; candidates {len(summary['candidates'])}; jobs {jobs}\n"
+            f"bank: {', '.join(summary['bank'])}\nclassifier scenes: {', '.join(summary['scenes'])}")
+    _emit(summary, as_json, text)
+
+
+# ------------------------------------------------------------------------------------ worker
+def worker(
+    agent: Path = typer.Argument(..., help="agent directory whose job queue to serve"),
+    models: Optional[Path] = typer.Option(None, "--models", help="models directory (default: the one the agent uses)"),
+    once: bool = typer.Option(False, "--once", help="exit when the queue is empty"),
+    poll: float = typer.Option(2.0, "--poll", help="seconds between queue checks"),
+    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Serve an agent's adaptation jobs in this process (the agent keeps driving)."""
+    from adapt.worker import work
+
+    ran = work(agent, models, device, once=once, poll_s=poll, log=_log)
+    _emit({"jobs": ran}, as_json, "\n".join(f"job {r['id']}: {r['status']}" for r in ran) or "no jobs")
+
+
+# ----------------------------------------------------------------------------------- monitor
+@monitor_app.command("fit")
+def monitor_fit(
+    models: Path = typer.Option(..., "--models", help="models directory to add the monitor to"),
+    data: Path = typer.Option(..., "--data", help="dataset with train/val splits of the known scenes"),
+    score: str = typer.Option("msp", "--score", help="msp | energy | mahalanobis | knn"),
+    tpr: float = typer.Option(0.95, "--tpr", help="fraction of known validation frames accepted"),
+    device: str = typer.Option("auto", "--device"),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Fit and calibrate the novelty monitor; writes monitor.json and replay.safetensors."""
+    from adapt.basefit import fit_base_monitor
+    from adapt.novelty import MonitorConfig
+    from detector.checkpoint import load_models
+    from detector.model import resolve_device
+    from scenarios.readers import open_dataset
+
+    try:
+        cfg = MonitorConfig(score=score, tpr=tpr)
+    except ValueError as e:
+        raise typer.BadParameter(str(e))
+    model = load_models(models, resolve_device(device))
+    ds = open_dataset(data, classes=model.class_names)
+    res = fit_base_monitor(model, models, ds, cfg)
+    _emit(res, as_json, f"monitor {res['score']}: threshold {res['threshold']:.4g} "
+                        f"(TPR {res['tpr_achieved']:.3f} on {res['val_frames']} validation frames)")
+
+
+@monitor_app.command("eval")
+def monitor_eval(
+    models: Path = typer.Option(..., "--models", help="models directory"),
+    data: Path = typer.Option(..., "--data", help="dataset holding known and novel scenes"),
+    novel: Optional[str] = typer.Option(None, "--novel", help="comma list of novel scenes (default: all unknown)"),
+    split: str = typer.Option("test", "--split", help="split of the frames scored"),
+    device: str = typer.Option("auto", "--device"),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """AUROC and FPR@95TPR of every novelty score (msp, energy, mahalanobis, knn)."""
+    from adapt.basefit import monitor_evidence
+    from detector.checkpoint import load_models
+    from detector.model import resolve_device
+    from scenarios.readers import open_dataset
+
+    model = load_models(models, resolve_device(device))
+    ds = open_dataset(data, classes=model.class_names)
+    res = monitor_evidence(model, ds, novel.split(",") if novel else None, split)
+    lines = [f"known: {', '.join(res['known'])}   ({res['split']} split)", f"{'novel':<10} {'score':<12} auroc  fpr95"]
+    for scene, table in list(res["per_scene"].items()) + [("all", res["all"])]:
+        for name, m in table.items():
+            lines.append(f"{scene:<10} {name:<12} {m['auroc']:.3f}  {m['fpr95']:.3f}")
+    _emit(res, as_json, "\n".join(lines))
 
 
 def register(app: typer.Typer) -> None:
     """Add this part's commands to the `rgbx` app."""
+    app.command("drive")(drive)
+    app.command("worker")(worker)
+    app.add_typer(monitor_app, name="monitor")
