@@ -158,6 +158,8 @@ class Store:
         if version > SCHEMA_VERSION:
             raise StoreError(f"{db_path}: store schema version {version} is newer than this "
                              f"rgbx supports ({SCHEMA_VERSION}); upgrade rgbx")
+        if version == 0 and db_path.is_file() and not create:
+            raise StoreError(f"{db_path}: not a store (empty database)")
         if readonly:
             if version == 0:
                 raise StoreError(f"{db_path}: not a store (empty database)")

@@ -337,3 +337,42 @@ def test_processes_creating_one_store_at_once(tmp_path):
     assert sorted(int(r[0]) for r in results) == [1, 2, 3]
     with Store.open(root, readonly=True) as s:
         assert s.integrity_check() == "ok" and len(s.jobs()) == 3
+
+
+CLAIMER = """
+import os, sys, time
+from memory import Store
+s = Store.open(sys.argv[1], create=False)
+print("ready", flush=True)
+while not os.path.exists(sys.argv[3]):  # start together, so the claims really race
+    time.sleep(0.005)
+got = []
+while True:
+    j = s.claim(sys.argv[2])
+    if j is None:
+        break
+    s.finish(j.id, "done", owner=sys.argv[2])
+    got.append(j.id)
+print(" ".join(map(str, got)))
+"""
+
+
+def test_two_workers_never_claim_the_same_job(tmp_path):
+    root = tmp_path / "agent"
+    n = 150
+    with Store.open(root) as s:
+        for k in range(n):
+            s.enqueue("adapt", None, {"k": k})
+    go = tmp_path / "go"
+    procs = [child(CLAIMER, root, f"w{k}", go) for k in range(3)]
+    for p in procs:
+        assert p.stdout.readline().strip() == "ready", p.stderr.read()
+    go.touch()
+    results = [p.communicate(timeout=60) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [r[1] for r in results]
+    claimed = [[int(v) for v in r[0].split()] for r in results]
+    flat = [j for c in claimed for j in c]
+    assert sorted(flat) == list(range(1, n + 1))  # each job exactly once
+    assert sum(1 for c in claimed if c) >= 2  # the workers did compete
+    with Store.open(root, readonly=True) as s:
+        assert all(j.attempts == 1 and j.status == "done" for j in s.jobs())
