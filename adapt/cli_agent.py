@@ -178,8 +178,35 @@ def monitor_eval(
     _emit(res, as_json, "\n".join(lines))
 
 
+# -------------------------------------------------------------------------------------- demo
+def demo(
+    work: Path = typer.Option(Path("rgbx-demo"), "--work", help="folder for the world, models and agent (reused)"),
+    plan: str = typer.Option("demo", "--plan", help="demo (CPU default) | tiny (a quick smoke run)"),
+    hidden: str = typer.Option("fog", "--hidden", help="the scene held out of training and driven into"),
+    labels: str = typer.Option("gt", "--labels", help="gt | pseudo: labels of the adaptation job"),
+    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+    as_json: bool = typer.Option(False, "--json", help="end with one JSON object on stdout"),
+) -> None:
+    """The whole loop on the embedded synthetic world: train, drive into an unseen scene, adapt."""
+    from adapt.demo import run_demo
+
+    _choice(labels, ("gt", "pseudo"), "--labels")
+    res = run_demo(work, plan, hidden, labels, device, log=_log)
+    m = res["map50_hidden"]
+    job = res["job"] or {}
+    text = "\n".join([
+        f"held-out scene: {res['hidden']} ({res['test_frames']} test frames, plan {res['plan']}, labels {res['labels']})",
+        f"mAP@0.5 on {res['hidden']}: before {m['before']:.3f} (fallback set 'agnostic'; classifier-routed "
+        f"{m['before_adaptive']:.3f}) -> after {m['after']:.3f}",
+        f"adaptation job: {job.get('status', 'none')}   bank: {', '.join(res['bank'])}",
+        "seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in res["seconds"].items()),
+    ])
+    _emit(res, as_json, text)
+
+
 def register(app: typer.Typer) -> None:
     """Add this part's commands to the `rgbx` app."""
     app.command("drive")(drive)
     app.command("worker")(worker)
     app.add_typer(monitor_app, name="monitor")
+    app.command("demo")(demo)

@@ -1,0 +1,65 @@
+"""`rgbx demo`: the whole loop on the synthetic world, from nothing.
+
+Render a world, train the base stack with one scene held out (kept in the work folder, so a
+second run skips training), drive into the held-out scene, flag it, buffer it, adapt a new
+fusion set into the bank, and score the held-out scene's test frames before and after.
+"""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Callable
+
+from adapt.agent import Agent
+from adapt.config import AgentConfig, JobConfig
+from adapt.experiment import Stages, adapted_model, ensure_base, ensure_world
+from adapt.sources import spec_source
+from detector.checkpoint import load_models
+from detector.evaluate import evaluate
+from detector.model import resolve_device
+from scenarios.loso import get_plan
+
+Log = Callable[[str], None]
+
+
+def run_demo(work: Path, plan_name: str = "demo", hidden: str = "fog", labels: str = "gt", device: str = "auto",
+             log: Log | None = None, progress=None, on_frame=None) -> dict:
+    log = log or (lambda line: None)
+    plan = get_plan(plan_name)
+    plan.check_hidden(hidden)
+    work = Path(work)
+    st = Stages(log)
+    with st.stage("render world"):
+        ds = ensure_world(work / "world", plan.scenes, plan.per_scene, plan.size, plan.modality, plan.seed,
+                          plan.splits, progress)
+    with st.stage("train base stack (cached after the first run)"):
+        models = ensure_base(ds, work / f"models-without-{hidden}", plan.preset, exclude=hidden, device=device,
+                             progress=progress, stage=lambda name, what: log(f"  {name}: {what}"))
+    agent_dir = work / f"agent-{labels}"
+    if agent_dir.exists():
+        shutil.rmtree(agent_dir)  # every demo drives a fresh agent over the same base
+    cfg = AgentConfig(job=JobConfig(labels=labels, seed=plan.seed))
+    with st.stage("drive, flag, buffer, adapt"):
+        agent = Agent(models, agent_dir, cfg, adapt="inline", device=device, log=log)
+        try:
+            summary = agent.run(spec_source(plan.drive(hidden)), on_frame=on_frame)
+        finally:
+            agent.close()
+    test = ds.indices({hidden}, "test")
+    with st.stage("evaluate held-out scene"):
+        base = load_models(models, resolve_device(device))
+        before = evaluate(base, ds, ["agnostic", "adaptive"], indices=test, min_confidence=cfg.min_confidence)
+        after = evaluate(adapted_model(models, agent_dir, device), ds, ["adaptive"], indices=test,
+                         min_confidence=cfg.min_confidence)
+    job = summary["jobs"][-1] if summary["jobs"] else None
+    return {
+        "hidden": hidden, "plan": plan.name, "preset": plan.preset, "labels": labels,
+        "map50_hidden": {"before": before["map50"]["agnostic"]["all"],
+                         "before_adaptive": before["map50"]["adaptive"]["all"],
+                         "after": after["map50"]["adaptive"]["all"],
+                         "ci95_before": before["ci95_map50"]["agnostic"]["all"],
+                         "ci95_after": after["ci95_map50"]["adaptive"]["all"]},
+        "routing_after": after["routing"]["adaptive"], "test_frames": len(test),
+        "job": job, "bank": summary["bank"], "drive": {k: summary[k] for k in ("frames", "flagged", "fps")},
+        "candidates": summary["candidates"], "seconds": st.seconds, "work": str(work),
+    }

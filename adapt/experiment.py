@@ -1,0 +1,99 @@
+"""Stages shared by `rgbx demo` and `rgbx loso`: render the world, train a base stack (with its
+novelty monitor), drive an agent, rebuild the adapted model. Every stage leaves its result on
+disk and is skipped when that result is already there, so an interrupted run resumes."""
+from __future__ import annotations
+
+import json
+import shutil
+import time as _time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Callable, Iterator
+
+from adapt.bankfiles import BankSync
+from adapt.basefit import fit_base_monitor, load_base_monitor
+from adapt.novelty import MonitorConfig
+from detector.checkpoint import load_models
+from detector.model import RGBXDetector, resolve_device
+from detector.train_base import train_base
+from memory.store import Store
+from scenarios.paired import PairedDataset
+from scenarios.world import render_dataset
+
+Log = Callable[[str], None]
+Progress = Callable[[int, int, str], None]
+
+# Default novelty score: chosen from `rgbx monitor eval` evidence (README, "Novelty score").
+DEFAULT_SCORE = "msp"
+
+
+class Stages:
+    """Times named stages and reports them as they start and end."""
+
+    def __init__(self, log: Log | None = None):
+        self.log = log or (lambda line: None)
+        self.seconds: dict[str, float] = {}
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        self.log(f"[{name}] ...")
+        t0 = _time.perf_counter()
+        yield
+        self.seconds[name] = round(_time.perf_counter() - t0, 2)
+        self.log(f"[{name}] done in {self.seconds[name]:.1f} s")
+
+
+def ensure_world(root: Path, scenes, per_scene: int, size: int, modality: str, seed: int, splits: dict,
+                 progress: Progress | None = None) -> PairedDataset:
+    """The rendered stills (train/val/test of every scene), rendered once."""
+    root = Path(root)
+    if not (root / "annotations.json").is_file():
+        render_dataset(root, list(scenes), per_scene, size=size, modality=modality, seed=seed, splits=splits,
+                       progress=progress, force=True)
+    return PairedDataset(root)
+
+
+def ensure_base(ds, out: Path, preset: str, exclude: str | None = None, score: str = DEFAULT_SCORE,
+                branches_from: Path | None = None, device: str = "auto", progress: Progress | None = None,
+                stage: Callable[[str, str], None] | None = None) -> Path:
+    """A trained base stack with its monitor at ``out`` (trained unless already complete).
+
+    ``branches_from``: reuse the two single-modal detectors of another base run (the paper
+    protocol: detectors saw every scene, fusion sets and classifier did not)."""
+    out = Path(out)
+    if (out / "model.json").is_file() and (out / "monitor.json").is_file():
+        return out
+    if branches_from is not None:
+        src, dst = Path(branches_from) / "stages", out / "stages"
+        dst.mkdir(parents=True, exist_ok=True)
+        for name in ("rgb.safetensors", "rgb.json", "x.safetensors", "x.json"):
+            if not (dst / name).exists():
+                shutil.copyfile(src / name, dst / name)
+    if not (out / "model.json").is_file():
+        train_base(ds, out, preset=preset, exclude_scene=exclude, device=device, progress=progress, stage=stage)
+    model = load_models(out, resolve_device(device))
+    fit_base_monitor(model, out, ds, MonitorConfig(score=score))
+    return out
+
+
+def adapted_model(models_dir: Path, agent_dir: Path, device: str = "auto") -> RGBXDetector:
+    """The base model plus every active set and the newest grown classifier in the agent's bank."""
+    model = load_models(models_dir, resolve_device(device))
+    sync = BankSync(model, load_base_monitor(models_dir))
+    with Store.open(agent_dir, create=False, readonly=True) as store:
+        sync.sync(store, force=True)
+    model.eval()
+    return model
+
+
+def cached_json(path: Path, compute: Callable[[], dict]) -> dict:
+    """A stage result: read it when present, else compute and write it atomically."""
+    path = Path(path)
+    if path.is_file():
+        return json.loads(path.read_text())
+    result = compute()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(result, indent=1, default=str))
+    tmp.replace(path)
+    return result

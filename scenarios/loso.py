@@ -1,0 +1,84 @@
+"""Leave-one-scene-out experiment definitions: which scenes, which is hidden, how much data, which
+seeds. Data only; ``adapt.loso`` runs them.
+
+Stills (train/val/test) and the drive are rendered from different seeds, so the frames the agent
+adapts on are never the frames it is tested on.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+
+from scenarios.drive import DriveSpec
+from scenarios.errors import DataError
+from scenarios.scenes import scene_names
+
+PROTOCOLS = {
+    "deploy": "the hidden scene is hidden from everything: both detectors, fusion sets, classifier",
+    "paper": "the hidden scene is hidden from the fusion sets and the classifier only (detectors see it), as in "
+             "the paper's unknown-scenes table",
+}
+DRIVE_SEED_OFFSET = 7919  # drives never share seeds with the stills
+
+
+@dataclass(frozen=True)
+class LosoPlan:
+    """Sizes and seeds of one leave-one-scene-out study (one run per hidden scene)."""
+
+    name: str
+    preset: str  # detector preset (detector.config.PRESETS)
+    scenes: tuple[str, ...] = ("day", "night", "overcast", "fog", "snow")
+    per_scene: int = 200  # stills per scene, split below
+    splits: dict = field(default_factory=lambda: {"train": 0.7, "val": 0.15, "test": 0.15})
+    size: int = 128
+    modality: str = "thermal"
+    seed: int = 0
+    known_frames: int = 60  # frames per known segment of the drive
+    hidden_frames: int = 200  # frames of the hidden segment
+    protocol: str = "deploy"
+    seeds: int = 1  # seeds of the adaptation arm (reported beside every figure)
+
+    def __post_init__(self) -> None:
+        unknown = [s for s in self.scenes if s not in scene_names()]
+        if unknown:
+            raise DataError(f"LOSO plan {self.name!r}: unknown scene {unknown[0]!r} (known: {', '.join(scene_names())})")
+        if self.protocol not in PROTOCOLS:
+            raise DataError(f"LOSO protocol {self.protocol!r} unknown (choose from {', '.join(PROTOCOLS)})")
+
+    def check_hidden(self, hidden: str) -> str:
+        if hidden not in self.scenes:
+            raise DataError(f"hidden scene {hidden!r} is not one of this plan's scenes ({', '.join(self.scenes)})")
+        return hidden
+
+    def known(self, hidden: str) -> list[str]:
+        return [s for s in self.scenes if s != hidden]
+
+    def drive(self, hidden: str) -> DriveSpec:
+        """Two known scenes, then the hidden one, then back to the first known scene."""
+        k = self.known(self.check_hidden(hidden))
+        segs = [(k[0], self.known_frames), (k[1 % len(k)], self.known_frames), (hidden, self.hidden_frames),
+                (k[0], self.known_frames // 2)]
+        return DriveSpec.from_dict({
+            "name": f"loso-{hidden}", "seed": self.seed + DRIVE_SEED_OFFSET, "size": self.size,
+            "modality": self.modality, "segments": [{"scene": s, "frames": n} for s, n in segs]},
+            f"LOSO drive for {hidden!r}")
+
+    def with_(self, **changes) -> "LosoPlan":
+        return replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PLANS: dict[str, LosoPlan] = {
+    # Inside the test suite: small, seeded, a few minutes on 2 cores.
+    "tiny": LosoPlan("tiny", "tiny", scenes=("day", "night", "fog", "snow"), per_scene=150, known_frames=40,
+                     hidden_frames=160, protocol="paper"),
+    # The committed full run (docs/results/loso.md).
+    "demo": LosoPlan("demo", "demo", per_scene=300, known_frames=60, hidden_frames=220),
+}
+
+
+def get_plan(name: str) -> LosoPlan:
+    if name not in PLANS:
+        raise DataError(f"unknown LOSO plan {name!r} (known: {', '.join(PLANS)})")
+    return PLANS[name]
