@@ -351,6 +351,7 @@ while True:
     j = s.claim(sys.argv[2])
     if j is None:
         break
+    time.sleep(0.003)  # a little work while holding the job
     s.finish(j.id, "done", owner=sys.argv[2])
     got.append(j.id)
 print(" ".join(map(str, got)))
