@@ -61,6 +61,8 @@ def get(conn: sqlite3.Connection, job_id: int) -> Job:
 
 
 def all_(conn: sqlite3.Connection, status: str | None = None) -> list[Job]:
+    if status is not None and status not in STATUSES:
+        raise StoreError(f"job status {status!r}: expected one of {', '.join(STATUSES)}")
     if status is None:
         rows = conn.execute(f"SELECT {_COLS} FROM jobs ORDER BY id").fetchall()
     else:

@@ -296,3 +296,16 @@ def test_background_logger_commits_in_order_and_reports_errors(store):
     with pytest.raises(StoreError):
         lg.close()
     assert store.frame_count() == 6
+
+
+def test_bank_version_seen_by_another_connection(store):
+    other = Store.open(store.root, readonly=True)
+    try:
+        v = other.bank_version()
+        store.register_set("fog", store.save_set_file(b"w", "fog"))
+        assert other.bank_version() == v + 1  # the agent's poll sees the worker's commit
+        assert [e.name for e in other.active_sets()] == ["fog"]
+    finally:
+        other.close()
+    with pytest.raises(StoreError, match="expected one of"):
+        store.jobs("bogus")
