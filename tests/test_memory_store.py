@@ -309,3 +309,13 @@ def test_bank_version_seen_by_another_connection(store):
         other.close()
     with pytest.raises(StoreError, match="expected one of"):
         store.jobs("bogus")
+
+
+def test_bench_command_reports_its_figures():
+    r = CliRunner().invoke(app, ["memory", "bench", "--frames", "6", "--size", "32",
+                                 "--paced", "3", "--frame-ms", "5", "--json"])
+    assert r.exit_code == 0, r.output
+    b = json.loads(r.stdout.strip().splitlines()[-1])
+    assert b["frames"] == 6 and b["blob_bytes_per_frame"] > 32 * 32  # 2 PNGs + features
+    assert b["ratio_to_inference"] == pytest.approx(b["ms_per_frame"] / 5, rel=1e-3, abs=1e-3)
+    assert b["frame_ms_assumed"] is False and b["background_paced_frames"] == 3
