@@ -272,8 +272,10 @@ def memory_bench(frames: int = typer.Option(200, help="Frames to log."),
                  paced: int = typer.Option(50, help="Frames for the background-logger run, "
                                                     "paced at --frame-ms by sleeping."),
                  as_json: bool = JSON) -> None:
-    """Frames logged per second with images and features, blob bytes per frame, and store time
-    per frame as a fraction of inference time (goal: at most 5 %)."""
+    """Frames/s logged with images and features, blob bytes per frame, store vs inference time.
+
+    The goal is store time <= 5 % of inference time per frame; --frame-ms defaults to an
+    assumed 100 ms, pass the detector's measured figure."""
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), console=err, transient=True) as bar:
         task = bar.add_task("logging", total=frames * 2 + min(frames, paced))
