@@ -184,7 +184,8 @@ class Agent:
         params = {"job": asdict(self.config.job), "fallback": self.config.fallback}
         groups = [cand_id]
         if split.n_conditions > 1:
-            self.store.candidate_close(cand_id, "split", {"conditions": split.n_conditions, "reason": split.reason})
+            # the store has no "split" status: the parent is closed and names its children
+            self.store.candidate_close(cand_id, "closed", {"split": split.n_conditions, "reason": split.reason})
             groups = []
             for k in range(split.n_conditions):
                 mine = [it for it, lab in zip(items, split.labels) if lab == k]

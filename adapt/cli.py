@@ -40,7 +40,9 @@ _register()
 def main(argv: list[str] | None = None) -> None:
     """Entry point: run the app, turning known input errors into one clear line."""
     try:
-        app(args=argv, standalone_mode=False)
+        rv = app(args=argv, standalone_mode=False)
+        if isinstance(rv, int) and rv != 0:  # typer.Exit(code) comes back as a return value here
+            sys.exit(rv)
     except click.exceptions.Exit as e:
         sys.exit(e.exit_code)
     except click.exceptions.Abort:

@@ -33,8 +33,10 @@ def anchor_labeler(model: RGBXDetector) -> AnchorLabeler:
 
 
 def label_targets(labeler: AnchorLabeler, target: dict[str, torch.Tensor], num_levels: int) -> dict[str, torch.Tensor]:
-    """Anchor labels of a batch in the keys DetBenchTrain reads when it has no labeler."""
-    cls_t, box_t, num_pos = labeler.batch_label_anchors(target["bbox"], target["cls"])
+    """Anchor labels of a batch in the keys DetBenchTrain reads when it has no labeler
+    (computed on the anchors' device, so a CUDA model labels on the GPU)."""
+    dev = labeler.anchors.boxes.device
+    cls_t, box_t, num_pos = labeler.batch_label_anchors(target["bbox"].to(dev), target["cls"].to(dev))
     out = {f"label_cls_{l}": cls_t[l] for l in range(num_levels)}
     out.update({f"label_bbox_{l}": box_t[l] for l in range(num_levels)})
     out["label_num_positives"] = num_pos
@@ -43,7 +45,7 @@ def label_targets(labeler: AnchorLabeler, target: dict[str, torch.Tensor], num_l
 
 class FeatureCache:
     """Cached frozen features of N samples. Keys (N leading): ``rgb_l``/``x_l`` (C, H_l, W_l)
-    fp16, ``pooled`` (D,) fp16, ``label_cls_l`` (H_l, W_l, A) int8, ``label_bbox_l``
+    fp16, ``pooled`` (D,) fp16, ``label_cls_l`` (H_l, W_l, A) int8 (int16 past 126 classes), ``label_bbox_l``
     (H_l, W_l, 4A) fp32, ``label_num_positives``, ``img_scale`` (original/input), ``orig_size``
     (w, h), ``image_id``; ragged ground truth in original pixels; scenes and class names."""
 
@@ -68,6 +70,7 @@ class FeatureCache:
         was = model.training
         model.eval()
         labeler = anchor_labeler(model)
+        cls_dtype = torch.int8 if model.config.x.num_classes < 127 else torch.int16
         parts: dict[str, list[np.ndarray]] = {}
         try:
             for start in range(0, len(ps), batch_size):
@@ -77,10 +80,10 @@ class FeatureCache:
                 for l in range(model.num_levels):
                     parts.setdefault(f"rgb_{l}", []).append(f.rgb[l].half().cpu().numpy())
                     parts.setdefault(f"x_{l}", []).append(f.x[l].half().cpu().numpy())
-                    parts.setdefault(f"label_cls_{l}", []).append(lab[f"label_cls_{l}"].to(torch.int8).numpy())
-                    parts.setdefault(f"label_bbox_{l}", []).append(lab[f"label_bbox_{l}"].float().numpy())
+                    parts.setdefault(f"label_cls_{l}", []).append(lab[f"label_cls_{l}"].to(cls_dtype).cpu().numpy())
+                    parts.setdefault(f"label_bbox_{l}", []).append(lab[f"label_bbox_{l}"].float().cpu().numpy())
                 parts.setdefault("pooled", []).append(f.pooled.half().cpu().numpy())
-                parts.setdefault("label_num_positives", []).append(lab["label_num_positives"].float().numpy())
+                parts.setdefault("label_num_positives", []).append(lab["label_num_positives"].float().cpu().numpy())
                 if progress is not None:
                     progress(min(len(ps), start + batch_size), len(ps), "cache")
         finally:

@@ -149,6 +149,15 @@ def test_rerun_resumes_from_cached_stages(base, synth):
         train_base(PairedDataset(synth), out, preset="tiny", max_epochs=3, device="cpu")
 
 
+def test_excluded_scene_is_absent_from_everything(synth, tmp_path):
+    out = tmp_path / "loso"
+    summary = train_base(PairedDataset(synth), out, preset="tiny", exclude_scene="fog", max_epochs=1, device="cpu")
+    model = load_models(out)
+    assert model.scenes == ["day", "night"] and "fog" not in model.sets
+    assert set(model.sets) == {"agnostic", "x-adapter", "day", "night"}
+    assert summary["settings"]["train_images"] == 48 and summary["settings"]["val_images"] == 16
+
+
 # ------------------------------------------------------------------------------ cache
 
 
@@ -165,6 +174,12 @@ def test_cached_fusion_training_matches_full_forward(base, synth):
         assert a == pytest.approx(b, rel=5e-3), name  # fp16 features, fp32 labels
     assert cached_loss(model, "agnostic", cache, idx).item() != pytest.approx(
         cached_loss(model, "x-adapter", cache, idx).item(), rel=1e-4)
+    # the x-adapter control never sees RGB: scrambling the cached RGB maps changes nothing for it
+    scrambled = FeatureCache.from_arrays([cache.arrays(i) for i in range(len(cache))])
+    for l in range(model.num_levels):
+        scrambled.data[f"rgb_{l}"] = np.random.default_rng(l).normal(size=scrambled.data[f"rgb_{l}"].shape).astype(np.float16)
+    assert cached_loss(model, "x-adapter", scrambled, idx).item() == cached_loss(model, "x-adapter", cache, idx).item()
+    assert cached_loss(model, "agnostic", scrambled, idx).item() != cached_loss(model, "agnostic", cache, idx).item()
     # items round-trip through plain arrays (the agent's store) and through npy files
     again = FeatureCache.from_arrays([cache.arrays(i) for i in range(len(cache))])
     assert cached_loss(model, "agnostic", again, idx).item() == cached_loss(model, "agnostic", cache, idx).item()
