@@ -13,6 +13,7 @@ from typing import Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from adapt.config import ADAPT_MODES, LABEL_SOURCES, AgentConfig, JobConfig
@@ -36,7 +37,7 @@ def _choice(value: str, allowed, what: str) -> str:
 
 
 def _log(line: str) -> None:
-    err.print(f"[dim]{line}[/dim]", highlight=False)
+    err.print(f"[dim]{escape(line)}[/dim]", highlight=False)
 
 
 # ------------------------------------------------------------------------------------- drive
