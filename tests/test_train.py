@@ -36,7 +36,7 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module", autouse=True)
 def _threads():
     old = torch.get_num_threads()
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)  # robust when the 2 cores are shared (OpenMP spinning under load)
     yield
     torch.set_num_threads(old)
 
