@@ -205,9 +205,34 @@ def demo(
     _emit(res, as_json, text)
 
 
+def agent_bench(
+    models: Path = typer.Option(..., "--models", help="base models directory"),
+    frames: int = typer.Option(100, "--frames", help="frames streamed for the loop benchmark"),
+    job_scene: Optional[str] = typer.Option(None, "--job-scene", help="also time one adaptation job on this scene"),
+    job_frames: int = typer.Option(200, "--job-frames", help="buffered frames of that job"),
+    device: str = typer.Option("auto", "--device"),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Agent loop frames/s vs bare adaptive inference on the same frames; adaptation job time by step."""
+    from adapt.bench import bench_job, bench_loop
+
+    res = {"loop": bench_loop(models, frames, device=device)}
+    if job_scene:
+        res["job"] = bench_job(models, job_scene, job_frames, device=device)
+    lp = res["loop"]
+    lines = [f"loop: agent {lp['agent_fps']} fps vs bare adaptive {lp['bare_fps']} fps on {lp['frames']} frames "
+             f"(overhead {100 * lp['overhead']:.1f} %)"]
+    if "job" in res:
+        j = res["job"]
+        lines.append(f"job on {j['frames']} {j['scene']} frames: {j['status']} in {j['wall_seconds']:.1f} s ("
+                     + ", ".join(f"{k} {v:.1f}" for k, v in j["steps"].items()) + ")")
+    _emit(res, as_json, "\n".join(lines))
+
+
 def register(app: typer.Typer) -> None:
     """Add this part's commands to the `rgbx` app."""
     app.command("drive")(drive)
     app.command("worker")(worker)
     app.add_typer(monitor_app, name="monitor")
     app.command("demo")(demo)
+    app.command("agent-bench")(agent_bench)

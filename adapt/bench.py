@@ -1,0 +1,83 @@
+"""Agent benchmarks (measure, never assert): loop overhead over bare adaptive inference on the
+same frames, and the wall time of one adaptation job split by step."""
+from __future__ import annotations
+
+import shutil
+import tempfile
+import time as _time
+from pathlib import Path
+
+import torch
+
+from adapt.agent import Agent
+from adapt.config import AgentConfig, JobConfig
+from detector.checkpoint import load_models
+from detector.data import prepare_samples, to_unit
+from detector.model import resolve_device
+from scenarios.drive import drive_from_segments, iter_drive
+
+
+def _frames(scene: str, n: int, size: int, seed: int):
+    return list(iter_drive(drive_from_segments(f"bench-{scene}", [(scene, n)], seed=seed, size=size)))
+
+
+def bench_loop(models: Path, frames: int = 100, scene: str | None = None, seed: int = 0, device: str = "auto") -> dict:
+    """Frames/s of the agent loop vs bare adaptive inference (batch 1) on the same frames."""
+    model = load_models(models, resolve_device(device))
+    model.eval()
+    scene = scene or model.scenes[0]
+    samples = _frames(scene, frames, model.image_size, seed)
+    ps = prepare_samples(samples, len(samples), model.image_size, model.class_names)
+    rgb, x = to_unit(ps.rgb).to(model.device), to_unit(ps.x).to(model.device)
+    with torch.no_grad():
+        model.predict(rgb[:1], x[:1], "adaptive")  # warm up
+    t0 = _time.perf_counter()
+    with torch.no_grad():
+        for i in range(len(samples)):
+            model.predict(rgb[i:i + 1], x[i:i + 1], "adaptive")
+    bare = _time.perf_counter() - t0
+    tmp = Path(tempfile.mkdtemp(prefix="rgbx-bench-"))
+    try:
+        agent = Agent(models, tmp / "agent", AgentConfig(), adapt="off", device=device)
+        agent.step(samples[0])
+        agent._new_stream()
+        t0 = _time.perf_counter()
+        for s in samples:
+            agent.step(s)
+        loop = _time.perf_counter() - t0
+        agent.close()
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return {"frames": len(samples), "scene": scene, "bare_fps": round(len(samples) / bare, 2),
+            "agent_fps": round(len(samples) / loop, 2), "overhead": round(loop / bare - 1.0, 4),
+            "bare_ms": round(1000 * bare / len(samples), 2), "agent_ms": round(1000 * loop / len(samples), 2)}
+
+
+def bench_job(models: Path, scene: str, frames: int = 200, seed: int = 0, device: str = "auto",
+              labels: str = "gt") -> dict:
+    """One adaptation job on ``frames`` buffered frames of ``scene`` (an unseen scene), timed per step."""
+    tmp = Path(tempfile.mkdtemp(prefix="rgbx-bench-"))
+    try:
+        cfg = AgentConfig(trigger_frames=frames, min_frames=min(60, frames), min_span_s=0.0,
+                          job=JobConfig(labels=labels, gate_margin=-1.0))
+        agent = Agent(models, tmp / "agent", cfg, adapt="off", device=device)
+        cand = agent.store.candidate_open(0.0, capacity=frames)
+        for s in _frames(scene, frames, agent.model.image_size, seed):
+            _probs, pooled, _st, set_name, det = agent._infer(s)
+            fid = agent.store.log_frame(s.drive, s.frame_index, s.time, None, None, 0.0, True, set_name,
+                                        rgb=s.rgb, x=s.x, features={"pooled": pooled},
+                                        detections={"boxes": det.boxes, "scores": det.scores, "classes": det.classes},
+                                        labels={"boxes": s.boxes, "labels": s.labels})
+            agent.store.candidate_add(cand, fid, s.time, pooled)
+        agent.store.candidate_close(cand, "queued")
+        agent.adapt = "inline"
+        jid = agent.store.enqueue("adapt", cand, {"job": cfg.job.__dict__, "fallback": cfg.fallback})
+        t0 = _time.perf_counter()
+        agent.run_job_inline(jid)
+        wall = _time.perf_counter() - t0
+        job = agent.store.job(jid)
+        agent.close()
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return {"frames": frames, "scene": scene, "labels": labels, "status": job.status, "wall_seconds": round(wall, 2),
+            "steps": (job.metrics or {}).get("seconds", {}), "error": job.error}
