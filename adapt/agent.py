@@ -199,6 +199,10 @@ class Agent:
                 self.store.candidate_close(cid, "closed", {"awaiting": "labels"})
                 self.log(f"candidate {cid}: {self.store.candidate(cid).count} frames buffered for labelling")
                 continue
+            if self.adapt == "off":  # monitor only: keep the buffer, never queue training
+                self.store.candidate_close(cid, "closed", {"awaiting": "adapt off"})
+                self.log(f"candidate {cid}: {self.store.candidate(cid).count} frames buffered (adaptation off)")
+                continue
             self.store.candidate_close(cid, "queued")
             jid = self.store.enqueue(JOB_KIND, cid, params)
             jobs.append(jid)

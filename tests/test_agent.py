@@ -1,0 +1,208 @@
+"""The driving agent: hysteresis at stream level, routing while unknown, buffering, job enqueue,
+inline adaptation and hot reload of sets written by another process."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import adapt.job
+from adapt.agent import JOB_KIND, Agent
+from adapt.bankfiles import SET_KIND
+from conftest import DRIVE_SEGMENTS, SIZE, agent_config
+from memory.store import Store
+from scenarios.world import render_sample
+
+REPO = Path(__file__).resolve().parents[1]
+FOG = range(DRIVE_SEGMENTS[0][1], DRIVE_SEGMENTS[0][1] + DRIVE_SEGMENTS[1][1])  # frame indices 30..69
+
+
+def test_one_long_unknown_segment_opens_one_candidate_and_one_job(queued_agent):
+    res, summary = queued_agent.results, queued_agent.summary
+    assert summary["frames"] == len(res) == sum(n for _, n in DRIVE_SEGMENTS)
+    events = [(r.index, r.event) for r in res if r.event]
+    enters = [i for i, e in events if e == "enter"]
+    exits = [i for i, e in events if e == "exit"]
+    assert len(enters) == 1 and enters[0] in FOG, events
+    assert len(exits) == 1 and exits[0] > FOG[-1], events  # left after the fog ended (m frames under)
+    assert all(r.state == "known" for r in res[:FOG[0]])  # the first day segment never flags
+    # while unknown the fallback set detects, whatever the classifier says
+    assert all(r.set_name == "agnostic" for r in res if r.state == "unknown")
+    assert summary["flagged"] == sum(r.state == "unknown" for r in res) >= 30
+    assert len(summary["candidates"]) == 1 and summary["candidates"][0]["status"] == "queued"
+    assert [j["status"] for j in summary["jobs"]] == ["pending"]
+    assert summary["bank"] == ["agnostic", "x-adapter", "day", "night"]  # worker mode: nothing trained here
+    with Store.open(queued_agent.dir, create=False) as st:
+        cand = st.candidates()[0]
+        job = st.jobs()[0]
+        assert job.kind == JOB_KIND and job.candidate_id == cand.id
+        assert job.params["job"]["epochs"] == 1 and job.params["fallback"] == "agnostic"
+        assert cand.count >= 30 and cand.span >= 1.0
+        frames = st.frames([it.frame_id for it in st.candidate_frames(cand.id, with_features=False)])
+        assert {f.true_scene for f in frames} == {"fog"}  # buffered from the onset, inside the fog
+        assert all(f.rgb and f.x for f in frames)  # buffered frames keep their images
+        assert st.frame_count() == len(res)
+        assert st.active_sets() == []
+        assert st.meta_get("agent_config")["trigger_frames"] == 30  # saved for a restarted agent
+
+
+def test_isolated_odd_frames_open_no_candidate(agent_world, drive_frames, tmp_path):
+    ag = Agent(agent_world.models, tmp_path / "agent", agent_config(), adapt="inline", device="cpu")
+    odd = {8, 9, 20, 27}  # single fog stills (and one pair) spliced into a day drive
+    over = []
+    try:
+        for k, s in enumerate(drive_frames[:30]):
+            if k in odd:
+                f = render_sample("fog", 100 + k, size=SIZE, classes=agent_world.class_names)
+                f.drive, f.frame_index, f.time = s.drive, s.frame_index, s.time
+                s = f
+            r = ag.step(s)
+            assert r.state == "known" and r.event is None and r.candidate is None, (k, r)
+            over.append(r.novelty > ag.monitor.threshold_)
+        assert odd <= {k for k, o in enumerate(over) if o}  # each odd frame was over threshold on its own
+        assert ag.store.candidates() == [] and ag.store.jobs() == []
+        assert ag.store.frame_count() == 30
+    finally:
+        ag.close()
+
+
+def test_adapt_off_buffers_but_queues_nothing(agent_world, drive_frames, tmp_path):
+    ag = Agent(agent_world.models, tmp_path / "agent", agent_config(), adapt="off", device="cpu")
+    try:
+        for s in drive_frames[25:70]:
+            ag.step(s)
+        (cand,) = ag.store.candidates()
+        assert cand.status == "closed" and cand.info.get("awaiting") == "adapt off" and cand.count >= 30
+        assert ag.store.jobs() == []
+    finally:
+        ag.close()
+
+
+def test_labels_none_closes_the_candidate_awaiting_labels(agent_world, drive_frames, tmp_path):
+    ag = Agent(agent_world.models, tmp_path / "agent", agent_config(labels="none"), adapt="inline", device="cpu")
+    try:
+        for s in drive_frames[25:70]:
+            ag.step(s)
+        (cand,) = ag.store.candidates()
+        assert cand.status == "closed" and cand.info == {"awaiting": "labels"}
+        assert ag.store.jobs() == [] and ag.store.active_sets() == []
+        assert list(ag.model.sets) == ["agnostic", "x-adapter", "day", "night"]
+    finally:
+        ag.close()
+
+
+def test_inline_crash_leaves_the_running_model_and_bank_alone(agent_world, agent_copy, drive_frames, monkeypatch):
+    def boom(step):
+        if step == "register":
+            raise RuntimeError("injected before register")
+
+    monkeypatch.setattr(adapt.job, "BEFORE_STEP", boom)
+    ag = Agent(agent_world.models, agent_copy, None, adapt="inline", device="cpu")
+    try:
+        (job,) = ag.store.jobs()
+        ag.run_job_inline(job.id)
+        job = ag.store.job(job.id)
+        assert job.status == "failed" and "injected before register" in job.error
+        assert ag.store.active_sets() == [] and ag.store.bank_version() == 0
+        assert list(ag.model.sets) == ["agnostic", "x-adapter", "day", "night"]
+        assert list(ag.model.scenes) == ["day", "night"]  # the job grew a copy, not the driving model
+        r = ag.step(drive_frames[0])  # and the agent drives on
+        assert r.set_name in ag.model.sets
+    finally:
+        ag.close()
+
+
+# Another process registers a bank entry the way a job's last step does: the files are copied
+# into the bank folder and ONE registry row names the set file, the grown classifier and the
+# monitor (with hashes). The script imports only the store (no torch), so the test stays fast.
+REGISTER = """
+import hashlib, shutil, sys
+from pathlib import Path
+from memory.store import Store
+
+agent, src = Path(sys.argv[1]), Path(sys.argv[2])
+sha = lambda p: hashlib.sha256(p.read_bytes()).hexdigest()
+with Store.open(agent, create=False) as st:
+    dest = st.bank_dir / "fog-ext"
+    dest.mkdir(parents=True)
+    for f in src.iterdir():
+        shutil.copyfile(f, dest / f.name)
+    rel = lambda p: str(p.relative_to(st.root))
+    st.register_set("fog", dest / "set.safetensors", kind="fusion", scene="fog", parent="day", metrics={
+        "classifier_file": rel(dest / "classifier.safetensors"), "classifier_sha256": sha(dest / "classifier.safetensors"),
+        "monitor_file": rel(dest / "monitor.json"), "monitor_sha256": sha(dest / "monitor.json")})
+"""
+
+
+def _entry_files(agent_world, ag, out: Path) -> Path:
+    """A set file, a classifier grown by scene "fog" and a monitor that counts fog as known."""
+    import copy
+    import shutil
+
+    from adapt.bankfiles import save_classifier
+    from adapt.novelty import NoveltyMonitor
+
+    out.mkdir()
+    for ext in ("safetensors", "json"):  # a set file and its sidecar
+        shutil.copyfile(agent_world.models / "sets" / f"day.{ext}", out / f"set.{ext}")
+    clf = copy.deepcopy(ag.model.classifier)
+    clf.grow("fog")
+    save_classifier(clf, out / "classifier.safetensors")
+    mon = NoveltyMonitor.load(agent_world.models, "monitor")
+    mon.info["scenes"] = ["day", "night", "fog"]
+    mon.save(out, "monitor")
+    return out
+
+
+def test_hot_reload_of_a_set_registered_by_another_process(agent_world, drive_frames, tmp_path):
+    ag = Agent(agent_world.models, tmp_path / "agent", agent_config(), adapt="worker", device="cpu")
+    try:
+        before = ag.monitor
+        ag.step(drive_frames[0])
+        src = _entry_files(agent_world, ag, tmp_path / "entry")
+        assert "fog" not in ag.model.sets
+        p = subprocess.run([sys.executable, "-c", REGISTER, str(tmp_path / "agent"), str(src)], cwd=REPO,
+                           env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=120)
+        assert p.returncode == 0, p.stderr
+        r = ag.step(drive_frames[1])  # the next frame: the bank is reloaded before it is processed
+        assert "fog" in ag.model.sets and ag.model.scenes == ["day", "night", "fog"]
+        assert ag.monitor is not before and ag.monitor.info["scenes"] == ["day", "night", "fog"]
+        assert sorted(ag.store.frame(r.frame_id).probs) == ["day", "fog", "night"]  # the grown classifier ran
+        (entry,) = ag.store.active_sets(SET_KIND)
+        assert ag.bank.state.sets == {"fog": entry.ref} and ag.bank.state.classifier_ref == entry.ref
+        # a retire in the store is picked up the same way: the set leaves the running model
+        ag.store.set_status("fog", None, "retired")
+        ag.step(drive_frames[2])
+        assert "fog" not in ag.model.sets and ag.model.scenes == ["day", "night"]
+        assert ag.monitor is before
+    finally:
+        ag.close()
+
+
+def test_inline_job_adapts_and_reloads(agent_world, drive_frames, tmp_path):
+    ag = Agent(agent_world.models, tmp_path / "agent", agent_config(), adapt="inline", device="cpu")
+    try:
+        jobs = []
+        for s in drive_frames[25:75]:
+            r = ag.step(s)
+            jobs += r.jobs
+        (jid,) = jobs
+        job = ag.store.job(jid)
+        assert job.status == "done", job.error
+        assert job.metrics["bank_entry"] == "new-1@1" and job.metrics["gate"]["accepted"]
+        assert set(job.metrics["seconds"]) == set(adapt.job.STEPS)
+        assert "new-1" in ag.model.sets and "new-1" in ag.model.scenes
+        probs = np.asarray(list(ag.store.frame(r.frame_id).probs.values()))
+        assert len(probs) == 3 and abs(probs.sum() - 1) < 5e-3  # stored rounded
+    finally:
+        ag.close()
+
+
+def test_bad_adapt_mode(agent_world, tmp_path):
+    with pytest.raises(ValueError, match="unknown adapt mode"):
+        Agent(agent_world.models, tmp_path / "agent", adapt="sometimes")
+    assert not (tmp_path / "agent").exists()
