@@ -55,11 +55,12 @@ def ensure_world(root: Path, scenes, per_scene: int, size: int, modality: str, s
 
 def ensure_base(ds, out: Path, preset: str, exclude: str | None = None, score: str = DEFAULT_SCORE,
                 branches_from: Path | None = None, device: str = "auto", progress: Progress | None = None,
-                stage: Callable[[str, str], None] | None = None) -> Path:
+                stage: Callable[[str, str], None] | None = None, max_epochs: int | None = None) -> Path:
     """A trained base stack with its monitor at ``out`` (trained unless already complete).
 
     ``branches_from``: reuse the two single-modal detectors of another base run (the paper
-    protocol: detectors saw every scene, fusion sets and classifier did not)."""
+    protocol: detectors saw every scene, fusion sets and classifier did not). ``max_epochs`` caps
+    the detector and fusion-set stages (small plans)."""
     out = Path(out)
     if (out / "model.json").is_file() and (out / "monitor.json").is_file():
         return out
@@ -70,7 +71,8 @@ def ensure_base(ds, out: Path, preset: str, exclude: str | None = None, score: s
             if not (dst / name).exists():
                 shutil.copyfile(src / name, dst / name)
     if not (out / "model.json").is_file():
-        train_base(ds, out, preset=preset, exclude_scene=exclude, device=device, progress=progress, stage=stage)
+        train_base(ds, out, preset=preset, exclude_scene=exclude, device=device, progress=progress, stage=stage,
+                   max_epochs=max_epochs)
     model = load_models(out, resolve_device(device))
     fit_base_monitor(model, out, ds, MonitorConfig(score=score))
     return out
@@ -92,8 +94,14 @@ def cached_json(path: Path, compute: Callable[[], dict]) -> dict:
     if path.is_file():
         return json.loads(path.read_text())
     result = compute()
+    write_json(path, result)
+    return result
+
+
+def write_json(path: Path, obj) -> None:
+    """JSON written atomically (temp file + rename), so a reader never sees half a file."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(result, indent=1, default=str))
+    tmp.write_text(json.dumps(obj, indent=1, default=str))
     tmp.replace(path)
-    return result

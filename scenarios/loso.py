@@ -36,6 +36,12 @@ class LosoPlan:
     hidden_frames: int = 200  # frames of the hidden segment
     protocol: str = "deploy"
     seeds: int = 1  # seeds of the adaptation arm (reported beside every figure)
+    max_epochs: int | None = None  # cap on detector and fusion-set epochs (None: the preset's)
+    # the agent's trigger (adapt.config.AgentConfig) and the job's epochs (None: the preset's)
+    trigger_frames: int = 150
+    min_frames: int = 60
+    min_span_s: float = 3.0
+    job_epochs: int | None = None
 
     def __post_init__(self) -> None:
         unknown = [s for s in self.scenes if s not in scene_names()]
