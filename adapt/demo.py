@@ -12,7 +12,7 @@ from typing import Callable
 
 from adapt.agent import Agent
 from adapt.config import AgentConfig, JobConfig
-from adapt.experiment import Stages, adapted_model, ensure_base, ensure_world
+from adapt.experiment import Stages, adapted_model, ensure_base, plan_world
 from adapt.sources import spec_source
 from detector.checkpoint import load_models
 from detector.evaluate import evaluate
@@ -30,8 +30,7 @@ def run_demo(work: Path, plan_name: str = "demo", hidden: str = "fog", labels: s
     work = Path(work)
     st = Stages(log)
     with st.stage("render world"):
-        ds = ensure_world(work / "world", plan.scenes, plan.per_scene, plan.size, plan.modality, plan.seed,
-                          plan.splits, progress)
+        ds = plan_world(plan, work / "world", progress)
     with st.stage("train base stack (cached after the first run)"):
         models = ensure_base(ds, work / f"models-without-{hidden}", plan.preset, exclude=hidden, device=device,
                              progress=progress, stage=lambda name, what: log(f"  {name}: {what}"))

@@ -53,6 +53,11 @@ def ensure_world(root: Path, scenes, per_scene: int, size: int, modality: str, s
     return PairedDataset(root)
 
 
+def plan_world(plan, root: Path, progress: Progress | None = None) -> PairedDataset:
+    """The stills of a LOSO plan (scenarios.loso.LosoPlan), rendered once."""
+    return ensure_world(root, plan.scenes, plan.per_scene, plan.size, plan.modality, plan.seed, plan.splits, progress)
+
+
 def ensure_base(ds, out: Path, preset: str, exclude: str | None = None, score: str = DEFAULT_SCORE,
                 branches_from: Path | None = None, device: str = "auto", progress: Progress | None = None,
                 stage: Callable[[str, str], None] | None = None, max_epochs: int | None = None) -> Path:

@@ -1,0 +1,76 @@
+"""CLI of the leave-one-scene-out study: `rgbx loso`.
+
+Plan, hidden scenes, label arms and protocol are checked before anything is written; progress
+and stage lines go to stderr, ``--json`` prints results.json's object on stdout.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+err = Console(stderr=True)
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def _log(line: str) -> None:
+    err.print(f"[dim]{escape(line)}[/dim]", highlight=False)
+
+
+def loso(
+    plan: str = typer.Option("tiny", "--plan", help="tiny (test-suite size) | demo (the committed full run)"),
+    hide: str = typer.Option("all", "--hide", help="hidden scene, comma list, or 'all' (one study per scene)"),
+    labels: str = typer.Option("gt", "--labels", help="gt | pseudo | both: label arms of the adaptation job"),
+    protocol: str = typer.Option(None, "--protocol", help="deploy | paper (default: the plan's)", show_default=False),
+    out: Path = typer.Option(..., "--out", help="report folder (reused: finished stages are skipped)"),
+    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+    as_json: bool = typer.Option(False, "--json", help="print results.json's object on stdout"),
+) -> None:
+    """Leave-one-scene-out: train without a scene, drive into it, adapt, and report before/after/oracle."""
+    from adapt.loso import resolve_hidden, resolve_labels, resolve_protocol, run_loso
+    from scenarios.errors import DataError
+    from scenarios.loso import get_plan
+
+    if device not in DEVICES:
+        raise DataError(f"--device {device!r} unknown (choose from {', '.join(DEVICES)})")
+    p = resolve_protocol(get_plan(plan), protocol)
+    hidden = resolve_hidden(p, hide)
+    arms = resolve_labels(labels)
+    if out.exists() and not out.is_dir():
+        raise DataError(f"--out {out}: exists and is not a folder")
+    with Progress(TextColumn("[bold]{task.fields[info]}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=err, disable=not err.is_terminal) as bar:
+        task = bar.add_task("loso", total=None, info="")
+
+        def progress(done: int, total: int, info: str) -> None:
+            bar.update(task, completed=done, total=total, info=info)
+
+        res = run_loso(p, hidden, arms, out, device=device, log=_log, progress=progress)
+    if as_json:
+        from adapt.loso import public
+
+        sys.stdout.write(json.dumps(public(res), default=str) + "\n")
+        return
+    lines = [f"LOSO plan {p.name}, {p.protocol} protocol; report: {out / 'report.md'}"]
+    for h, r in res["runs"].items():
+        m, a = r["map50_hidden"], r["map50_all"]
+        rec = "n/a" if r["recovery"] is None else f"{r['recovery']:.2f}"
+        lines.append(f"{h}: novelty AUROC {r['novelty']['auroc']:.3f} FPR95 {r['novelty']['fpr95']:.3f}; "
+                     f"mAP@0.5 on {h} agnostic {m['agnostic']:.3f} adaptive {m['adaptive']:.3f} -> after "
+                     f"{_f(m['after'])} (oracle {m['oracle']:.3f}, recovery {rec}); all scenes {a['adaptive']:.3f} -> "
+                     f"{_f(a['after'])}; job {r['job_status']}")
+    typer.echo("\n".join(lines))
+
+
+def _f(v) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
+def register(app: typer.Typer) -> None:
+    """Add `rgbx loso` to the app."""
+    app.command("loso")(loso)

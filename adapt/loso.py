@@ -1,0 +1,333 @@
+"""Leave-one-scene-out runner (`rgbx loso`): does the loop learn a scene it never saw?
+
+Per hidden scene H: a baseline base stack trained without H drives through a drive that enters
+H, flags it, buffers it and adapts a new fusion set; the adapted agent is then scored on the
+TEST split (stills rendered from other seeds than the drive) against the baseline and against an
+oracle stack trained with every scene. Every stage leaves a JSON file under ``out`` and is
+skipped when it is there, so an interrupted study resumes. Tables and figures: adapt.loso_report.
+"""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from adapt.agent import Agent
+from adapt.basefit import monitor_evidence
+from adapt.config import AgentConfig, JobConfig
+from adapt.experiment import (DEFAULT_SCORE, Stages, adapted_model, cached_json, ensure_base, plan_world,
+                              write_json)
+from adapt.sources import spec_source
+from detector.checkpoint import load_models
+from detector.data import make_batch, prepare
+from detector.evaluate import evaluate
+from detector.model import RGBXDetector, resolve_device
+from memory.store import Store
+from scenarios.errors import DataError
+from scenarios.loso import PROTOCOLS, LosoPlan
+
+Log = Callable[[str], None]
+Progress = Callable[[int, int, str], None]
+
+LABEL_ARMS = ("gt", "pseudo")
+BASE_MODES = ("rgb", "x", "x-adapter", "agnostic", "adaptive")  # the method rows of the paper's table
+RECOVERY_NULL = ("recovery is null when the oracle does not beat the baseline's agnostic set on the hidden scene "
+                 "(denominator <= 0): there is nothing to recover")
+
+
+# ----------------------------------------------------------------------------------- inputs
+def resolve_hidden(plan: LosoPlan, hide: str) -> list[str]:
+    """``all`` -> every scene of the plan; else a comma list of the plan's scenes."""
+    names = list(plan.scenes) if hide == "all" else [h.strip() for h in hide.split(",") if h.strip()]
+    if not names:
+        raise DataError("--hide needs a scene name or 'all'")
+    return [plan.check_hidden(h) for h in dict.fromkeys(names)]
+
+
+def resolve_labels(labels: str) -> list[str]:
+    arms = list(LABEL_ARMS) if labels == "both" else [labels]
+    bad = [a for a in arms if a not in LABEL_ARMS]
+    if bad:
+        raise DataError(f"--labels {bad[0]!r} unknown (choose from gt, pseudo, both)")
+    return arms
+
+
+def resolve_protocol(plan: LosoPlan, protocol: str | None) -> LosoPlan:
+    if protocol is None:
+        return plan
+    if protocol not in PROTOCOLS:
+        raise DataError(f"LOSO protocol {protocol!r} unknown (choose from {', '.join(PROTOCOLS)})")
+    return plan.with_(protocol=protocol)
+
+
+# ---------------------------------------------------------------------------------- helpers
+def _slim(res: dict) -> dict:
+    """The parts of an evaluate() result the report uses (drops per-class APs and COCO extras)."""
+    return {k: res[k] for k in ("modes", "scenes", "images", "map50", "ci95_map50", "routing", "classifier_top1",
+                                "min_confidence", "n_boot")}
+
+
+def _weighted_top1(ev: dict, scenes: list[str]) -> float | None:
+    """Classifier top-1 over the frames of ``scenes`` (per-scene values weighted by frame count)."""
+    have = [s for s in scenes if s in ev["classifier_top1"]]
+    n = sum(ev["images"][s] for s in have)
+    if not n:
+        return None
+    return round(sum(ev["classifier_top1"][s] * ev["images"][s] for s in have) / n, 4)
+
+
+def recovery(after: float | None, baseline: float | None, oracle: float | None) -> float | None:
+    """(after - baseline) / (oracle - baseline); None when undefined (see RECOVERY_NULL)."""
+    if after is None or baseline is None or oracle is None or oracle - baseline <= 0:
+        return None
+    return round((after - baseline) / (oracle - baseline), 4)
+
+
+@torch.no_grad()
+def mean_attention(model: RGBXDetector, ds, indices: list[int], set_name: str, batch_size: int = 16) -> list:
+    """Channel attention of ``set_name`` averaged over the frames ``indices``: (L, 2C) nested list
+    (columns [:C] RGB channels, [C:] X channels)."""
+    ps = prepare(ds, indices, model.image_size)
+    total, n = None, 0
+    for a in range(0, len(ps), batch_size):
+        b = make_batch(ps, range(a, min(len(ps), a + batch_size)))
+        feats = model.frozen_features(b.rgb.to(model.device), b.x.to(model.device))
+        att = model.channel_attention(feats, set_name)  # (L, B, 2C)
+        s = att.sum(axis=1)
+        total = s if total is None else total + s
+        n += att.shape[1]
+    return np.round(total / max(n, 1), 5).tolist()
+
+
+def segments_of(plan: LosoPlan, hidden: str) -> list[dict]:
+    """The drive's segments as frame ranges [start, end)."""
+    out, start = [], 0
+    for seg in plan.drive(hidden).segments:
+        out.append({"scene": seg.scene, "start": start, "end": start + seg.frames, "hidden": seg.scene == hidden})
+        start += seg.frames
+    return out
+
+
+def agent_config(plan: LosoPlan, labels: str) -> AgentConfig:
+    return AgentConfig(trigger_frames=plan.trigger_frames, min_frames=min(plan.min_frames, plan.trigger_frames),
+                       min_span_s=plan.min_span_s, job=JobConfig(labels=labels, seed=plan.seed, epochs=plan.job_epochs))
+
+
+# ------------------------------------------------------------------------------------ stages
+def drive_arm(plan: LosoPlan, hidden: str, models: Path, agent_dir: Path, labels: str, device: str,
+              log: Log) -> dict:
+    """Drive a fresh agent over the baseline through ``plan.drive(hidden)``, adapting inline;
+    returns the drive summary, the per-frame trace and the job's metrics."""
+    if agent_dir.exists():
+        shutil.rmtree(agent_dir)  # an interrupted drive restarts from a fresh agent
+    cfg = agent_config(plan, labels)
+    agent = Agent(models, agent_dir, cfg, adapt="inline", device=device, log=log)
+    trace: dict = {k: [] for k in ("index", "novelty", "smoothed", "threshold", "state", "set", "candidate",
+                                   "event", "scene")}
+
+    def on_frame(r) -> None:
+        for k, v in (("index", r.index), ("novelty", round(r.novelty, 5)), ("smoothed", round(r.smoothed, 5)),
+                     ("threshold", round(float(agent.monitor.threshold_), 5)), ("state", r.state),
+                     ("set", r.set_name), ("candidate", r.candidate), ("event", r.event), ("scene", r.scene)):
+            trace[k].append(v)
+
+    try:
+        summary = agent.run(spec_source(plan.drive(hidden)), on_frame=on_frame)
+        jobs = [{"id": j.id, "status": j.status, "candidate": j.candidate_id, "metrics": j.metrics, "error": j.error}
+                for j in agent.store.jobs()]
+    finally:
+        agent.close()
+    return {"summary": summary, "trace": trace, "jobs": jobs, "config": cfg.to_dict()}
+
+
+def drive_facts(plan: LosoPlan, hidden: str, drive: dict) -> dict:
+    """What the drive did, per segment: frames flagged, candidates opened."""
+    tr, segs = drive["trace"], segments_of(plan, hidden)
+    opened = [i for i, e in zip(tr["index"], tr["event"]) if e == "enter"]
+    per_seg = []
+    for s in segs:
+        idx = [k for k, i in enumerate(tr["index"]) if s["start"] <= i < s["end"]]
+        per_seg.append({**s, "flagged": round(float(np.mean([tr["state"][k] == "unknown" for k in idx])), 4)
+                        if idx else None, "opened": sum(s["start"] <= i < s["end"] for i in opened)})
+    hid = [s for s in per_seg if s["hidden"]]
+    jobs = drive["jobs"]
+    queued = {j["candidate"] for j in jobs}
+    cands = drive["summary"]["candidates"]
+    return {"segments": per_seg, "candidates_opened": len(opened),
+            "candidates_hidden": sum(s["opened"] for s in hid),
+            "candidates_known": sum(s["opened"] for s in per_seg if not s["hidden"]),
+            "frames_buffered": sum(c["count"] for c in cands if c["id"] in queued),
+            "flagged": drive["summary"]["flagged"], "frames": drive["summary"]["frames"],
+            "fps": drive["summary"]["fps"]}
+
+
+def run_hidden(plan: LosoPlan, ds, hidden: str, arms: list[str], out: Path, oracle: Path, oracle_eval: dict,
+               st: Stages, device: str, log: Log, progress: Progress | None) -> dict:
+    """Every stage for one hidden scene; returns its results.json entry."""
+    hdir = out / hidden
+    known = plan.known(hidden)
+    test = ds.indices(split="test")
+    test_h = ds.indices({hidden}, "test")
+    cfg = agent_config(plan, arms[0])
+    with st.stage(f"{hidden}: baseline base stack without {hidden} ({plan.protocol} protocol)"):
+        models = ensure_base(ds, hdir / "baseline", plan.preset, exclude=hidden, device=device, progress=progress,
+                             branches_from=oracle if plan.protocol == "paper" else None,
+                             max_epochs=plan.max_epochs, stage=lambda name, what: log(f"  {name}: {what}"))
+    with st.stage(f"{hidden}: evaluate baseline"):
+        base_eval = cached_json(hdir / "eval_baseline.json", lambda: _slim(evaluate(
+            load_models(models, resolve_device(device)), ds, BASE_MODES, indices=test,
+            min_confidence=cfg.min_confidence, seed=plan.seed, progress=progress)))
+    with st.stage(f"{hidden}: novelty evidence ({hidden} vs known, test split)"):
+        nov = cached_json(hdir / "novelty.json", lambda: monitor_evidence(
+            load_models(models, resolve_device(device)), ds, novel=[hidden], split="test", seed=plan.seed))
+    scores = nov["per_scene"][hidden]
+    entry: dict = {
+        "hidden": hidden, "known": known, "protocol": plan.protocol, "test_frames": {"hidden": len(test_h),
+                                                                                    "all": len(test)},
+        "novelty": {"score": DEFAULT_SCORE, "auroc": scores[DEFAULT_SCORE]["auroc"],
+                    "fpr95": scores[DEFAULT_SCORE]["fpr95"],
+                    "scores": {k: {"auroc": v["auroc"], "fpr95": v["fpr95"]} for k, v in scores.items()}},
+        "baseline": {m: {"map50_hidden": base_eval["map50"][m].get(hidden), "map50_all": base_eval["map50"][m]["all"],
+                         "ci95_hidden": base_eval["ci95_map50"][m].get(hidden),
+                         "ci95_all": base_eval["ci95_map50"][m]["all"]} for m in base_eval["modes"]},
+        "oracle": {m: {"map50_hidden": oracle_eval["map50"][m].get(hidden), "map50_all": oracle_eval["map50"][m]["all"],
+                       "ci95_hidden": oracle_eval["ci95_map50"][m].get(hidden),
+                       "ci95_all": oracle_eval["ci95_map50"][m]["all"]} for m in oracle_eval["modes"]},
+        "baseline_per_scene": {"map50": base_eval["map50"], "ci95_map50": base_eval["ci95_map50"],
+                               "classifier_top1": base_eval["classifier_top1"]},
+        "arms": {},
+    }
+    base_sets = set(load_models(models, resolve_device("cpu")).sets)
+    for arm in arms:
+        adir = hdir / f"arm-{arm}"
+        with st.stage(f"{hidden}/{arm}: drive {plan.drive(hidden).frames} frames, flag, buffer, adapt inline"):
+            drive = cached_json(adir / "drive.json", lambda: drive_arm(plan, hidden, models, adir / "agent", arm,
+                                                                       device, log))
+        facts = drive_facts(plan, hidden, drive)
+        done = [j for j in drive["jobs"] if j["status"] == "done"]
+        new_sets = [s for s in drive["summary"]["bank"] if s not in base_sets]
+        with st.stage(f"{hidden}/{arm}: evaluate the adapted agent"):
+            def after_eval() -> dict:
+                model = adapted_model(models, adir / "agent", device)
+                ev = _slim(evaluate(model, ds, ["adaptive"], indices=test, min_confidence=cfg.min_confidence,
+                                    seed=plan.seed, progress=progress))
+                pairs = [(s, s) for s in known if s in model.sets] + [(hidden, n) for n in new_sets]
+                ev["attention"] = {name: {"scene": scene, "frames": len(ds.indices({scene}, "test")),
+                                          "mean": mean_attention(model, ds, ds.indices({scene}, "test"), name)}
+                                   for scene, name in pairs}
+                return ev
+            after = cached_json(adir / "eval_after.json", after_eval)
+        entry["arms"][arm] = arm_entry(hidden, known, base_eval, after, oracle_eval, drive, facts, done, new_sets)
+    first = entry["arms"][arms[0]]
+    b, o = entry["baseline"], entry["oracle"]
+    for key in ("map50_hidden", "map50_all"):
+        entry[key] = {"rgb": b["rgb"][key], "x": b["x"][key], "x-adapter": b.get("x-adapter", {}).get(key),
+                      "agnostic": b["agnostic"][key], "adaptive": b["adaptive"][key], "after": first[key],
+                      "oracle": o["adaptive"][key]}
+    for k in ("recovery", "old_scene_cls_acc", "adapt_seconds", "frames_buffered", "labels", "routing_hidden_to_new",
+              "job_status", "candidates_hidden", "backward_transfer"):
+        entry[k] = first[k]
+    entry["recovery_null_means"] = RECOVERY_NULL
+    entry["arm_of_top_level"] = arms[0]
+    return entry
+
+
+def arm_entry(hidden: str, known: list[str], base_eval: dict, after: dict, oracle_eval: dict, drive: dict,
+              facts: dict, done: list[dict], new_sets: list[str]) -> dict:
+    """One label arm's numbers (the adapted agent vs the baseline it started from)."""
+    m = done[-1]["metrics"] if done else (drive["jobs"][-1]["metrics"] if drive["jobs"] else {})
+    job = drive["jobs"][-1] if drive["jobs"] else None
+    aft = after["map50"]["adaptive"]
+    routing = after["routing"]["adaptive"].get(hidden, {})
+    n_h = sum(routing.values())
+    to_new = sum(v for k, v in routing.items() if k in new_sets)
+    before_scene = base_eval["map50"]["adaptive"]
+    per_scene_before = {s: before_scene.get(s) for s in base_eval["scenes"] + ["all"]}
+    per_scene_after = {s: aft.get(s) for s in after["scenes"] + ["all"]}
+    deltas = [per_scene_after[s] - per_scene_before[s] for s in known
+              if per_scene_after.get(s) is not None and per_scene_before.get(s) is not None]
+    seconds = m.get("seconds") or {}
+    return {
+        "map50_hidden": aft.get(hidden), "ci95_hidden": after["ci95_map50"]["adaptive"].get(hidden),
+        "map50_all": aft["all"], "ci95_all": after["ci95_map50"]["adaptive"]["all"],
+        "recovery": recovery(aft.get(hidden), base_eval["map50"]["agnostic"].get(hidden),
+                             oracle_eval["map50"]["adaptive"].get(hidden)),
+        "old_scene_cls_acc": {"before": _weighted_top1(base_eval, known), "after": _weighted_top1(after, known),
+                              "job_replay_before": (m.get("old_scene_cls_acc") or {}).get("before"),
+                              "job_replay_after": (m.get("old_scene_cls_acc") or {}).get("after")},
+        "routing_hidden": routing, "routing_hidden_to_new": round(to_new / n_h, 4) if n_h else None,
+        "new_sets": new_sets, "bank": drive["summary"]["bank"],
+        "job_status": job["status"] if job else None, "jobs": [{k: j[k] for k in ("id", "status", "error")}
+                                                              for j in drive["jobs"]],
+        "gate": m.get("gate"), "adapt_seconds": round(float(sum(seconds.values())), 2) if seconds else None,
+        "adapt_seconds_split": seconds,
+        "labels": {"source": m.get("labels"), "frames": m.get("frames_labelled"), "boxes": m.get("boxes")},
+        "frames_buffered": facts["frames_buffered"], "candidates_hidden": facts["candidates_hidden"],
+        "candidates_known": facts["candidates_known"], "candidates_opened": facts["candidates_opened"],
+        "drive": facts,
+        "forgetting": {"before": per_scene_before, "after": per_scene_after,
+                       "ci95_before": base_eval["ci95_map50"]["adaptive"],
+                       "ci95_after": after["ci95_map50"]["adaptive"]},
+        "backward_transfer": round(float(np.mean(deltas)), 4) if deltas else None,
+        "attention": after.get("attention", {}),
+        "trace": drive["trace"],
+    }
+
+
+# -------------------------------------------------------------------------------------- study
+def run_loso(plan: LosoPlan, hidden: list[str], labels: list[str], out: Path, protocol: str | None = None,
+             device: str = "auto", log: Log | None = None, progress: Progress | None = None) -> dict:
+    """The whole study; writes ``out/results.json``, ``out/report.md`` and figures; returns the
+    results object. Inputs are validated before anything is written."""
+    log = log or (lambda line: None)
+    plan = resolve_protocol(plan, protocol)
+    hidden = [plan.check_hidden(h) for h in hidden]
+    arms = list(dict.fromkeys(a for arm in labels for a in resolve_labels(arm)))
+    if not hidden or not arms:
+        raise DataError("LOSO needs at least one hidden scene and one label arm")
+    out = Path(out)
+    st = Stages(log)
+    with st.stage("render world (all scenes, train/val/test)"):
+        ds = plan_world(plan, out / "world", progress)
+    with st.stage("oracle base stack (every scene)"):
+        oracle = ensure_base(ds, out / "oracle", plan.preset, device=device, progress=progress,
+                             max_epochs=plan.max_epochs, stage=lambda name, what: log(f"  {name}: {what}"))
+    with st.stage("evaluate oracle"):
+        cfg = agent_config(plan, arms[0])
+        oracle_eval = cached_json(out / "eval_oracle.json", lambda: _slim(evaluate(
+            load_models(oracle, resolve_device(device)), ds, BASE_MODES, indices=ds.indices(split="test"),
+            min_confidence=cfg.min_confidence, seed=plan.seed, progress=progress)))
+    runs = {h: run_hidden(plan, ds, h, arms, out, oracle, oracle_eval, st, device, log, progress) for h in hidden}
+    results = {
+        "plan": plan.to_dict(), "protocol": plan.protocol, "protocol_means": PROTOCOLS[plan.protocol],
+        "hidden": hidden, "label_arms": arms,
+        "seeds": {"world": plan.seed, "drive": plan.drive(hidden[0]).seed, "adaptation": [plan.seed],
+                  "bootstrap": plan.seed, "count": plan.seeds},
+        "test_split": "test", "min_confidence": cfg.min_confidence, "novelty_score": DEFAULT_SCORE,
+        "oracle": {"map50": oracle_eval["map50"], "ci95_map50": oracle_eval["ci95_map50"]},
+        "runs": runs, "seconds": st.seconds,
+    }
+    from adapt.loso_report import write_report
+
+    with st.stage("report"):
+        write_report(results, out)
+    results["seconds"] = st.seconds
+    write_json(out / "results.json", public(results))  # rewritten each run: it summarises the cached stages
+    return results
+
+
+BULKY = ("trace", "attention")  # per-frame / per-channel arrays: in each arm's drive.json / eval_after.json
+
+
+def public(results: dict) -> dict:
+    """results.json's object: everything but the bulky arrays (their files are named instead)."""
+    runs = {}
+    for h, run in results["runs"].items():
+        arms = {a: {k: v for k, v in e.items() if k not in BULKY} | {"files": [f"{h}/arm-{a}/drive.json",
+                                                                              f"{h}/arm-{a}/eval_after.json"]}
+                for a, e in run["arms"].items()}
+        runs[h] = {**run, "arms": arms}
+    return {**results, "runs": runs}
