@@ -116,6 +116,9 @@ def train_base(data, out: str | Path, preset: str = "tiny", exclude_scene: str |
             raise ModelError(f"{out}: holds a base run with other settings ({', '.join(diff)}); use another --out")
     elif (out / "model.json").exists():
         raise ModelError(f"{out}: already holds a model directory; use another --out")
+    # decoding every image first also validates them: a corrupt pair fails before any write
+    train_ps = prepare(data, train_idx, p.branch.image_size)
+    val_ps = prepare(data, val_idx, p.branch.image_size)
     stages.mkdir(parents=True, exist_ok=True)
     _json_write(settings_path, settings)
 
@@ -129,8 +132,6 @@ def train_base(data, out: str | Path, preset: str = "tiny", exclude_scene: str |
                                      fusion=replace(p.fusion, block=fusion, head=head)).to(dev)
     summary: dict = {"settings": settings, "stages": {}}
     prog = progress
-    train_ps = prepare(data, train_idx, model.image_size)
-    val_ps = prepare(data, val_idx, model.image_size)
 
     # ---- 1, 2: single-modal detectors
     for modality in ("rgb", "x"):
