@@ -24,6 +24,16 @@ class JobConfig:
     epochs: int | None = None  # None: the preset's fusion_train.max_epochs
     seed: int = 0
 
+    def __post_init__(self) -> None:  # a bad value fails here, not as a cryptic error deep in a job
+        if self.labels not in LABEL_SOURCES:
+            raise ValueError(f"label source must be one of {', '.join(LABEL_SOURCES)}, got {self.labels!r}")
+        if self.epochs is not None and self.epochs < 1:
+            raise ValueError(f"job epochs must be >= 1 (or None for the preset's), got {self.epochs}")
+        if not 0.0 < self.holdout_fraction < 1.0:
+            raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
+        if not 0.0 <= self.pseudo_threshold <= 1.0:
+            raise ValueError(f"pseudo_threshold must be in [0, 1], got {self.pseudo_threshold}")
+
 
 @dataclass
 class AgentConfig:

@@ -88,8 +88,10 @@ class AdaptationJob:
                 BEFORE_STEP(step)
             self.heartbeat()
             t0 = _time.perf_counter()
-            out = getattr(self, f"step_{step}")()
-            self.seconds[step] = round(_time.perf_counter() - t0, 3)
+            try:
+                out = getattr(self, f"step_{step}")()
+            finally:  # a rejecting gate raises: its time still belongs in the metrics
+                self.seconds[step] = round(_time.perf_counter() - t0, 3)
             if out:
                 metrics.update(out)
         metrics["seconds"] = self.seconds

@@ -1,0 +1,122 @@
+"""The adaptation job: a crash in any step leaves the bank alone and the job retryable (and the
+retry resumes from the step's saved artefacts); the gate rejects with its figures logged."""
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+
+import pytest
+
+import adapt.job
+from adapt.agent import JOB_KIND
+from adapt.config import JobConfig
+from adapt.job import STEPS
+from adapt.worker import work
+from memory.store import Store
+
+# what each step leaves in the job's folder (register leaves the bank entry instead)
+ARTEFACTS = {"labels": "labels.json", "cache": "cache/cache.json", "train": "train.json",
+             "classifier": "classifier.json", "monitor": "monitor.json", "gate": "gate.json"}
+
+
+def requeue_with(agent_dir: Path, **job) -> int:
+    """Replace the agent's pending job by one on the same candidate with other JobConfig fields."""
+    with Store.open(agent_dir, create=False) as st:
+        old = st.claim("test", kinds=[JOB_KIND])
+        st.fail(old.id, "replaced by a test", owner="test")
+        cfg = JobConfig(**{**old.params["job"], **job})
+        return st.enqueue(JOB_KIND, old.candidate_id, {**old.params, "job": asdict(cfg)})
+
+
+def crash_at(step: str):
+    def hook(name: str) -> None:
+        if name == step:
+            raise RuntimeError(f"injected before {step}")
+    return hook
+
+
+def bank_files(st: Store) -> list[Path]:
+    return sorted(p for p in st.bank_dir.rglob("*") if p.is_file()) if st.bank_dir.exists() else []
+
+
+def test_crash_in_each_step_leaves_the_bank_and_resumes(agent_copy, monkeypatch):
+    """One job crashed before every step in turn, retried after each crash: the bank never
+    changes until the last run, and every artefact written once is reused (same mtime)."""
+    jid = 1
+    folder = agent_copy / "jobs" / str(jid)
+    mtimes: dict[str, int] = {}
+    for k, step in enumerate(STEPS):
+        monkeypatch.setattr(adapt.job, "BEFORE_STEP", crash_at(step))
+        assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "failed"}]
+        with Store.open(agent_copy, create=False) as st:
+            job = st.job(jid)
+            assert job.status == "failed" and f"injected before {step}" in job.error
+            assert st.bank() == [] and st.bank_version() == 0 and bank_files(st) == []
+            assert any(f"injected before {step}" in line for _, line in st.job_logs(jid))
+            st.retry(jid)
+            assert st.job(jid).status == "pending"
+        for done in STEPS[:k]:  # finished before this crash: saved once, never rewritten
+            if done in ARTEFACTS:
+                m = (folder / ARTEFACTS[done]).stat().st_mtime_ns
+                assert mtimes.setdefault(done, m) == m, f"{done} redone after a crash at {step}"
+        for todo in STEPS[k:]:
+            assert todo not in ARTEFACTS or not (folder / ARTEFACTS[todo]).exists()
+    monkeypatch.setattr(adapt.job, "BEFORE_STEP", None)
+    assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "done"}]
+    with Store.open(agent_copy, create=False) as st:
+        job = st.job(jid)
+        assert job.status == "done" and job.metrics["bank_entry"] == "new-1@1"
+        (entry,) = st.active_sets()
+        assert (entry.name, entry.version, entry.job_id, entry.scene) == ("new-1", 1, jid, "new-1")
+        assert st.bank_version() == 1 and len(st.bank()) == 1
+        for name in ("classifier_file", "monitor_file"):
+            assert (st.root / entry.metrics[name]).is_file()
+        assert Store.verify(entry).is_file()
+    for step, m in mtimes.items():
+        assert (folder / ARTEFACTS[step]).stat().st_mtime_ns == m
+
+
+def test_gate_rejects_and_logs_its_figures(agent_copy):
+    # a margin no set can beat, and a classifier that "drops" whatever it does
+    jid = requeue_with(agent_copy, gate_margin=1.0, gate_max_cls_drop=-1.0)
+    assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "rejected"}]
+    with Store.open(agent_copy, create=False) as st:
+        job = st.job(jid)
+        assert job.status == "rejected" and job.error is None
+        g = job.metrics["gate"]
+        assert not g["accepted"] and len(g["reasons"]) == 2
+        assert "does not beat the fallback" in g["reasons"][0] and "classifier top-1 drops" in g["reasons"][1]
+        assert 0.0 <= g["map50_new"] <= 1.0 and 0.0 <= g["map50_fallback"] <= 1.0
+        assert set(job.metrics["seconds"]) == set(STEPS[:-1])  # never reached register
+        assert any(line.startswith("gate: new") and "rejected" in line for _, line in st.job_logs(jid))
+        assert st.bank() == [] and st.bank_version() == 0 and bank_files(st) == []
+        assert st.candidate(job.candidate_id).status == "queued"
+
+
+@pytest.mark.parametrize("bad", [{"epochs": 0}, {"labels": "maybe"}, {"holdout_fraction": 1.0},
+                                 {"pseudo_threshold": 1.5}])
+def test_job_config_refuses_bad_values(bad):
+    with pytest.raises(ValueError):
+        JobConfig(**bad)
+
+
+def test_a_job_without_enough_labels_fails_cleanly(agent_copy):
+    jid = requeue_with(agent_copy, labels="import")  # nothing was imported
+    assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "failed"}]
+    with Store.open(agent_copy, create=False) as st:
+        assert "import labels" in st.job(jid).error and st.bank() == []
+
+
+def test_unknown_label_source_fails_the_job(agent_copy):
+    jid = requeue_with(agent_copy, labels="none")
+    assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "failed"}]
+    with Store.open(agent_copy, create=False) as st:
+        assert "cannot train a set" in st.job(jid).error
+
+
+def test_worker_on_a_missing_agent_dir(tmp_path):
+    from memory.errors import StoreError
+
+    with pytest.raises((StoreError, FileNotFoundError)):
+        work(tmp_path / "nope", once=True)
+    assert not (tmp_path / "nope").exists()
