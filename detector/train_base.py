@@ -168,8 +168,11 @@ def train_base(data, out: str | Path, preset: str = "tiny", exclude_scene: str |
     plan = [(AGNOSTIC, None, None), (X_ADAPTER, None, None)] + [(s, s, AGNOSTIC) for s in scenes]
     for name, scene, init in plan:
         weights, done = stages / "sets" / f"{name}.safetensors", stages / "sets" / f"{name}.done.json"
+        head_file = stages / "sets" / f"{name}.head.safetensors"  # a trained head moves with its set
         if done.is_file() and weights.is_file():
             add_set_file(model, weights, name=name, replace=name in model.sets)
+            if head_file.is_file():
+                _load_part(model.head, head_file)
             summary["stages"][f"set:{name}"] = json.loads(done.read_text())
             note(f"set {name}", "cached")
             continue
@@ -187,6 +190,8 @@ def train_base(data, out: str | Path, preset: str = "tiny", exclude_scene: str |
         model.bank.meta[name] = {"scene": scene, "version": 1, "parent": init,
                                  "metrics": {"val_map50": metrics["best_map50"]}}
         save_set(model, name, weights)
+        if metrics.get("trained_head"):
+            _save_part(model.head, head_file)
         _json_write(done, metrics)
         summary["stages"][f"set:{name}"] = metrics
         note(f"set {name}", "done")

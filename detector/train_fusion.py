@@ -12,6 +12,7 @@ import torch
 from effdet.anchors import AnchorLabeler
 from effdet.loss import DetectionLoss
 
+from detector.bank import AGNOSTIC
 from detector.cache import FeatureCache, anchor_labeler, label_targets
 from detector.coco import CocoScorer, ground_truth_dict, results_list
 from detector.config import TrainConfig
@@ -95,14 +96,22 @@ def _prepare_set(model: RGBXDetector, name: str, init_from: str | None, class_na
         model.add_set(name, init_from=init_from)
 
 
-def _trained_module(model: RGBXDetector, name: str) -> torch.nn.Module:
-    parts = [model.bank[name]] + ([model.head] if model.config.fusion.head == "trained" else [])
-    return torch.nn.ModuleList(parts)
+def _trained_module(model: RGBXDetector, name: str, train_head: bool | None) -> torch.nn.Module:
+    """The set, plus the fused head when it trains. The head is SHARED by every set, so with
+    ``FusionConfig.head == "trained"`` it trains only together with ``agnostic`` by default
+    (the first set train_base trains); later sets learn against that head instead of moving it
+    under the sets already trained. (Its parameters still require grad then, but are in no
+    optimiser and stay in eval mode.)"""
+    if train_head is None:
+        train_head = model.config.fusion.head == "trained" and name == AGNOSTIC
+    if train_head and model.config.fusion.head != "trained":
+        raise ModelError(f"train_head=True needs FusionConfig.head == 'trained' (this model: {model.config.fusion.head!r})")
+    return torch.nn.ModuleList([model.bank[name]] + ([model.head] if train_head else []))
 
 
 def train_fusion_set(model: RGBXDetector, name: str, train_cache: FeatureCache, val_cache: FeatureCache,
                      init_from: str | None = None, cfg: TrainConfig | None = None,
-                     progress: Progress | None = None, checkpoint=None) -> dict:
+                     progress: Progress | None = None, checkpoint=None, train_head: bool | None = None) -> dict:
     """Train fusion set ``name`` (created fresh, or as a copy of ``init_from``, when missing) on
     cached features until mAP@0.5 on ``val_cache`` stops improving; the set is left at its best
     epoch. Returns metrics: best_map50, best_epoch, epochs, stopped, history, seconds, ..."""
@@ -113,7 +122,7 @@ def train_fusion_set(model: RGBXDetector, name: str, train_cache: FeatureCache, 
     model.eval()
     model.set_trainable(f"fusion:{name}")
     loss_fn = detection_loss(model)
-    module = _trained_module(model, name)
+    module = _trained_module(model, name, train_head)
 
     def batches(epoch: int):
         return epoch_order(len(train_cache), cfg.batch_size, cfg.seed, epoch)
@@ -126,12 +135,13 @@ def train_fusion_set(model: RGBXDetector, name: str, train_cache: FeatureCache, 
     finally:
         model.set_trainable("none")
     return result.as_dict() | {"set": name, "init_from": init_from, "train_items": len(train_cache),
-                               "val_items": len(val_cache), "source": "cache"}
+                               "val_items": len(val_cache), "source": "cache", "trained_head": len(module) > 1}
 
 
 def train_fusion_set_full(model: RGBXDetector, name: str, train: PreparedSet, val_cache: FeatureCache,
                           init_from: str | None = None, cfg: TrainConfig | None = None,
-                          progress: Progress | None = None, max_steps_per_epoch: int | None = None) -> dict:
+                          progress: Progress | None = None, max_steps_per_epoch: int | None = None,
+                          train_head: bool | None = None) -> dict:
     """Baseline: the same training with every step running the frozen backbones and BiFPNs on
     images and labelling anchors on the fly (what caching saves). Validation uses the cache so
     only the training step differs."""
@@ -140,7 +150,7 @@ def train_fusion_set_full(model: RGBXDetector, name: str, train: PreparedSet, va
     model.eval()
     model.set_trainable(f"fusion:{name}")
     loss_fn, labeler = detection_loss(model), anchor_labeler(model)
-    module = _trained_module(model, name)
+    module = _trained_module(model, name, train_head)
     try:
         result = fit(module=module, params=module.parameters(),
                      step_loss=lambda idx: full_forward_loss(model, name, train, idx, loss_fn, labeler),
