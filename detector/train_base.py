@@ -23,7 +23,7 @@ from safetensors.torch import load_file, save_file
 from detector.bank import AGNOSTIC, X_ADAPTER
 from detector.cache import FeatureCache
 from detector.checkpoint import add_set_file, save_models, save_set
-from detector.config import FusionConfig, TrainConfig, get_preset, to_dict
+from detector.config import TrainConfig, get_preset, to_dict
 from detector.data import prepare
 from detector.errors import ModelError
 from detector.fusion import BLOCKS

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -18,7 +19,7 @@ from adapt.cli import app, main
 from detector.cache import FeatureCache
 from detector.checkpoint import load_models
 from detector.config import TrainConfig, get_preset
-from detector.data import effdet_targets, epoch_order, hflip, letterbox, make_batch, prepare, prepare_samples
+from detector.data import effdet_targets, epoch_order, hflip, letterbox, prepare, prepare_samples
 from detector.errors import ModelError
 from detector.model import RGBXDetector
 from detector.train_base import train_base
@@ -118,16 +119,10 @@ def test_model_directory_loads_strictly_and_matches_training(base, synth):
     # the saved agnostic set reproduces its best validation score
     assert evaluate_set_on_cache(model, "agnostic", val) == pytest.approx(summary["stages"]["set:agnostic"]["best_map50"], abs=1e-6)
     # a tensor of the wrong shape is refused with one line naming the file
-    bad = out.parent / "bad"
-    bad.mkdir()
-    for f in out.iterdir():
-        if f.is_file():
-            (bad / f.name).write_bytes(f.read_bytes())
-    (bad / "sets").mkdir()
     from safetensors.torch import load_file, save_file
 
-    for f in (out / "sets").iterdir():
-        (bad / "sets" / f.name).write_bytes(f.read_bytes())
+    bad = out.parent / "bad"
+    shutil.copytree(out, bad, ignore=shutil.ignore_patterns("stages"))
     state = load_file(str(out / "x.safetensors"))
     key = next(k for k in state if k.startswith("class_net"))
     state[key] = torch.zeros(3)
