@@ -119,6 +119,9 @@ class AdaptationJob:
             if len(rows) < 4:
                 raise ModelError(f"job {self.job.id}: only {len(rows)} of {len(frames)} buffered frames have "
                                  f"{source} labels (need at least 4)")
+            if not any(len(r["labels"]) for r in rows):  # nothing to learn, and a gate of 0 vs 0 mAP
+                raise ModelError(f"job {self.job.id}: no {source} boxes in {len(rows)} buffered frames"
+                                 + (f" (none scored >= {self.cfg.pseudo_threshold})" if source == "pseudo" else ""))
             _dump(path, {"source": source, "rows": rows})
         rows = _load(path)["rows"]
         boxes = sum(len(r["labels"]) for r in rows)
