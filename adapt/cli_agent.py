@@ -40,6 +40,12 @@ def _log(line: str) -> None:
     err.print(f"[dim]{escape(line)}[/dim]", highlight=False)
 
 
+def _epoch_log(done: int, total: int, info: str) -> None:
+    """Training progress as log lines: one per epoch (render/cache steps are too many to print)."""
+    if " loss " in info:
+        _log(f"  epoch {done}/{total}: {info}")
+
+
 # ------------------------------------------------------------------------------------- drive
 def drive(
     models: Path = typer.Option(..., "--models", help="base models directory (rgbx train base)"),
@@ -192,7 +198,7 @@ def demo(
     from adapt.demo import run_demo
 
     _choice(labels, ("gt", "pseudo"), "--labels")
-    res = run_demo(work, plan, hidden, labels, device, log=_log)
+    res = run_demo(work, plan, hidden, labels, device, log=_log, progress=_epoch_log)
     m = res["map50_hidden"]
     job = res["job"] or {}
     text = "\n".join([
