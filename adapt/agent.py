@@ -174,6 +174,20 @@ class Agent:
             self.candidate, self.candidate_queued = None, False
         return jobs
 
+    def end_stream(self) -> list[int]:
+        """The stream ended while unknown: judge the open candidate as if the scene was left
+        (the next stream starts a fresh tracker, so an open candidate would be orphaned)."""
+        cand, self.candidate = self.candidate, None
+        queued, self.candidate_queued = self.candidate_queued, False
+        if cand is None or queued:
+            return []
+        c = self.store.candidate(cand)
+        if c.count >= self.config.min_frames and c.span >= self.config.min_span_s:
+            return self._enqueue(cand)
+        self.store.candidate_close(cand, "discarded", {"reason": f"stream ended with only {c.count} frames"})
+        self.log(f"stream ended; candidate {cand} discarded ({c.count} frames)")
+        return []
+
     def _enqueue(self, cand_id: int) -> list[int]:
         """Close the candidate and enqueue one job per condition it holds (GMM split)."""
         items = self.store.candidate_frames(cand_id)
@@ -236,6 +250,7 @@ class Agent:
                 on_frame(r)
             if max_frames is not None and n >= max_frames:
                 break
+        self.end_stream()
         seconds = _time.perf_counter() - started
         return self.summary(n, flagged, seconds)
 

@@ -71,11 +71,23 @@ def train_base_cmd(
     max_epochs: Optional[int] = typer.Option(None, "--max-epochs", help="cap detector and set epochs"),
     seed: int = typer.Option(0, "--seed"),
     threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads"),
+    score: str = typer.Option("msp", "--score", help="novelty score of the monitor fitted afterwards "
+                              "(msp | energy | mahalanobis | knn)"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as one JSON object"),
 ) -> None:
-    """Train both detectors, agnostic, x-adapter, one set per scene and the classifier."""
+    """Train both detectors, agnostic, x-adapter, one set per scene and the classifier; then fit
+    and calibrate the novelty monitor on the known scenes (what `rgbx drive` needs)."""
+    from adapt.basefit import fit_base_monitor
+    from adapt.novelty import MonitorConfig
+    from detector.checkpoint import load_models
     from detector.config import get_preset
+    from detector.model import resolve_device
     from detector.train_base import train_base
+
+    try:
+        monitor_cfg = MonitorConfig(score=score)
+    except ValueError as e:
+        raise typer.BadParameter(str(e))
 
     _threads(threads)
     get_preset(preset)
@@ -84,11 +96,15 @@ def train_base_cmd(
         summary = train_base(ds, out, preset=preset, exclude_scene=exclude_scene, fusion=fusion, head=head,
                              device=device, max_epochs=max_epochs, seed=seed, progress=progress,
                              stage=lambda name, what: progress.set_label(f"{name} ({what})"))
+        progress.set_label("novelty monitor")
+        summary["monitor"] = fit_base_monitor(load_models(out, resolve_device(device)), out, ds, monitor_cfg)
     lines = [f"wrote {out} in {summary['seconds']} s"]
     for name, m in summary["stages"].items():
         best = m.get("best_map50", m.get("best_top1"))
         lines.append(f"  {name:<16} best {'top-1' if 'best_top1' in m else 'val mAP50'} {best:.3f} "
                      f"after {m['epochs']} epochs ({m['stopped']})")
+    mon = summary["monitor"]
+    lines.append(f"  monitor          {mon['score']} threshold {mon['threshold']:.4g} (TPR {mon['tpr_achieved']:.3f})")
     _emit(summary, as_json, "\n".join(lines))
 
 

@@ -206,3 +206,44 @@ def test_bad_adapt_mode(agent_world, tmp_path):
     with pytest.raises(ValueError, match="unknown adapt mode"):
         Agent(agent_world.models, tmp_path / "agent", adapt="sometimes")
     assert not (tmp_path / "agent").exists()
+
+
+def test_a_buffer_of_two_new_conditions_is_split_into_two_jobs(agent_world, tmp_path):
+    from adapt.sources import spec_source
+    from scenarios.drive import drive_from_segments
+
+    cfg = agent_config()
+    cfg.trigger_frames = 55  # the buffer fills while it holds both fog and snow
+    spec = drive_from_segments("two", [("day", 10), ("fog", 30), ("snow", 30), ("day", 10)], seed=1, size=SIZE)
+    ag = Agent(agent_world.models, tmp_path / "agent", cfg, adapt="worker", device="cpu")
+    try:
+        summary = ag.run(spec_source(spec))
+        parent, *children = ag.store.candidates()
+        assert parent.status == "closed" and parent.info["split"] == 2, parent
+        assert [c.status for c in children] == ["queued", "queued"]
+        assert [c.info["parent"] for c in children] == [parent.id, parent.id]
+        assert sum(c.count for c in children) == parent.count
+        jobs = ag.store.jobs()
+        assert sorted(j.candidate_id for j in jobs) == [c.id for c in children]
+        assert [j["status"] for j in summary["jobs"]] == ["pending", "pending"]
+        for c, scene in zip(children, ("fog", "snow")):  # numbered by first appearance
+            frames = ag.store.frames([it.frame_id for it in ag.store.candidate_frames(c.id, with_features=False)])
+            assert sum(f.true_scene == scene for f in frames) >= 0.9 * len(frames), (scene, [f.true_scene for f in frames])
+    finally:
+        ag.close()
+
+
+@pytest.mark.parametrize("fog_frames, status", [(25, "queued"), (8, "discarded")])
+def test_a_stream_that_ends_while_unknown_judges_its_candidate(agent_world, drive_frames, tmp_path, fog_frames, status):
+    from adapt.sources import Source
+
+    frames = drive_frames[25:30 + fog_frames]  # 5 day frames, then fog to the end of the stream
+    ag = Agent(agent_world.models, tmp_path / "agent", agent_config(), adapt="worker", device="cpu")
+    try:
+        ag.run(Source("d", len(frames), iter(frames), agent_world.class_names))
+        (cand,) = ag.store.candidates()
+        assert cand.status == status
+        assert len(ag.store.jobs()) == (status == "queued")
+        assert ag.candidate is None
+    finally:
+        ag.close()
