@@ -24,6 +24,7 @@ from detector.checkpoint import load_models
 from detector.data import prepare_samples, to_unit
 from detector.errors import ModelError
 from detector.model import Features, resolve_device
+from memory.errors import StoreError
 from memory.store import Store
 from scenarios.sample import Sample
 
@@ -79,6 +80,7 @@ class Agent:
         self.log = log or (lambda line: None)
         self.bank = BankSync(self.model, base_monitor)
         self.bank.sync(self.store, force=True)
+        self._bad_bank_version: int | None = None
         self._new_stream()
 
     # ---- state --------------------------------------------------------------------------------
@@ -96,9 +98,18 @@ class Agent:
         """Pick up bank changes (another process's job, a retire); resets the novelty tracker
         when the monitor changed, since its threshold and known scenes did."""
         before = self.bank.state.classifier_ref
-        changed = self.bank.sync(self.store)
+        version = self.store.bank_version()
+        if version == self._bad_bank_version:
+            return False
+        try:
+            changed = self.bank.sync(self.store)
+        except (StoreError, ModelError) as e:  # a broken entry must not stop the driving loop
+            self._bad_bank_version = version
+            self.log(f"bank version {version} not loaded, driving on with the current bank: {e}")
+            return False
         if changed and self.bank.state.classifier_ref != before:
             self.log(f"bank reloaded: sets {', '.join(self.model.sets)}; classifier knows {', '.join(self.model.scenes)}")
+            self.end_stream()  # an open candidate was judged by the old monitor: queue or discard it now
             self._new_stream()
         return changed
 
@@ -165,8 +176,8 @@ class Agent:
             full = c.count >= self.config.trigger_frames and c.span >= self.config.min_span_s
             ended = st.event == "exit"
             if full or (ended and c.count >= self.config.min_frames and c.span >= self.config.min_span_s):
+                self.candidate_queued = True  # before an inline job's reload looks at it
                 jobs = self._enqueue(self.candidate)
-                self.candidate_queued = True
             elif ended:
                 self.store.candidate_close(self.candidate, "discarded", {"reason": f"only {c.count} frames"})
                 self.log(f"frame {st.index}: left the unknown scene; candidate {self.candidate} discarded ({c.count} frames)")

@@ -124,22 +124,35 @@ import hashlib, shutil, sys
 from pathlib import Path
 from memory.store import Store
 
-agent, src = Path(sys.argv[1]), Path(sys.argv[2])
-sha = lambda p: hashlib.sha256(p.read_bytes()).hexdigest()
-with Store.open(agent, create=False) as st:
-    dest = st.bank_dir / "fog-ext"
-    dest.mkdir(parents=True)
-    for f in src.iterdir():
-        shutil.copyfile(f, dest / f.name)
-    rel = lambda p: str(p.relative_to(st.root))
-    st.register_set("fog", dest / "set.safetensors", kind="fusion", scene="fog", parent="day", metrics={
-        "classifier_file": rel(dest / "classifier.safetensors"), "classifier_sha256": sha(dest / "classifier.safetensors"),
-        "monitor_file": rel(dest / "monitor.json"), "monitor_sha256": sha(dest / "monitor.json")})
+
+def register(agent, src, name):
+    sha = lambda p: hashlib.sha256(p.read_bytes()).hexdigest()
+    with Store.open(agent, create=False) as st:
+        dest = st.bank_dir / f"{name}-ext"
+        dest.mkdir(parents=True)
+        for f in Path(src).iterdir():
+            shutil.copyfile(f, dest / f.name)
+        rel = lambda p: str(p.relative_to(st.root))
+        st.register_set(name, dest / "set.safetensors", kind="fusion", scene=name, parent="day", metrics={
+            "classifier_file": rel(dest / "classifier.safetensors"), "classifier_sha256": sha(dest / "classifier.safetensors"),
+            "monitor_file": rel(dest / "monitor.json"), "monitor_sha256": sha(dest / "monitor.json")})
+        return dest
+
+
+if __name__ == "__main__":
+    register(Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3])
 """
 
 
-def _entry_files(agent_world, ag, out: Path) -> Path:
-    """A set file, a classifier grown by scene "fog" and a monitor that counts fog as known."""
+def register_here(agent, src, name):
+    """The same registration, in this process."""
+    ns = {"__name__": "register_here"}
+    exec(REGISTER, ns)
+    return ns["register"](agent, src, name)
+
+
+def _entry_files(agent_world, ag, out: Path, scene: str = "fog") -> Path:
+    """A set file, a classifier grown by ``scene`` and a monitor that counts it as known."""
     import copy
     import shutil
 
@@ -150,10 +163,10 @@ def _entry_files(agent_world, ag, out: Path) -> Path:
     for ext in ("safetensors", "json"):  # a set file and its sidecar
         shutil.copyfile(agent_world.models / "sets" / f"day.{ext}", out / f"set.{ext}")
     clf = copy.deepcopy(ag.model.classifier)
-    clf.grow("fog")
+    clf.grow(scene)
     save_classifier(clf, out / "classifier.safetensors")
     mon = NoveltyMonitor.load(agent_world.models, "monitor")
-    mon.info["scenes"] = ["day", "night", "fog"]
+    mon.info["scenes"] = ["day", "night", scene]
     mon.save(out, "monitor")
     return out
 
@@ -165,7 +178,7 @@ def test_hot_reload_of_a_set_registered_by_another_process(agent_world, drive_fr
         ag.step(drive_frames[0])
         src = _entry_files(agent_world, ag, tmp_path / "entry")
         assert "fog" not in ag.model.sets
-        p = subprocess.run([sys.executable, "-c", REGISTER, str(tmp_path / "agent"), str(src)], cwd=REPO,
+        p = subprocess.run([sys.executable, "-c", REGISTER, str(tmp_path / "agent"), str(src), "fog"], cwd=REPO,
                            env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=120)
         assert p.returncode == 0, p.stderr
         r = ag.step(drive_frames[1])  # the next frame: the bank is reloaded before it is processed
@@ -245,5 +258,43 @@ def test_a_stream_that_ends_while_unknown_judges_its_candidate(agent_world, driv
         assert cand.status == status
         assert len(ag.store.jobs()) == (status == "queued")
         assert ag.candidate is None
+    finally:
+        ag.close()
+
+
+def test_a_corrupt_bank_entry_does_not_stop_the_drive(agent_world, drive_frames, tmp_path):
+    lines: list[str] = []
+    ag = Agent(agent_world.models, tmp_path / "agent", agent_config(), adapt="worker", device="cpu", log=lines.append)
+    try:
+        dest = register_here(tmp_path / "agent", _entry_files(agent_world, ag, tmp_path / "bad"), "fog")
+        with open(dest / "classifier.safetensors", "ab") as f:
+            f.write(b"garbage")
+        for s in drive_frames[:3]:
+            r = ag.step(s)
+            assert r.set_name in ("agnostic", "day", "night")
+        assert [ln for ln in lines if "not loaded" in ln and "classifier" in ln and "sha256" in ln] == lines[:1]
+        assert len(lines) == 1  # tried once per bank version, not once per frame
+        assert ag.model.scenes == ["day", "night"] and ag.store.frame_count() == 3
+        ag.store.set_status("fog", None, "retired")  # a new bank version: tried again
+        register_here(tmp_path / "agent", _entry_files(agent_world, ag, tmp_path / "good", "snow"), "snow")
+        ag.step(drive_frames[3])
+        assert "snow" in ag.model.sets and ag.model.scenes == ["day", "night", "snow"]
+        assert "fog" not in ag.model.sets
+    finally:
+        ag.close()
+
+
+def test_a_reload_mid_candidate_queues_it_instead_of_orphaning_it(agent_world, drive_frames, tmp_path):
+    ag = Agent(agent_world.models, tmp_path / "agent", agent_config(), adapt="worker", device="cpu")
+    try:
+        for s in drive_frames[25:52]:  # into the fog: a candidate opens, short of the trigger
+            ag.step(s)
+        (cand,) = ag.store.candidates()
+        assert cand.status == "open" and 10 <= cand.count < 30
+        register_here(tmp_path / "agent", _entry_files(agent_world, ag, tmp_path / "entry", "snow"), "snow")
+        ag.step(drive_frames[52])  # reload: the monitor changed under the open candidate
+        assert ag.store.candidate(cand.id).status == "queued" and len(ag.store.jobs()) == 1
+        assert ag.candidate is None
+        assert [c.status for c in ag.store.candidates()] == ["queued"]
     finally:
         ag.close()
