@@ -28,9 +28,9 @@ def _root() -> None:
 
 
 def _register() -> None:
-    from adapt import cli_agent, cli_data, cli_loso, cli_memory, cli_model, cli_render
+    from adapt import cli_agent, cli_data, cli_loso, cli_memory, cli_model, cli_render, cli_viz
 
-    for mod in (cli_render, cli_data, cli_model, cli_memory, cli_agent, cli_loso):
+    for mod in (cli_render, cli_data, cli_model, cli_memory, cli_agent, cli_loso, cli_viz):
         mod.register(app)
 
 
