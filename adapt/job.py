@@ -326,6 +326,11 @@ def run_claimed(store: Store, job: Job, owner: str, model: RGBXDetector, models_
         return "rejected"
     except Exception as e:  # noqa: BLE001 - any failure must end the job, visibly, and leave the bank alone
         msg = f"{type(e).__name__}: {e}"
+        entry = next((b for b in store.bank(kind=SET_KIND) if b.job_id == job.id and b.status == "active"), None)
+        if entry is not None:  # it failed after its one registry write: the bank already holds the result
+            store.finish(job.id, "done", {"scene": runner.name, "seconds": runner.seconds, "bank_entry": entry.ref,
+                                          "error_after_register": msg}, owner=owner)
+            return "done"
         store.fail(job.id, msg, owner=owner)
         runner.log(f"failed: {msg}")
         return "failed"

@@ -120,3 +120,21 @@ def test_worker_on_a_missing_agent_dir(tmp_path):
     with pytest.raises((StoreError, FileNotFoundError)):
         work(tmp_path / "nope", once=True)
     assert not (tmp_path / "nope").exists()
+
+
+def test_a_failure_after_the_registry_write_ends_the_job_done(agent_copy, monkeypatch):
+    """The entry is the job's one atomic write; once it is in, a later error (here: the log line
+    after it) must not leave a 'failed' job whose set the agents already load."""
+    real = adapt.job.AdaptationJob.log
+
+    def log(self, line):
+        if line.startswith("registered"):
+            raise RuntimeError("injected after register")
+        real(self, line)
+
+    monkeypatch.setattr(adapt.job.AdaptationJob, "log", log)
+    assert work(agent_copy, once=True, device="cpu") == [{"id": 1, "status": "done"}]
+    with Store.open(agent_copy, create=False) as st:
+        job = st.job(1)
+        assert job.metrics["bank_entry"] == "new-1@1" and "injected after register" in job.metrics["error_after_register"]
+        assert [e.ref for e in st.active_sets()] == ["new-1@1"]
