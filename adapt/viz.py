@@ -207,7 +207,7 @@ def _boxes(img: np.ndarray, boxes, labels, colours, thickness: int, scores=None,
     for k, (b, lab) in enumerate(zip(np.asarray(boxes, np.float64).reshape(-1, 4), labels)):
         col = colour or colours[int(lab) % len(colours)]
         x0, y0, x1, y1 = (int(round(v)) for v in b)
-        cv2.rectangle(img, (x0, y0), (x1, y1), col, thickness, cv2.LINE_AA)
+        cv2.rectangle(img, (x0, y0), (x1, y1), col, thickness, cv2.LINE_8)  # crisp edges
         if scores is not None:
             name = names[int(lab)] if names is not None and 0 <= int(lab) < len(names) else str(int(lab))
             cv2.putText(img, f"{name} {float(scores[k]):.2f}", (x0 + 1, max(y0 - 3, 8)),
@@ -216,21 +216,23 @@ def _boxes(img: np.ndarray, boxes, labels, colours, thickness: int, scores=None,
 
 def draw_detections(sample_or_arrays, detections, class_names: Sequence[str],
                     score_threshold: float = DEFAULT_THRESHOLD, caption: Sequence[str] | str = (),
-                    min_side: int = 256, show_gt: bool = True) -> np.ndarray:
+                    side: int | None = 256, show_gt: bool = True) -> np.ndarray:
     """RGB and X side by side with the same boxes on both: predictions (``detections``: anything
     with boxes xyxy in the pair's pixels, scores and classes, e.g. Detections / FrameOutput, or
     None) with score >= ``score_threshold`` thick in class colours with name and score, ground
-    truth thin white. Images smaller than ``min_side`` are upscaled first so text stays legible.
+    truth thin white. Both images are resized so their shorter side is ``side`` pixels (None: as
+    they are), so text stays legible on tiny frames and a grid of large frames stays small.
     Returns (H', 2 W', 3) uint8 RGB."""
     pair = as_pair(sample_or_arrays)
     rgb, x = np.asarray(pair.rgb, np.uint8), np.asarray(pair.x, np.uint8)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or x.shape[:2] != rgb.shape[:2]:
         raise ModelError(f"draw_detections: rgb {rgb.shape} and x {x.shape} do not pair")
     h, w = rgb.shape[:2]
-    f = max(1.0, min_side / min(h, w))
+    f = 1.0 if side is None else side / min(h, w)
     size = (int(round(w * f)), int(round(h * f)))
-    panels = [cv2.resize(rgb, size, interpolation=cv2.INTER_LINEAR),
-              cv2.cvtColor(cv2.resize(x, size, interpolation=cv2.INTER_LINEAR), cv2.COLOR_GRAY2RGB)]
+    interp = cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR
+    panels = [cv2.resize(rgb, size, interpolation=interp),
+              cv2.cvtColor(cv2.resize(x, size, interpolation=interp), cv2.COLOR_GRAY2RGB)]
     colours = class_colours(max(len(class_names), 1))
     font = 0.35 if size[0] < 400 else 0.5
     for img in panels:
@@ -304,7 +306,7 @@ def detection_grid(model: RGBXDetector, dataset, indices: Sequence[int], modes: 
     for r, i in enumerate(indices):
         s = dataset.load(i)
         cells = [draw_detections(s, outs[m][r], model.class_names, score_threshold,
-                                 caption=[_caption(m, outs[m][r])], min_side=tile_side)
+                                 caption=[_caption(m, outs[m][r])], side=tile_side)
                  for m in modes]
         h = cells[0].shape[0]
         gap = np.full((h, 6, 3), 255, np.uint8)
