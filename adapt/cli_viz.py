@@ -67,7 +67,7 @@ def viz_cmd(
     present = [s for s in ds.scenes if ds.indices({s}, sp)]
     if not present:
         raise ModelError(f"{data}: no frames in split {split!r} (use --split all?)")
-    chosen = _csv(scenes) or present
+    chosen = list(dict.fromkeys(_csv(scenes))) or present
     unknown = [s for s in chosen if s not in present]
     if unknown:
         raise ModelError(f"unknown scene {unknown[0]!r} in split {split!r} of {data}; known: {', '.join(present)}")
