@@ -28,6 +28,9 @@ def run_cli(capsys, *args) -> tuple[int, str, str]:
     return code, out, err
 
 
+SHORT = (("day", 10), ("fog", 40), ("day", 10))
+
+
 def spec_file(tmp_path: Path, segments=DRIVE_SEGMENTS, name: str = "d") -> Path:
     p = tmp_path / f"{name}.json"
     p.write_text(json.dumps({"name": name, "seed": 0, "size": SIZE,
@@ -46,11 +49,11 @@ def test_drive_worker_mode_only_enqueues_then_worker_runs(agent_world, tmp_path,
     agent = tmp_path / "agent"
     Agent(agent_world.models, agent, agent_config(), adapt="off", device="cpu").close()  # saves the test config
     code, out, err = run_cli(capsys, "drive", "--models", agent_world.models, "--agent", agent,
-                             "--drive", spec_file(tmp_path), "--adapt", "worker", "--device", "cpu", "--json")
+                             "--drive", spec_file(tmp_path, SHORT), "--adapt", "worker", "--device", "cpu", "--json")
     assert code == 0, err
     summary = json.loads(out)  # ONE object on stdout
-    assert summary["frames"] == sum(n for _, n in DRIVE_SEGMENTS)
-    assert 30 <= summary["flagged"] <= 60
+    assert summary["frames"] == sum(n for _, n in SHORT)
+    assert 30 <= summary["flagged"] <= 45
     (job,) = summary["jobs"]
     assert {"id", "status", "scene"} <= set(job) and job["status"] == "pending"
     assert summary["bank"] == ["agnostic", "x-adapter", "day", "night"]
@@ -135,3 +138,17 @@ def test_monitor_fit_json_rewrites_the_monitor(agent_world, tmp_path, capsys):
     assert res["score"] == "knn" and res["val_frames"] == 96 and res["tpr_achieved"] >= 0.9
     saved = json.loads((models / "monitor.json").read_text())
     assert saved["config"]["score"] == "knn" and saved["config"]["tpr"] == 0.9
+
+
+def test_source_folder_that_does_not_exist(agent_world, tmp_path, capsys):
+    code, out, err = run_cli(capsys, "drive", "--models", agent_world.models, "--agent", tmp_path / "agent",
+                             "--source", tmp_path / "nowhere")
+    assert_one_error_line(code, err, "nowhere")
+    assert not (tmp_path / "agent").exists()
+
+
+def test_worker_on_a_directory_without_a_store(tmp_path, capsys):
+    (tmp_path / "agent").mkdir()
+    code, out, err = run_cli(capsys, "worker", tmp_path / "agent", "--once")
+    assert_one_error_line(code, err)
+    assert list((tmp_path / "agent").iterdir()) == []
