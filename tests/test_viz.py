@@ -75,6 +75,26 @@ def test_attention_profile_normalised_and_share_invariant(world):
         attention_profile(model, ps, None, "fog")
 
 
+def test_attention_share_sees_a_set_leaning_on_x(world):
+    """A set whose channel MLP favours X channels (bias +1 on X, -1 on RGB logits) reads as
+    X-heavy through the whole pipeline: the check the demo's night/fog-vs-day claim relies on."""
+    from adapt.viz import attention_profile, attention_share
+
+    model, ds = world["model"], world["ds"]
+    idx = ds.indices({"night"}, "test")
+    fs = model.add_set("lean-x", init_from="night")
+    try:
+        c = model.channels
+        with torch.no_grad():
+            for block in fs:
+                block.mlp[2].bias[:c] -= 1.0
+                block.mlp[2].bias[c:] += 1.0
+        base, lean = (attention_share(attention_profile(model, ds, idx, n)) for n in ("night", "lean-x"))
+        assert lean > base + 0.2 and lean > 0.7
+    finally:
+        model.remove_set("lean-x")
+
+
 def test_attention_share_values():
     from adapt.viz import attention_share
 
