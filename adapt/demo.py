@@ -11,8 +11,7 @@ from pathlib import Path
 from typing import Callable
 
 from adapt.agent import Agent
-from adapt.config import AgentConfig, JobConfig
-from adapt.experiment import Stages, adapted_model, ensure_base, plan_world
+from adapt.experiment import Stages, adapted_model, agent_config, ensure_base, plan_world
 from adapt.sources import spec_source
 from detector.checkpoint import load_models
 from detector.evaluate import evaluate
@@ -33,11 +32,12 @@ def run_demo(work: Path, plan_name: str = "demo", hidden: str = "fog", labels: s
         ds = plan_world(plan, work / "world", progress)
     with st.stage("train base stack (cached after the first run)"):
         models = ensure_base(ds, work / f"models-without-{hidden}", plan.preset, exclude=hidden, device=device,
-                             progress=progress, stage=lambda name, what: log(f"  {name}: {what}"))
+                             progress=progress, max_epochs=plan.max_epochs,
+                             stage=lambda name, what: log(f"  {name}: {what}"))
     agent_dir = work / f"agent-{labels}"
     if agent_dir.exists():
         shutil.rmtree(agent_dir)  # every demo drives a fresh agent over the same base
-    cfg = AgentConfig(job=JobConfig(labels=labels, seed=plan.seed))
+    cfg = agent_config(plan, labels)
     with st.stage("drive, flag, buffer, adapt"):
         agent = Agent(models, agent_dir, cfg, adapt="inline", device=device, log=log)
         try:

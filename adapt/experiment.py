@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 from adapt.bankfiles import BankSync
+from adapt.config import AgentConfig, JobConfig
 from adapt.basefit import fit_base_monitor, load_base_monitor
 from adapt.novelty import MonitorConfig
 from detector.checkpoint import load_models
@@ -51,6 +52,12 @@ def ensure_world(root: Path, scenes, per_scene: int, size: int, modality: str, s
         render_dataset(root, list(scenes), per_scene, size=size, modality=modality, seed=seed, splits=splits,
                        progress=progress, force=True)
     return PairedDataset(root)
+
+
+def agent_config(plan, labels: str) -> AgentConfig:
+    """The agent of a LOSO plan: its trigger sizes, the job's label source, seed and epochs."""
+    return AgentConfig(trigger_frames=plan.trigger_frames, min_frames=min(plan.min_frames, plan.trigger_frames),
+                       min_span_s=plan.min_span_s, job=JobConfig(labels=labels, seed=plan.seed, epochs=plan.job_epochs))
 
 
 def plan_world(plan, root: Path, progress: Progress | None = None) -> PairedDataset:

@@ -17,9 +17,8 @@ import torch
 
 from adapt.agent import Agent
 from adapt.basefit import monitor_evidence
-from adapt.config import AgentConfig, JobConfig
-from adapt.experiment import (DEFAULT_SCORE, Stages, adapted_model, cached_json, ensure_base, plan_world,
-                              write_json)
+from adapt.experiment import (DEFAULT_SCORE, Stages, adapted_model, agent_config, cached_json, ensure_base,
+                              plan_world, write_json)
 from adapt.sources import spec_source
 from detector.checkpoint import load_models
 from detector.data import make_batch, prepare
@@ -109,11 +108,6 @@ def segments_of(plan: LosoPlan, hidden: str) -> list[dict]:
         out.append({"scene": seg.scene, "start": start, "end": start + seg.frames, "hidden": seg.scene == hidden})
         start += seg.frames
     return out
-
-
-def agent_config(plan: LosoPlan, labels: str) -> AgentConfig:
-    return AgentConfig(trigger_frames=plan.trigger_frames, min_frames=min(plan.min_frames, plan.trigger_frames),
-                       min_span_s=plan.min_span_s, job=JobConfig(labels=labels, seed=plan.seed, epochs=plan.job_epochs))
 
 
 # ------------------------------------------------------------------------------------ stages

@@ -76,9 +76,11 @@ class LosoPlan:
 
 
 PLANS: dict[str, LosoPlan] = {
-    # Inside the test suite: small, seeded, a few minutes on 2 cores.
-    "tiny": LosoPlan("tiny", "tiny", scenes=("day", "night", "fog", "snow"), per_scene=150, known_frames=40,
-                     hidden_frames=160, protocol="paper"),
+    # Inside the test suite (tests/test_loso.py): small, seeded, a few minutes on 2 cores. Detector
+    # epochs capped at 8 (about 5 s each on an idle core pair at 280 training stills); the trigger
+    # fires inside the 120-frame hidden segment.
+    "tiny": LosoPlan("tiny", "tiny", scenes=("day", "night", "fog", "snow"), per_scene=100, known_frames=30,
+                     hidden_frames=120, protocol="paper", max_epochs=8, trigger_frames=80, min_frames=40),
     # The committed full run (docs/results/loso.md).
     "demo": LosoPlan("demo", "demo", per_scene=300, known_frames=60, hidden_frames=220),
 }

@@ -1,0 +1,172 @@
+"""Leave-one-scene-out as an integration test: the `tiny` plan, two hidden scenes, the paper
+protocol (detectors trained once in the oracle and shared), `gt` labels.
+
+One module-scoped run of `run_loso` feeds every assertion; the CLI test reruns the same study in
+the same folder, so it also checks that every stage is cached (a rerun only rewrites the report).
+The margins are the loop's reason to exist: the hidden scene is flagged, one candidate opens, a
+job adapts a new set that the classifier routes the hidden scene to, the hidden scene gets
+better and the old scenes do not get worse.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from adapt.loso import recovery, resolve_hidden, run_loso
+from adapt.loso_report import compare
+from scenarios.errors import DataError
+from scenarios.loso import get_plan
+
+HIDDEN = ["fog", "night"]
+PLAN = "tiny"
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("loso")
+    t0 = time.perf_counter()
+    res = run_loso(get_plan(PLAN), HIDDEN, ["gt"], out, protocol="paper", device="cpu")
+    print(f"\ntiny LOSO ({', '.join(HIDDEN)}): {time.perf_counter() - t0:.0f} s; stages {res['seconds']}")
+    return out, res
+
+
+def _run(study, h):
+    return study[1]["runs"][h]
+
+
+# ------------------------------------------------------------------------------ pure helpers
+def test_recovery_is_null_without_anything_to_recover():
+    assert recovery(0.6, 0.4, 0.6) == 1.0
+    assert recovery(0.5, 0.4, 0.6) == 0.5
+    assert recovery(0.5, 0.4, 0.4) is None  # oracle == baseline: undefined, not 0 or inf
+    assert recovery(0.5, 0.4, 0.3) is None
+    assert recovery(None, 0.4, 0.6) is None
+
+
+def test_gaps_inside_an_interval_are_ties():
+    assert compare(0.50, [0.45, 0.55], 0.52, [0.47, 0.57]) == "tie"
+    assert compare(0.70, [0.65, 0.75], 0.50, [0.45, 0.55]) == "higher"
+    assert compare(0.50, [0.45, 0.55], 0.70, [0.65, 0.75]) == "lower"
+
+
+def test_bad_hidden_scene_is_one_line_and_writes_nothing(tmp_path):
+    with pytest.raises(DataError, match="rain"):
+        resolve_hidden(get_plan(PLAN), "rain")
+    out = tmp_path / "report"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    for args, what in ((["--hide", "rain"], "rain"), (["--plan", "huge"], "huge"), (["--protocol", "lab"], "lab"),
+                       (["--labels", "weak"], "weak")):
+        p = subprocess.run([sys.executable, "-m", "adapt", "loso", "--out", str(out), *args], capture_output=True,
+                           text=True, cwd=ROOT, env=env, timeout=120)
+        assert p.returncode == 2, p.stderr
+        lines = p.stderr.strip().splitlines()
+        assert len(lines) == 1 and what in lines[0] and lines[0].startswith("rgbx: error:"), p.stderr
+        assert not out.exists()
+
+
+# ------------------------------------------------------------------------------- the study
+@pytest.mark.parametrize("h", HIDDEN)
+def test_hidden_scene_is_novel(study, h):
+    nov = _run(study, h)["novelty"]
+    assert nov["auroc"] >= 0.8, nov
+
+
+@pytest.mark.parametrize("h", HIDDEN)
+def test_one_candidate_for_the_hidden_segment_and_none_elsewhere(study, h):
+    r = _run(study, h)["arms"]["gt"]
+    assert r["candidates_hidden"] == 1, r["drive"]["segments"]
+    assert r["candidates_known"] == 0, r["drive"]["segments"]
+    hid = [s for s in r["drive"]["segments"] if s["hidden"]][0]
+    known = [s for s in r["drive"]["segments"] if not s["hidden"]]
+    assert hid["flagged"] > max(s["flagged"] for s in known) + 0.3, r["drive"]["segments"]
+
+
+@pytest.mark.parametrize("h", HIDDEN)
+def test_a_job_adapts_a_new_set_into_the_bank(study, h):
+    r = _run(study, h)["arms"]["gt"]
+    assert r["job_status"] == "done", (r["jobs"], r["gate"])
+    assert len(r["new_sets"]) == 1 and r["new_sets"][0] in r["bank"]
+    assert r["frames_buffered"] >= get_plan(PLAN).min_frames
+    assert r["labels"]["source"] == "gt" and r["labels"]["frames"] > 0 and r["labels"]["boxes"] > 0
+    assert r["adapt_seconds"] > 0
+
+
+@pytest.mark.parametrize("h", HIDDEN)
+def test_hidden_test_frames_are_routed_to_the_new_set(study, h):
+    r = _run(study, h)["arms"]["gt"]
+    assert r["routing_hidden_to_new"] > 0.5, r["routing_hidden"]
+
+
+@pytest.mark.parametrize("h", HIDDEN)
+def test_hidden_scene_map_rises_above_the_fallback(study, h):
+    m = _run(study, h)["map50_hidden"]
+    assert m["after"] > m["agnostic"], m
+
+
+@pytest.mark.parametrize("h", HIDDEN)
+def test_old_scenes_do_not_get_worse(study, h):
+    run = _run(study, h)
+    f = run["arms"]["gt"]["forgetting"]
+    for s in run["known"]:
+        gap = abs(f["after"][s] - f["before"][s])
+        ci = f["ci95_before"][s]
+        assert gap <= 0.03 or (ci and ci[0] <= f["after"][s] <= ci[1]), (s, f["before"][s], f["after"][s], ci)
+    cls = run["old_scene_cls_acc"]
+    assert cls["before"] - cls["after"] <= 0.05, cls
+
+
+def test_results_json_has_the_issue_keys(study):
+    out, res = study
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["protocol"] == "paper" and saved["plan"]["name"] == PLAN and saved["hidden"] == HIDDEN
+    assert {"world", "drive", "adaptation", "count"} <= set(saved["seeds"])
+    for h in HIDDEN:
+        r = saved["runs"][h]
+        assert r["hidden"] == h
+        for k in ("auroc", "fpr95"):
+            assert 0.0 <= r["novelty"][k] <= 1.0
+        for key in ("map50_hidden", "map50_all"):
+            assert {"agnostic", "adaptive", "after", "oracle", "rgb", "x", "x-adapter"} <= set(r[key])
+        assert {"before", "after"} <= set(r["old_scene_cls_acc"])
+        for k in ("recovery", "adapt_seconds", "frames_buffered", "labels"):
+            assert k in r
+        assert r["arms"]["gt"]["labels"] == r["labels"]
+        assert "trace" not in r["arms"]["gt"]  # bulky arrays stay in the arm's own files
+        for f in r["arms"]["gt"]["files"]:
+            assert (out / f).is_file()
+
+
+def test_report_and_figures(study):
+    out, _ = study
+    md = (out / "report.md").read_text()
+    assert "Protocol: paper" in md and "| before: baseline adaptive |" in md and "| oracle adaptive |" in md
+    assert "FPR@95TPR" in md and "Backward transfer" in md and "## Goals" in md
+    pngs = ["map50_bars.png"] + [f"{k}_{h}_gt.png" for h in HIDDEN for k in ("novelty", "attention")]
+    for name in pngs:
+        p = out / name
+        assert p.is_file() and p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+        assert f"({name})" in md
+
+
+def test_cli_json_rerun_resumes_from_the_cached_stages(study):
+    out, res = study
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "adapt", "loso", "--plan", PLAN, "--hide", ",".join(HIDDEN),
+                        "--labels", "gt", "--protocol", "paper", "--device", "cpu", "--out", str(out), "--json"],
+                       capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
+    took = time.perf_counter() - t0
+    assert p.returncode == 0, p.stderr[-2000:]
+    got = json.loads(p.stdout)
+    assert got == json.loads((out / "results.json").read_text()) or got["runs"].keys() == res["runs"].keys()
+    for h in HIDDEN:
+        assert got["runs"][h]["map50_hidden"] == res["runs"][h]["map50_hidden"]
+        assert got["runs"][h]["novelty"] == res["runs"][h]["novelty"]
+    assert took < 90, f"a rerun retrained something: {took:.0f} s"
