@@ -68,10 +68,18 @@ class Agent:
         base_monitor = load_base_monitor(self.models_dir)
         if self.model.config.fallback not in self.model.sets:
             raise ModelError(f"{self.models_dir}: fallback set {self.model.config.fallback!r} missing from the bank")
+        if config is not None:
+            self._check_fallback(config)  # before the store is created
         self.store = Store.open(agent_dir, create=True)
         saved = self.store.meta_get("agent_config")
         if config is None:
             config = AgentConfig.from_dict(saved) if saved else AgentConfig()
+            try:
+                self._check_fallback(config)
+            except ModelError:
+                self.store.close()
+                raise
+        self.model.config.fallback = config.fallback  # unsure frames route to the same set as unknown ones
         self.store.meta_set("agent_config", config.to_dict())
         self.store.meta_set("class_names", list(self.model.class_names))
         self.store.meta_set("models_dir", str(self.models_dir))
@@ -82,6 +90,11 @@ class Agent:
         self.bank.sync(self.store, force=True)
         self._bad_bank_version: int | None = None
         self._new_stream()
+
+    def _check_fallback(self, config: AgentConfig) -> None:
+        if config.fallback not in self.model.sets:
+            raise ModelError(f"{self.models_dir}: fallback set {config.fallback!r} is not in the bank "
+                             f"({', '.join(self.model.sets)})")
 
     # ---- state --------------------------------------------------------------------------------
     @property

@@ -298,3 +298,20 @@ def test_a_reload_mid_candidate_queues_it_instead_of_orphaning_it(agent_world, d
         assert [c.status for c in ag.store.candidates()] == ["queued"]
     finally:
         ag.close()
+
+
+def test_the_fallback_set_routes_unknown_and_unsure_frames(agent_world, drive_frames, tmp_path):
+    from adapt.config import AgentConfig
+    from detector.errors import ModelError
+
+    with pytest.raises(ModelError, match="fallback set 'nope'"):
+        Agent(agent_world.models, tmp_path / "bad", AgentConfig(fallback="nope"), device="cpu")
+    assert not (tmp_path / "bad").exists()
+    cfg = agent_config()
+    cfg.fallback = "x-adapter"
+    ag = Agent(agent_world.models, tmp_path / "agent", cfg, device="cpu")
+    try:
+        # the untrained classifier is never 0.8 sure: every frame, known or not, takes the fallback
+        assert {ag.step(s).set_name for s in drive_frames[28:40]} == {"x-adapter"}
+    finally:
+        ag.close()
