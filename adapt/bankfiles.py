@@ -111,6 +111,12 @@ class BankSync:
             mpath = _checked(store.root / m["monitor_file"], m["monitor_sha256"], "monitor")
             clf = load_classifier(cpath, self.model.pooled_dim)
             monitor = NoveltyMonitor.load(mpath.parent, mpath.stem)
+            # `rgbx bank rename` renames registry rows, not the scene names inside classifier
+            # files: map each set's trained name to its current one, or routing never finds it
+            for e in entries:
+                old = e.metrics.get("trained_as")
+                if old and old != e.name and old in clf.scenes and e.name not in clf.scenes:
+                    clf.scenes[clf.scenes.index(old)] = e.name
         self.model.classifier = clf.to(self.model.device)
         self.model.set_trainable("none")
         self.monitor = monitor

@@ -304,7 +304,7 @@ class AdaptationJob:
         entry = self.store.register_set(
             self.name, dest / "set.safetensors", parent=train["init_from"], kind=SET_KIND, scene=self.name,
             job_id=self.job.id, owner=self.owner,
-            metrics={"map50_held": g["map50_new"], "map50_fallback_held": g["map50_fallback"],
+            metrics={"trained_as": self.name, "map50_held": g["map50_new"], "map50_fallback_held": g["map50_fallback"],
                      "cls_drop": g["cls_drop"], "candidate": self.job.candidate_id,
                      "classifier_file": rel(dest / "classifier.safetensors"),
                      "classifier_sha256": file_sha256(dest / "classifier.safetensors"),

@@ -315,3 +315,21 @@ def test_the_fallback_set_routes_unknown_and_unsure_frames(agent_world, drive_fr
         assert {ag.step(s).set_name for s in drive_frames[28:40]} == {"x-adapter"}
     finally:
         ag.close()
+
+
+def test_a_renamed_set_is_still_routed_to(agent_world, agent_copy, drive_frames):
+    from adapt.worker import work
+
+    assert work(agent_copy, once=True, device="cpu") == [{"id": 1, "status": "done"}]
+    with Store.open(agent_copy, create=False) as st:
+        st.rename("new-1", "fog")
+    cfg = agent_config()
+    cfg.min_confidence = 0.0  # route every known frame to the classifier's pick
+    ag = Agent(agent_world.models, agent_copy, cfg, adapt="worker", device="cpu")
+    try:
+        assert "fog" in ag.model.sets and "new-1" not in ag.model.sets
+        assert ag.model.scenes == ["day", "night", "fog"]  # the classifier's scene follows the rename
+        routed = {(r.scene, r.set_name) for r in map(ag.step, drive_frames[:12]) if r.state == "known"}
+        assert routed and all(scene == set_name for scene, set_name in routed)
+    finally:
+        ag.close()
