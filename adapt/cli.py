@@ -18,6 +18,21 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
+def _click_classes(name: str) -> tuple[type, ...]:
+    """click's exception class ``name`` and, for typer releases that vendor click (0.2x), the
+    vendored twin: both can reach main() depending on the typer version installed."""
+    found = [getattr(click.exceptions, name)]
+    try:
+        import typer._click.exceptions as vendored  # noqa: PLC0415 - only present in some typer releases
+
+        found.append(getattr(vendored, name))
+    except (ImportError, AttributeError):
+        pass
+    return tuple(found)
+
+
+CLICK_EXIT, CLICK_ABORT, CLICK_ERROR = _click_classes("Exit"), _click_classes("Abort"), _click_classes("ClickException")
+
 # Errors that mean "bad input", not "bug": printed as one line, exit code 2.
 USER_ERRORS = (DataError, StoreError, ModelError, FileNotFoundError, NotADirectoryError)
 
@@ -43,12 +58,12 @@ def main(argv: list[str] | None = None) -> None:
         rv = app(args=argv, standalone_mode=False)
         if isinstance(rv, int) and rv != 0:  # typer.Exit(code) comes back as a return value here
             sys.exit(rv)
-    except click.exceptions.Exit as e:
+    except CLICK_EXIT as e:
         sys.exit(e.exit_code)
-    except click.exceptions.Abort:
+    except CLICK_ABORT:
         print("rgbx: aborted", file=sys.stderr)
         sys.exit(130)
-    except click.ClickException as e:
+    except CLICK_ERROR as e:
         e.show()
         sys.exit(e.exit_code)
     except USER_ERRORS as e:

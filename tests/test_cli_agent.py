@@ -108,8 +108,6 @@ def test_pair_size_mismatch_mid_stream_keeps_earlier_frames(agent_world, drive_f
     con.close()
 
 
-@pytest.mark.xfail(reason="adapt/cli.py catches click.ClickException, but typer 0.29 raises its vendored "
-                          "typer._click exceptions: usage errors escape main() as a traceback", strict=False)
 def test_drive_needs_exactly_one_source(agent_world, tmp_path, capsys):
     code, _, err = run_cli(capsys, "drive", "--models", agent_world.models, "--agent", tmp_path / "agent")
     assert code == 2 and "exactly one of --drive" in err
