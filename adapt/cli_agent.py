@@ -235,6 +235,39 @@ def agent_bench(
     _emit(res, as_json, "\n".join(lines))
 
 
+def adapt_candidate(
+    agent: Path = typer.Argument(..., help="agent directory"),
+    candidate: int = typer.Argument(..., help="candidate id (rgbx memory stats / drive --json list them)"),
+    labels: str = typer.Option("import", "--labels", help="import (labels from rgbx memory import-labels) | gt | pseudo"),
+    run: bool = typer.Option(False, "--run", help="run the job now in this process instead of leaving it to a worker"),
+    device: str = typer.Option("auto", "--device"),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Queue an adaptation job for a buffered candidate (e.g. after labelling its exported frames)."""
+    from dataclasses import asdict
+
+    from adapt.agent import JOB_KIND
+    from memory.store import Store
+
+    _choice(labels, ("import", "gt", "pseudo"), "--labels")
+    with Store.open(agent, create=False) as store:
+        cand = store.candidate(candidate)
+        busy = [j.id for j in store.jobs() if j.candidate_id == candidate and j.status in ("pending", "running")]
+        if busy:
+            raise typer.BadParameter(f"candidate {candidate} already has job {busy[0]} {store.job(busy[0]).status}")
+        saved = store.meta_get("agent_config")
+        cfg = AgentConfig.from_dict(saved) if saved else AgentConfig()
+        job_cfg = JobConfig(**{**asdict(cfg.job), "labels": labels})
+        jid = store.enqueue(JOB_KIND, cand.id, {"job": asdict(job_cfg), "fallback": cfg.fallback})
+    res = {"job": jid, "candidate": candidate, "labels": labels, "status": "pending"}
+    if run:
+        from adapt.worker import work
+
+        ran = work(agent, None, device, once=True, log=_log)
+        res["status"] = next((r["status"] for r in ran if r["id"] == jid), "pending")
+    _emit(res, as_json, f"job {jid} for candidate {candidate} ({labels} labels): {res['status']}")
+
+
 def register(app: typer.Typer) -> None:
     """Add this part's commands to the `rgbx` app."""
     app.command("drive")(drive)
@@ -242,3 +275,4 @@ def register(app: typer.Typer) -> None:
     app.add_typer(monitor_app, name="monitor")
     app.command("demo")(demo)
     app.command("agent-bench")(agent_bench)
+    app.command("adapt")(adapt_candidate)

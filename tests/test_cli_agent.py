@@ -150,3 +150,28 @@ def test_worker_on_a_directory_without_a_store(tmp_path, capsys):
     code, out, err = run_cli(capsys, "worker", tmp_path / "agent", "--once")
     assert_one_error_line(code, err)
     assert list((tmp_path / "agent").iterdir()) == []
+
+
+def test_adapt_queues_and_runs_a_job_for_a_labelled_candidate(agent_world, drive_frames, tmp_path, capsys):
+    """--labels none buffers only; `rgbx adapt AGENT CAND --labels gt --run` then trains that candidate."""
+    from memory.store import Store
+
+    ag = Agent(agent_world.models, tmp_path / "agent", agent_config(labels="none"), adapt="inline", device="cpu")
+    try:
+        for s in drive_frames[25:70]:
+            ag.step(s)
+    finally:
+        ag.close()
+    with Store.open(tmp_path / "agent", create=False) as st:
+        (cand,) = st.candidates()
+    code, _, err = run_cli(capsys, "adapt", tmp_path / "agent", 99)
+    assert code == 2 and err.strip().startswith("rgbx: error:") and len(err.strip().splitlines()) == 1
+    code, out, err = run_cli(capsys, "adapt", tmp_path / "agent", cand.id, "--labels", "gt", "--run",
+                             "--device", "cpu", "--json")
+    assert code == 0, err
+    res = json.loads(out)
+    assert res["candidate"] == cand.id and res["status"] == "done"
+    with Store.open(tmp_path / "agent", create=False) as st:
+        job = st.job(res["job"])
+        assert job.params["job"]["labels"] == "gt" and job.candidate_id == cand.id
+        assert [e.name for e in st.active_sets()] == [f"new-{job.id}"]
