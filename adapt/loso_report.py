@@ -157,7 +157,7 @@ def plot_bars(results: dict, path: Path) -> None:
     series.append(("oracle adaptive", lambda r: r["oracle"]["adaptive"]))
     fig, axes = plt.subplots(1, 2, figsize=(4 + 2.2 * len(hs), 3.6), sharey=True)
     width = 0.8 / len(series)
-    for ax, (key, ci_key, title) in zip(axes, (("map50_hidden", "ci95_hidden", "hidden scene"),
+    for ax, (key, ci_key, title) in zip(axes, (("map50_hidden", "ci95_hidden", "the hidden scene"),
                                                 ("map50_all", "ci95_all", "all scenes"))):
         for k, (label, get) in enumerate(series):
             vals = [get(results["runs"][h]).get(key) or 0.0 for h in hs]
@@ -166,7 +166,7 @@ def plot_bars(results: dict, path: Path) -> None:
             ax.bar(np.arange(len(hs)) + (k - (len(series) - 1) / 2) * width, vals, width, yerr=err, capsize=2,
                    label=label)
         ax.set_xticks(range(len(hs)), hs)
-        ax.set_title(f"mAP@0.5 on the {title}")
+        ax.set_title(f"mAP@0.5 on {title}")
         ax.set_xlabel("hidden scene")
     axes[0].set_ylabel("mAP@0.5 (95% bootstrap CI)")
     axes[1].legend(fontsize=7, loc="upper right")

@@ -30,7 +30,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
-    out = tmp_path_factory.mktemp("loso")
+    # RGBX_TEST_LOSO_DIR keeps the study between runs (development: the cached stages make a rerun fast)
+    keep = os.environ.get("RGBX_TEST_LOSO_DIR")
+    out = Path(keep) if keep else tmp_path_factory.mktemp("loso")
     t0 = time.perf_counter()
     res = run_loso(get_plan(PLAN), HIDDEN, ["gt"], out, protocol="paper", device="cpu")
     print(f"\ntiny LOSO ({', '.join(HIDDEN)}): {time.perf_counter() - t0:.0f} s; stages {res['seconds']}")
@@ -56,18 +58,19 @@ def test_gaps_inside_an_interval_are_ties():
     assert compare(0.50, [0.45, 0.55], 0.70, [0.65, 0.75]) == "lower"
 
 
-def test_bad_hidden_scene_is_one_line_and_writes_nothing(tmp_path):
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys):
+    from adapt.cli import main
+
     with pytest.raises(DataError, match="rain"):
         resolve_hidden(get_plan(PLAN), "rain")
     out = tmp_path / "report"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
     for args, what in ((["--hide", "rain"], "rain"), (["--plan", "huge"], "huge"), (["--protocol", "lab"], "lab"),
-                       (["--labels", "weak"], "weak")):
-        p = subprocess.run([sys.executable, "-m", "adapt", "loso", "--out", str(out), *args], capture_output=True,
-                           text=True, cwd=ROOT, env=env, timeout=120)
-        assert p.returncode == 2, p.stderr
-        lines = p.stderr.strip().splitlines()
-        assert len(lines) == 1 and what in lines[0] and lines[0].startswith("rgbx: error:"), p.stderr
+                       (["--labels", "weak"], "weak"), (["--device", "tpu"], "tpu")):
+        with pytest.raises(SystemExit) as e:
+            main(["loso", "--out", str(out), *args])
+        assert e.value.code == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and what in lines[0] and lines[0].startswith("rgbx: error:"), lines
         assert not out.exists()
 
 
@@ -165,7 +168,7 @@ def test_cli_json_rerun_resumes_from_the_cached_stages(study):
     took = time.perf_counter() - t0
     assert p.returncode == 0, p.stderr[-2000:]
     got = json.loads(p.stdout)
-    assert got == json.loads((out / "results.json").read_text()) or got["runs"].keys() == res["runs"].keys()
+    assert got == json.loads((out / "results.json").read_text())
     for h in HIDDEN:
         assert got["runs"][h]["map50_hidden"] == res["runs"][h]["map50_hidden"]
         assert got["runs"][h]["novelty"] == res["runs"][h]["novelty"]
