@@ -31,7 +31,8 @@ def run_demo(work: Path, plan_name: str = "demo", hidden: str = "fog", labels: s
     with st.stage("render world"):
         ds = plan_world(plan, work / "world", progress)
     with st.stage("train base stack (cached after the first run)"):
-        models = ensure_base(ds, work / f"models-without-{hidden}", plan.preset, exclude=hidden, device=device,
+        models = ensure_base(ds, work / f"models-without-{hidden}", plan.preset, exclude=hidden,
+                             score=plan.novelty_score, hysteresis=plan.hysteresis, device=device,
                              progress=progress, max_epochs=plan.max_epochs,
                              stage=lambda name, what: log(f"  {name}: {what}"))
     agent_dir = work / f"agent-{labels}"

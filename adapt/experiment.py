@@ -67,15 +67,20 @@ def plan_world(plan, root: Path, progress: Progress | None = None) -> PairedData
 
 def ensure_base(ds, out: Path, preset: str, exclude: str | None = None, score: str = DEFAULT_SCORE,
                 branches_from: Path | None = None, device: str = "auto", progress: Progress | None = None,
-                stage: Callable[[str, str], None] | None = None, max_epochs: int | None = None) -> Path:
+                stage: Callable[[str, str], None] | None = None, max_epochs: int | None = None,
+                hysteresis: dict | None = None) -> Path:
     """A trained base stack with its monitor at ``out`` (trained unless already complete).
 
     ``branches_from``: reuse the two single-modal detectors of another base run (the paper
     protocol: detectors saw every scene, fusion sets and classifier did not). ``max_epochs`` caps
-    the detector and fusion-set stages (small plans)."""
+    the detector and fusion-set stages (small plans); ``hysteresis`` overrides the monitor's k/n/m
+    and smoothing. A monitor fitted with another score or hysteresis is refitted (seconds; the
+    detectors are kept)."""
     out = Path(out)
+    monitor = MonitorConfig(score=score, **(hysteresis or {}))
     if (out / "model.json").is_file() and (out / "monitor.json").is_file():
-        return out
+        if load_base_monitor(out).config == monitor:
+            return out
     if branches_from is not None:
         src, dst = Path(branches_from) / "stages", out / "stages"
         dst.mkdir(parents=True, exist_ok=True)
@@ -86,7 +91,7 @@ def ensure_base(ds, out: Path, preset: str, exclude: str | None = None, score: s
         train_base(ds, out, preset=preset, exclude_scene=exclude, device=device, progress=progress, stage=stage,
                    max_epochs=max_epochs)
     model = load_models(out, resolve_device(device))
-    fit_base_monitor(model, out, ds, MonitorConfig(score=score))
+    fit_base_monitor(model, out, ds, monitor)
     return out
 
 

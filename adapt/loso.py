@@ -8,6 +8,7 @@ skipped when it is there, so an interrupted study resumes. Tables and figures: a
 """
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 from typing import Callable
@@ -17,10 +18,11 @@ import torch
 
 from adapt.agent import Agent
 from adapt.basefit import monitor_evidence
-from adapt.experiment import (DEFAULT_SCORE, Stages, adapted_model, agent_config, cached_json, ensure_base,
+from adapt.experiment import (Stages, adapted_model, agent_config, cached_json, ensure_base,
                               plan_world, write_json)
+from adapt.novelty import SCORES
 from adapt.sources import spec_source
-from detector.checkpoint import load_models
+from detector.checkpoint import file_sha256, load_models
 from detector.data import make_batch, prepare
 from detector.evaluate import evaluate
 from detector.model import RGBXDetector, resolve_device
@@ -110,6 +112,14 @@ def segments_of(plan: LosoPlan, hidden: str) -> list[dict]:
     return out
 
 
+def cached_for(path: Path, key: dict, compute: Callable[[], dict]) -> dict:
+    """cached_json whose result is recomputed when ``key`` (what it was computed from) changed."""
+    path = Path(path)
+    if path.is_file() and json.loads(path.read_text()).get("key") != json.loads(json.dumps(key, default=str)):
+        path.unlink()
+    return cached_json(path, lambda: {**compute(), "key": key})
+
+
 # ------------------------------------------------------------------------------------ stages
 def drive_arm(plan: LosoPlan, hidden: str, models: Path, agent_dir: Path, labels: str, device: str,
               log: Log) -> dict:
@@ -167,7 +177,8 @@ def run_hidden(plan: LosoPlan, ds, hidden: str, arms: list[str], out: Path, orac
     test_h = ds.indices({hidden}, "test")
     cfg = agent_config(plan, arms[0])
     with st.stage(f"{hidden}: baseline base stack without {hidden} ({plan.protocol} protocol)"):
-        models = ensure_base(ds, hdir / "baseline", plan.preset, exclude=hidden, device=device, progress=progress,
+        models = ensure_base(ds, hdir / "baseline", plan.preset, exclude=hidden, score=plan.novelty_score,
+                             hysteresis=plan.hysteresis, device=device, progress=progress,
                              branches_from=oracle if plan.protocol == "paper" else None,
                              max_epochs=plan.max_epochs, stage=lambda name, what: log(f"  {name}: {what}"))
     with st.stage(f"{hidden}: evaluate baseline"):
@@ -181,8 +192,8 @@ def run_hidden(plan: LosoPlan, ds, hidden: str, arms: list[str], out: Path, orac
     entry: dict = {
         "hidden": hidden, "known": known, "protocol": plan.protocol, "test_frames": {"hidden": len(test_h),
                                                                                     "all": len(test)},
-        "novelty": {"score": DEFAULT_SCORE, "auroc": scores[DEFAULT_SCORE]["auroc"],
-                    "fpr95": scores[DEFAULT_SCORE]["fpr95"],
+        "novelty": {"score": plan.novelty_score, "auroc": scores[plan.novelty_score]["auroc"],
+                    "fpr95": scores[plan.novelty_score]["fpr95"],
                     "scores": {k: {"auroc": v["auroc"], "fpr95": v["fpr95"]} for k, v in scores.items()}},
         "baseline": {m: {"map50_hidden": base_eval["map50"][m].get(hidden), "map50_all": base_eval["map50"][m]["all"],
                          "ci95_hidden": base_eval["ci95_map50"][m].get(hidden),
@@ -197,9 +208,11 @@ def run_hidden(plan: LosoPlan, ds, hidden: str, arms: list[str], out: Path, orac
     base_sets = set(load_models(models, resolve_device("cpu")).sets)
     for arm in arms:
         adir = hdir / f"arm-{arm}"
+        key = {"monitor_sha256": file_sha256(models / "monitor.json"), "drive": plan.drive(hidden).to_dict(),
+               "agent": agent_config(plan, arm).to_dict()}
         with st.stage(f"{hidden}/{arm}: drive {plan.drive(hidden).frames} frames, flag, buffer, adapt inline"):
-            drive = cached_json(adir / "drive.json", lambda: drive_arm(plan, hidden, models, adir / "agent", arm,
-                                                                       device, log))
+            drive = cached_for(adir / "drive.json", key, lambda: drive_arm(plan, hidden, models, adir / "agent", arm,
+                                                                           device, log))
         facts = drive_facts(plan, hidden, drive)
         done = [j for j in drive["jobs"] if j["status"] == "done"]
         new_sets = [s for s in drive["summary"]["bank"] if s not in base_sets]
@@ -213,7 +226,7 @@ def run_hidden(plan: LosoPlan, ds, hidden: str, arms: list[str], out: Path, orac
                                           "mean": mean_attention(model, ds, ds.indices({scene}, "test"), name)}
                                    for scene, name in pairs}
                 return ev
-            after = cached_json(adir / "eval_after.json", after_eval)
+            after = cached_for(adir / "eval_after.json", key, after_eval)
         entry["arms"][arm] = arm_entry(hidden, known, base_eval, after, oracle_eval, drive, facts, done, new_sets)
     first = entry["arms"][arms[0]]
     b, o = entry["baseline"], entry["oracle"]
@@ -279,6 +292,9 @@ def run_loso(plan: LosoPlan, hidden: list[str], labels: list[str], out: Path, pr
     log = log or (lambda line: None)
     plan = resolve_protocol(plan, protocol)
     hidden = [plan.check_hidden(h) for h in hidden]
+    if plan.novelty_score not in SCORES:
+        raise DataError(f"LOSO plan {plan.name!r}: novelty score {plan.novelty_score!r} unknown "
+                        f"(choose from {', '.join(SCORES)})")
     arms = list(dict.fromkeys(a for arm in labels for a in resolve_labels(arm)))
     if not hidden or not arms:
         raise DataError("LOSO needs at least one hidden scene and one label arm")
@@ -287,7 +303,8 @@ def run_loso(plan: LosoPlan, hidden: list[str], labels: list[str], out: Path, pr
     with st.stage("render world (all scenes, train/val/test)"):
         ds = plan_world(plan, out / "world", progress)
     with st.stage("oracle base stack (every scene)"):
-        oracle = ensure_base(ds, out / "oracle", plan.preset, device=device, progress=progress,
+        oracle = ensure_base(ds, out / "oracle", plan.preset, score=plan.novelty_score, device=device,
+                             hysteresis=plan.hysteresis, progress=progress,
                              max_epochs=plan.max_epochs, stage=lambda name, what: log(f"  {name}: {what}"))
     with st.stage("evaluate oracle"):
         cfg = agent_config(plan, arms[0])
@@ -300,7 +317,7 @@ def run_loso(plan: LosoPlan, hidden: list[str], labels: list[str], out: Path, pr
         "hidden": hidden, "label_arms": arms,
         "seeds": {"world": plan.seed, "drive": plan.drive(hidden[0]).seed, "adaptation": [plan.seed],
                   "bootstrap": plan.seed, "count": plan.seeds},
-        "test_split": "test", "min_confidence": cfg.min_confidence, "novelty_score": DEFAULT_SCORE,
+        "test_split": "test", "min_confidence": cfg.min_confidence, "novelty_score": plan.novelty_score,
         "oracle": {"map50": oracle_eval["map50"], "ci95_map50": oracle_eval["ci95_map50"]},
         "runs": runs, "seconds": st.seconds,
     }

@@ -42,6 +42,10 @@ class LosoPlan:
     min_frames: int = 60
     min_span_s: float = 3.0
     job_epochs: int | None = None
+    # novelty score of the agent's monitor (adapt.novelty.SCORES); the ranking of scores flips with
+    # the backbone's quality (DESIGN.md section 8), so a plan names the one its evidence supports
+    novelty_score: str = "msp"
+    hysteresis: dict = field(default_factory=dict)  # overrides of the monitor's k/n/m and smoothing
 
     def __post_init__(self) -> None:
         unknown = [s for s in self.scenes if s not in scene_names()]
@@ -78,9 +82,12 @@ class LosoPlan:
 PLANS: dict[str, LosoPlan] = {
     # Inside the test suite (tests/test_loso.py): small, seeded, a few minutes on 2 cores. Detector
     # epochs capped at 8 (about 5 s each on an idle core pair at 280 training stills); the trigger
-    # fires inside the 120-frame hidden segment.
+    # fires inside the 120-frame hidden segment. Its detectors are weak (validation mAP@0.5 below
+    # 0.1), and with a weak RGB backbone the feature score beats max-softmax (DESIGN.md section 8);
+    # its frame scores are noisy, so leaving the unknown state takes 12 known frames in a row.
     "tiny": LosoPlan("tiny", "tiny", scenes=("day", "night", "fog", "snow"), per_scene=100, known_frames=30,
-                     hidden_frames=120, protocol="paper", max_epochs=8, trigger_frames=80, min_frames=40),
+                     hidden_frames=120, protocol="paper", max_epochs=8, trigger_frames=80, min_frames=40,
+                     novelty_score="mahalanobis", hysteresis={"k": 6, "n": 10, "m": 12}),
     # The committed full run (docs/results/loso.md).
     "demo": LosoPlan("demo", "demo", per_scene=300, known_frames=60, hidden_frames=220),
 }
