@@ -63,10 +63,11 @@ class LosoPlan:
         return [s for s in self.scenes if s != hidden]
 
     def drive(self, hidden: str) -> DriveSpec:
-        """Two known scenes, then the hidden one, then back to the first known scene."""
+        """Two known scenes, then the hidden one, then back to the first known scene (as long as
+        the others: leaving the unknown state takes the monitor's m known frames and more)."""
         k = self.known(self.check_hidden(hidden))
         segs = [(k[0], self.known_frames), (k[1 % len(k)], self.known_frames), (hidden, self.hidden_frames),
-                (k[0], self.known_frames // 2)]
+                (k[0], self.known_frames)]
         return DriveSpec.from_dict({
             "name": f"loso-{hidden}", "seed": self.seed + DRIVE_SEED_OFFSET, "size": self.size,
             "modality": self.modality, "segments": [{"scene": s, "frames": n} for s, n in segs]},
@@ -81,11 +82,14 @@ class LosoPlan:
 
 PLANS: dict[str, LosoPlan] = {
     # Inside the test suite (tests/test_loso.py): small, seeded, a few minutes on 2 cores. Detector
-    # epochs capped at 8 (about 5 s each on an idle core pair at 280 training stills); the trigger
-    # fires inside the 120-frame hidden segment. Its detectors are weak (validation mAP@0.5 below
+    # epochs capped at 8 (about 5 s each on one idle core at 288 training stills); the trigger
+    # fires inside the 120-frame hidden segment. A quarter of the stills validate: the job's gate
+    # allows a 2-point old-scene classifier drop, which 45 validation frames (one flip = 2.2
+    # points) cannot resolve; 90 can. Its detectors are weak (validation mAP@0.5 below
     # 0.1), and with a weak RGB backbone the feature score beats max-softmax (DESIGN.md section 8);
     # its frame scores are noisy, so leaving the unknown state takes 12 known frames in a row.
-    "tiny": LosoPlan("tiny", "tiny", scenes=("day", "night", "fog", "snow"), per_scene=100, known_frames=30,
+    "tiny": LosoPlan("tiny", "tiny", scenes=("day", "night", "fog", "snow"), per_scene=120, known_frames=30,
+                     splits={"train": 0.6, "val": 0.25, "test": 0.15},
                      hidden_frames=120, protocol="paper", max_epochs=8, trigger_frames=80, min_frames=40,
                      novelty_score="mahalanobis", hysteresis={"k": 6, "n": 10, "m": 12}),
     # The committed full run (docs/results/loso.md).
