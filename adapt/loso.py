@@ -323,9 +323,14 @@ def run_loso(plan: LosoPlan, hidden: list[str], labels: list[str], out: Path, pr
     }
     from adapt.loso_report import write_report
 
+    first = out / "seconds_first_run.json"  # what each stage took when it was computed
+    old = json.loads(first.read_text()) if first.is_file() else {}
+    results["seconds_first_run"] = {**st.seconds, **old}
     with st.stage("report"):
         write_report(results, out)
-    results["seconds"] = st.seconds
+    results["seconds"] = st.seconds  # this invocation (cached stages take ~0 s)
+    results["seconds_first_run"].setdefault("report", st.seconds["report"])
+    write_json(first, results["seconds_first_run"])
     write_json(out / "results.json", public(results))  # rewritten each run: it summarises the cached stages
     return results
 

@@ -282,6 +282,8 @@ def write_report(results: dict, out: Path) -> list[Path]:
              {True: "met", False: "**missed**", None: "n/a"}[g["met"]],
              "-" if g["by"] is None else f"{g['by']:+.3f}", g.get("note") or ""] for g in goals(results)]
     lines += _table(["hidden", "labels", "goal", "value", "status", "margin", "note"], rows)
-    lines += ["", "Stage seconds: " + ", ".join(f"{k} {v:.0f}" for k, v in results["seconds"].items()), ""]
+    secs = results.get("seconds_first_run") or results["seconds"]
+    lines += ["", "Stage seconds (when each stage was computed; a rerun reuses them): "
+              + ", ".join(f"{k} {v:.0f}" for k, v in secs.items()), ""]
     (out / "report.md").write_text("\n".join(lines))
     return [out / "report.md"] + files
