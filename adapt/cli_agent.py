@@ -189,7 +189,7 @@ def monitor_eval(
 def demo(
     work: Path = typer.Option(Path("rgbx-demo"), "--work", help="folder for the world, models and agent (reused)"),
     plan: str = typer.Option("demo", "--plan", help="demo (CPU default) | tiny (a quick smoke run)"),
-    hidden: str = typer.Option("fog", "--hidden", help="the scene held out of training and driven into"),
+    hidden: str = typer.Option("night", "--hidden", help="the scene held out of training and driven into"),
     labels: str = typer.Option("gt", "--labels", help="gt | pseudo: labels of the adaptation job"),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
     as_json: bool = typer.Option(False, "--json", help="end with one JSON object on stdout"),

@@ -21,7 +21,7 @@ from scenarios.loso import get_plan
 Log = Callable[[str], None]
 
 
-def run_demo(work: Path, plan_name: str = "demo", hidden: str = "fog", labels: str = "gt", device: str = "auto",
+def run_demo(work: Path, plan_name: str = "demo", hidden: str = "night", labels: str = "gt", device: str = "auto",
              log: Log | None = None, progress=None, on_frame=None) -> dict:
     log = log or (lambda line: None)
     plan = get_plan(plan_name)

@@ -93,7 +93,11 @@ PLANS: dict[str, LosoPlan] = {
                      hidden_frames=120, protocol="paper", max_epochs=8, trigger_frames=80, min_frames=40,
                      novelty_score="mahalanobis", hysteresis={"k": 6, "n": 10, "m": 12}),
     # The committed full run (docs/results/loso.md).
-    "demo": LosoPlan("demo", "demo", per_scene=300, known_frames=60, hidden_frames=220),
+    # Novelty score from evidence on its own models (`rgbx monitor eval`, README "Novelty score"):
+    # with the demo backbones pooled-feature Mahalanobis separates an unseen night where
+    # max-softmax does not; an unseen fog is separated by no score at this size.
+    "demo": LosoPlan("demo", "demo", per_scene=300, known_frames=60, hidden_frames=220,
+                     novelty_score="mahalanobis"),
 }
 
 
