@@ -97,7 +97,7 @@ PLANS: dict[str, LosoPlan] = {
     # with the demo backbones pooled-feature Mahalanobis separates an unseen night where
     # max-softmax does not; an unseen fog is separated by no score at this size.
     "demo": LosoPlan("demo", "demo", per_scene=300, known_frames=60, hidden_frames=220,
-                     novelty_score="mahalanobis"),
+                     novelty_score="mahalanobis", hysteresis={"m": 15}),
 }
 
 
