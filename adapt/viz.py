@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 import torch
 
+from detector.checkpoint import atomic_write as write_atomic
 from detector.data import PreparedSet, make_batch, prepare, to_unit
 from detector.errors import ModelError
 from detector.evaluate import available_modes
@@ -99,20 +100,6 @@ def _plt():
     import matplotlib.pyplot as plt
 
     return plt
-
-
-def write_atomic(path: str | Path, write: Callable[[Path], None]) -> Path:
-    """``write(tmp)`` then rename tmp to ``path`` (the folder is made when missing)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
 
 
 def plot_attention(profiles: Mapping[str, np.ndarray | None], path: str | Path, title: str | None = None,

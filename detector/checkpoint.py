@@ -39,7 +39,10 @@ PARTS = ("rgb", "x", "head", "classifier")  # model attribute == file stem
 
 
 # ---- low-level helpers ------------------------------------------------------------------------
-def _atomic_write(path: Path, write) -> None:
+def atomic_write(path: str | Path, write) -> Path:
+    """``write(tmp)`` then rename tmp onto ``path`` (folder made when missing): readers never see
+    a half-written file."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
@@ -48,10 +51,11 @@ def _atomic_write(path: Path, write) -> None:
     finally:
         if tmp.exists():
             tmp.unlink()
+    return path
 
 
 def _write_json(path: Path, obj: dict) -> None:
-    _atomic_write(path, lambda p: p.write_text(json.dumps(obj, indent=2, sort_keys=True)))
+    atomic_write(path, lambda p: p.write_text(json.dumps(obj, indent=2, sort_keys=True)))
 
 
 def _read_json(path: Path, kind: str) -> dict:
@@ -75,7 +79,7 @@ def _state(module: nn.Module) -> dict[str, torch.Tensor]:
 
 def _save_state(module: nn.Module, path: Path) -> None:
     state = _state(module)
-    _atomic_write(path, lambda p: save_file(state, str(p), metadata={"format": str(FORMAT_VERSION)}))
+    atomic_write(path, lambda p: save_file(state, str(p), metadata={"format": str(FORMAT_VERSION)}))
 
 
 def _load_state(module: nn.Module, path: Path) -> None:
