@@ -26,7 +26,6 @@ from detector.checkpoint import file_sha256, load_models
 from detector.data import make_batch, prepare
 from detector.evaluate import evaluate
 from detector.model import RGBXDetector, resolve_device
-from memory.store import Store
 from scenarios.errors import DataError
 from scenarios.loso import PROTOCOLS, LosoPlan
 

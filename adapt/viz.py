@@ -14,7 +14,6 @@ with OpenCV; plots use matplotlib's Agg backend (no display needed). Files appea
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
