@@ -335,4 +335,6 @@ def run_claimed(store: Store, job: Job, owner: str, model: RGBXDetector, models_
         runner.log(f"failed: {msg}")
         return "failed"
     store.finish(job.id, "done", metrics, owner=owner)
+    if job.candidate_id is not None:  # the buffer has become a bank entry: say so in `memory stats`
+        store.candidate_close(job.candidate_id, "adapted", {"job": job.id, "set": runner.name})
     return "done"

@@ -69,6 +69,7 @@ def test_crash_in_each_step_leaves_the_bank_and_resumes(agent_copy, monkeypatch)
         (entry,) = st.active_sets()
         assert (entry.name, entry.version, entry.job_id, entry.scene) == ("new-1", 1, jid, "new-1")
         assert st.bank_version() == 1 and len(st.bank()) == 1
+        assert st.candidate(job.candidate_id).status == "adapted"  # the buffer became this entry
         for name in ("classifier_file", "monitor_file"):
             assert (st.root / entry.metrics[name]).is_file()
         assert Store.verify(entry).is_file()
