@@ -56,6 +56,16 @@ def _short(d: dict, n: int = 60) -> str:
 TIME_FIELDS = ("created", "started", "finished", "heartbeat", "lease_until")
 
 
+def _rows_table(title: str, columns: tuple[str, ...], rows) -> Table:
+    """A list of records as a table with one header row."""
+    t = Table(title=title)
+    for col in columns:
+        t.add_column(col)
+    for row in rows:
+        t.add_row(*row)
+    return t
+
+
 def _fields_table(title: str, d: dict) -> Table:
     """One record as a two-column table (dicts as indented JSON, times as dates)."""
     t = Table(title=title, show_header=False)
@@ -80,14 +90,11 @@ def bank_list(agent: Path = AGENT, all_: bool = typer.Option(False, "--all",
     if as_json:
         _print_json({"bank_version": version, "sets": [_plain(e) for e in entries]})
         return
-    t = Table(title=f"bank of {agent} (version {version})")
-    for col in ("name", "version", "kind", "scene", "status", "parent", "sha256", "created",
-                "metrics"):
-        t.add_column(col)
-    for e in entries:
-        t.add_row(e.name, str(e.version), e.kind, e.scene, e.status, e.parent or "",
-                  e.sha256[:12], _when(e.created), _short(e.metrics))
-    out.print(t)
+    out.print(_rows_table(
+        f"bank of {agent} (version {version})",
+        ("name", "version", "kind", "scene", "status", "parent", "sha256", "created", "metrics"),
+        ((e.name, str(e.version), e.kind, e.scene, e.status, e.parent or "", e.sha256[:12],
+          _when(e.created), _short(e.metrics)) for e in entries)))
 
 
 @bank_app.command("show")
@@ -148,15 +155,12 @@ def jobs_list(agent: Path = AGENT, status: Optional[str] = typer.Option(None,
     if as_json:
         _print_json({"jobs": [_plain(j) for j in jobs]})
         return
-    t = Table(title=f"jobs of {agent}")
-    for col in ("id", "kind", "candidate", "status", "attempts", "owner", "created", "finished",
-                "metrics / error"):
-        t.add_column(col)
-    for j in jobs:
-        t.add_row(str(j.id), j.kind, "" if j.candidate_id is None else str(j.candidate_id),
-                  j.status, f"{j.attempts}/{j.max_attempts}", j.owner or "", _when(j.created),
-                  _when(j.finished), j.error or _short(j.metrics))
-    out.print(t)
+    out.print(_rows_table(
+        f"jobs of {agent}",
+        ("id", "kind", "candidate", "status", "attempts", "owner", "created", "finished", "metrics / error"),
+        ((str(j.id), j.kind, "" if j.candidate_id is None else str(j.candidate_id), j.status,
+          f"{j.attempts}/{j.max_attempts}", j.owner or "", _when(j.created), _when(j.finished),
+          j.error or _short(j.metrics)) for j in jobs)))
 
 
 @jobs_app.command("show")
