@@ -8,6 +8,7 @@ crash anywhere leaves the bank as it was.
 """
 from __future__ import annotations
 
+import functools
 import json
 import shutil
 import time as _time
@@ -149,12 +150,17 @@ class AdaptationJob:
         self.log(f"cache: {len(cache)} frames, {cache.nbytes() / 1e6:.1f} MB")
         return {"cache_mb": round(cache.nbytes() / 1e6, 2)}
 
-    def splits(self) -> tuple[FeatureCache, FeatureCache]:
-        """Train on the earlier part of the buffer, hold out the latest (split by time)."""
+    @functools.cached_property
+    def _splits(self) -> tuple[FeatureCache, FeatureCache]:
         cache = FeatureCache.load(self.dir / "cache")
         n = len(cache)
         k = min(n - 1, max(1, round(n * self.cfg.holdout_fraction)))
         return cache.subset(range(n - k)), cache.subset(range(n - k, n))
+
+    def splits(self) -> tuple[FeatureCache, FeatureCache]:
+        """Train on the earlier part of the buffer, hold out the latest (split by time); read
+        once per run (train, classifier, monitor and gate steps share it)."""
+        return self._splits
 
     # ---- 3. train -----------------------------------------------------------------------------
     def init_from(self) -> str:
@@ -186,11 +192,17 @@ class AdaptationJob:
 
     # ---- 4. classifier ------------------------------------------------------------------------
     def replay(self) -> tuple[np.ndarray, list[str], np.ndarray, list[str]]:
-        """Old scenes' features: (train pooled, train scenes, val pooled, val scenes).
+        """Old scenes' features: (train pooled, train scenes, val pooled, val scenes), gathered
+        once per run so the classifier and the monitor steps see the same replay even while the
+        driving agent keeps adding to the reservoir.
 
         Base replay (from the models directory) + the agent's reservoir for training; base
         validation frames for the old-scene accuracy. Scenes added by earlier jobs that have no
         replay yet are represented by their own candidate's frames."""
+        return self._replay
+
+    @functools.cached_property
+    def _replay(self) -> tuple[np.ndarray, list[str], np.ndarray, list[str]]:
         base = Replay.load(self.models_dir / REPLAY_FILE)
         tp, ts = [base.train_pooled], [base.scenes[i] for i in base.train_scene]
         vp, vs = [base.val_pooled], [base.scenes[i] for i in base.val_scene]
