@@ -44,8 +44,11 @@ def child(script: str, *args: str, **kw) -> subprocess.Popen:
 
 
 def kill9(p: subprocess.Popen) -> tuple[str, str]:
+    """Read the rest through p.stdout, not communicate(): communicate() reads the raw pipe and
+    drops lines that an earlier readline() already pulled into the text buffer."""
     os.kill(p.pid, signal.SIGKILL)
-    out, err = p.communicate(timeout=20)
+    p.wait(timeout=20)
+    out, err = p.stdout.read(), p.stderr.read()
     assert p.returncode == -signal.SIGKILL
     return out, err
 
