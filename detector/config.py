@@ -96,7 +96,9 @@ PRESETS: dict[str, Preset] = {
         fusion_train=TrainConfig(lr=2e-3, max_epochs=10, patience=3),
     ),
     # CPU default: the setting measured on this machine (DEVELOPERS.md / DESIGN.md section 8).
-    "demo": Preset("demo", BranchConfig(image_size=128)),
+    # Patience 6: with 4, the RGB detector stopped at validation mAP 0.259 after 14 epochs on a
+    # noisy 225-image validation split, and fusion measured on it measured little RGB.
+    "demo": Preset("demo", BranchConfig(image_size=128), train=TrainConfig(patience=6)),
     # The paper's code: EfficientDet v2 dt at 768 px (GPU).
     "paper": Preset(
         "paper",

@@ -31,6 +31,9 @@ SIDEWALK = 8.0  # sidewalk outer edge
 FACADE = 12.0  # building line
 SEG_LEN = 9.0  # length of one building along the road
 POLE_EVERY = 27.0  # street light spacing
+LAMP_ARM, LAMP_HEIGHT = 1.2, 6.1  # street-lamp head: reach over the road and height (m)
+LAMP_POOL = 0.4  # illuminance right under a street lamp at the scene's full ``lamp`` (0..1 of daylight)
+LAMP_RGB = np.array([1.0, 0.85, 0.55], np.float32)  # sodium-ish lamp colour
 PARTS_PER_OBJECT = 16  # part ids per object in the id map
 DEFAULT_DENSITY = 8.0  # mean objects placed per still frame (some are then dropped)
 MIN_VISIBLE = 0.35  # drop an object when less of it than this is visible (occlusion)
@@ -74,11 +77,12 @@ ROLES: dict[str, Role] = {
 }
 
 
-def role_temperature(role: Role, scene: Scene) -> float:
-    """Surface temperature (degrees C) of ``role`` under ``scene``; wet surfaces follow the air."""
+def role_temperature(role: Role, scene: Scene, heated: bool = True) -> float:
+    """Surface temperature (degrees C) of ``role`` under ``scene``; wet surfaces follow the air.
+    ``heated=False``: the internal source is off (a parked car's engine has cooled down)."""
     solar = scene.solar * (1.0 - 0.7 * scene.wet)
     t = scene.t_air + solar * role.absorb * SOLAR_LOAD
-    if role.core is not None:
+    if heated and role.core is not None:
         t += role.coupling * (role.core - t)
     return (1.0 - role.sky_reflect) * t + role.sky_reflect * scene.t_sky
 
@@ -338,6 +342,7 @@ class Thing:
     vz: float
     parts: list[Part]
     t_jitter: float = 0.0
+    parked: bool = False  # a car standing beside the road: engine off and cold (see spawn)
 
 
 @dataclass
@@ -367,16 +372,20 @@ def spawn(rng: np.random.Generator, cls: str, track_id: int, z_range: tuple[floa
     x = lane + rng.uniform(-jit, jit)
     z = ego + rng.uniform(*z_range)
     vx = vz = 0.0
+    on_road = abs(lane) < ROAD_HALF
+    # Cars beside the road are parked, their engines cold: thermal loses them where the
+    # background is near air temperature (fog, night) while RGB still sees them up close or
+    # under a street lamp -- objects that only one modality carries, inside one scene.
+    parked = oc.parks_off_road and not on_road
     if moving:
         speed = rng.uniform(*oc.speed)
-        on_road = abs(lane) < ROAD_HALF
         if oc.crosses_road and on_road:
             vx = speed * (1 if rng.random() < 0.5 else -1)
         elif not (oc.parks_off_road and not on_road):
             direction = (-1.0 if lane < 0 else 1.0) if oc.keeps_right else rng.choice([-1.0, 1.0])
             vz = speed * direction
     return Thing(track_id, cls, float(x), float(z), float(vx), float(vz), oc.build(rng),
-                 float(rng.normal(0, 1.2)))
+                 float(rng.normal(0, 1.2)), parked)
 
 
 def _collides(t: Thing, others: Iterable[Thing]) -> bool:
@@ -415,7 +424,7 @@ def poles(street: Street, ego: float, far: float = 80.0) -> list[Thing]:
         z = street.pole_phase + k * POLE_EVERY
         for side in (-1, 1):
             x = side * (ROAD_HALF + 0.6)
-            arm = -side * 1.2
+            arm = -side * LAMP_ARM
             parts = [Part("metal", (0.35, 0.36, 0.38), [("poly", [(-0.08, 0), (0.08, 0), (0.06, 6.0), (-0.06, 6.0)]),
                                                          ("line", (0, 6.0), (arm, 6.2), 0.08)], nir=0.35),
                      Part("lamp", (1.0, 0.85, 0.55), [("poly", [(arm - 0.25, 6.1), (arm + 0.25, 6.1), (arm + 0.25, 6.25), (arm - 0.25, 6.25)])])]
@@ -436,6 +445,7 @@ class Layers:
     sky: np.ndarray  # bool mask
     ids: np.ndarray  # uint16 part-id map (0 = background)
     shade: np.ndarray  # uint8 contact-shadow mask on the ground (1 = in an object's shadow)
+    pool: np.ndarray | None = None  # (H, W) street-lamp illuminance, 1 right under a lamp
 
 
 SHIFT = 4  # sub-pixel bits for cv2 drawing
@@ -597,16 +607,33 @@ def _object_luts(drawn: list[Drawn], scene: Scene, ego: float, n_ids: int):
             albedo[i] = part.rgb
             nir[i] = part.nir if part.nir is not None else (
                 role.nir if role.nir is not None else 0.15 + 0.7 * float(np.mean(part.rgb)))
-            temp[i] = role_temperature(role, scene) + d.thing.t_jitter
+            temp[i] = role_temperature(role, scene, heated=not d.thing.parked) + d.thing.t_jitter
             if role.lamp:
                 emit[i] = part.rgb
     return depth, albedo, nir, temp, emit
 
 
+def _lamp_pool(geo: Geometry, depth: np.ndarray, lights: list[Thing], ego: float) -> np.ndarray:
+    """Illuminance from the street lamps on every surface point (inverse square with the cosine
+    of a downward point source, 1 right below a lamp), so lamps light pools of road at night."""
+    f32 = np.float32
+    solid = depth < 1e5
+    z = np.where(solid, depth, 0.0).astype(f32)
+    x = ((np.arange(geo.size, dtype=f32) + 0.5 - geo.cx) / geo.f)[None, :] * z
+    pool = np.zeros_like(z)
+    h2 = LAMP_HEIGHT ** 2
+    for p in lights:
+        dz = z - (p.z - ego)
+        dx = x - (p.x - np.sign(p.x) * LAMP_ARM)
+        pool += (h2 / (dx * dx + dz * dz + h2)) ** 1.5
+    return np.where(solid, pool, 0.0).astype(f32)
+
+
 def build_layers(geo: Geometry, scene: Scene, street: Street, things: list[Thing], ego: float,
                  rng: np.random.Generator) -> tuple[Layers, list[Drawn]]:
     layers = _background(geo, scene, street, ego, rng)
-    drawn = _draw_things(geo, layers, things + poles(street, ego), ego)
+    lights = poles(street, ego)
+    drawn = _draw_things(geo, layers, things + lights, ego)
     n_ids = 1 + (max((d.base for d in drawn), default=0) + PARTS_PER_OBJECT)
     lut = _object_luts(drawn, scene, ego, n_ids)
     ids = layers.ids
@@ -622,6 +649,8 @@ def build_layers(geo: Geometry, scene: Scene, street: Street, things: list[Thing
         layers.temp[m] = lut[3][sel]
         layers.emit[m] = lut[4][sel]
         layers.sky &= ~m
+    if scene.lamp > 0:
+        layers.pool = _lamp_pool(geo, layers.depth, lights, ego)
     return layers, drawn
 
 
@@ -670,6 +699,8 @@ def render_rgb(geo: Geometry, scene: Scene, L: Layers, part: np.ndarray,
     else:
         J = L.albedo * illum
     if scene.lamp > 0:
+        if L.pool is not None:
+            J += L.albedo * (L.pool * (LAMP_POOL * scene.lamp))[..., None] * LAMP_RGB
         J += L.emit * scene.lamp
     J[L.sky] = _sky_gradient(scene, geo.size)[L.sky]
     if scene.fog_beta > 0:
