@@ -59,6 +59,37 @@ def _checked(path: Path, sha: str, what: str) -> Path:
     return path
 
 
+def newest_classifier_entry(entries: list[BankEntry]) -> BankEntry | None:
+    """The active entry whose classifier (and monitor) the agent uses: the newest that has one."""
+    with_cls = [e for e in entries if "classifier_file" in e.metrics]
+    return max(with_cls, key=lambda e: (e.created, e.id), default=None)
+
+
+def current_classifier_scenes(store: Store, entries: list[BankEntry], models_dir: Path) -> list[str]:
+    """Scene names of the classifier the bank decides now (the base models' own when no entry
+    carries one): what a job must have grown from, or its registration would drop a scene."""
+    newest = newest_classifier_entry(entries)
+    if newest is None:
+        return list(json.loads((Path(models_dir) / "classifier.json").read_text())["scenes"])
+    if "classifier_scenes" in newest.metrics:
+        scenes = list(newest.metrics["classifier_scenes"])
+    else:
+        with safe_open(str(store.root / newest.metrics["classifier_file"]), "pt") as f:
+            scenes = list(json.loads((f.metadata() or {})["scenes"]))
+    return renamed(scenes, entries)
+
+
+def renamed(scenes: list[str], entries: list[BankEntry]) -> list[str]:
+    """`rgbx bank rename` renames registry rows, not the scene names inside classifier files:
+    map each set's trained name to its current one (or routing never finds it)."""
+    scenes = list(scenes)
+    for e in entries:
+        old = e.metrics.get("trained_as")
+        if old and old != e.name and old in scenes and e.name not in scenes:
+            scenes[scenes.index(old)] = e.name
+    return scenes
+
+
 @dataclass
 class BankState:
     """What of the registry a model currently holds: loaded set refs and the classifier source."""
@@ -98,8 +129,7 @@ class BankSync:
         return True
 
     def _sync_classifier(self, store: Store, entries: list[BankEntry]) -> None:
-        with_cls = [e for e in entries if "classifier_file" in e.metrics]
-        newest = max(with_cls, key=lambda e: (e.created, e.id), default=None)
+        newest = newest_classifier_entry(entries)
         ref = None if newest is None else newest.ref
         if ref == self.state.classifier_ref:
             return
@@ -111,12 +141,7 @@ class BankSync:
             mpath = _checked(store.root / m["monitor_file"], m["monitor_sha256"], "monitor")
             clf = load_classifier(cpath, self.model.pooled_dim)
             monitor = NoveltyMonitor.load(mpath.parent, mpath.stem)
-            # `rgbx bank rename` renames registry rows, not the scene names inside classifier
-            # files: map each set's trained name to its current one, or routing never finds it
-            for e in entries:
-                old = e.metrics.get("trained_as")
-                if old and old != e.name and old in clf.scenes and e.name not in clf.scenes:
-                    clf.scenes[clf.scenes.index(old)] = e.name
+            clf.scenes[:] = renamed(clf.scenes, entries)
         self.model.classifier = clf.to(self.model.device)
         self.model.set_trainable("none")
         self.monitor = monitor

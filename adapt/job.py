@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from adapt.basefit import REPLAY_FILE, Replay, load_base_monitor
-from adapt.bankfiles import SET_KIND, load_classifier, save_classifier
+from adapt.bankfiles import SET_KIND, current_classifier_scenes, load_classifier, save_classifier
 from adapt.config import JobConfig
 from adapt.labels import ground_truth, pseudo_labels
 from adapt.novelty import NoveltyMonitor
@@ -32,13 +32,17 @@ from detector.errors import ModelError
 from detector.model import RGBXDetector
 from detector.train_classifier import classifier_top1, train_classifier
 from detector.train_fusion import evaluate_set_on_cache, train_fusion_set
-from memory.store import Job, Store
+from memory.store import BankEntry, Job, Store
 from scenarios.sample import Sample
 
 STEPS = ("labels", "cache", "train", "classifier", "monitor", "gate", "register")
 
 # Test hook: called with the step name before each step runs (tests inject crashes here).
 BEFORE_STEP: Callable[[str], None] | None = None
+
+
+class ClassifierConflict(Exception):
+    """Another job registered a grown classifier after this one grew its own from the old one."""
 
 
 class JobRejected(Exception):
@@ -231,6 +235,7 @@ class AdaptationJob:
             tp, ts, vp, vs = self.replay()
             old_val = [self.model.scenes.index(s) for s in vs]
             before = classifier_top1(self.model, vp, np.asarray(old_val))
+            parent_scenes = [s for s in self.model.scenes if s != self.name]
             if self.name not in self.model.scenes:
                 self.model.grow_classifier(self.name)
             x = np.concatenate([tp, train.pooled().astype(np.float32)])
@@ -243,7 +248,8 @@ class AdaptationJob:
                                       np.full(len(held), self.model.scenes.index(self.name)))
             save_classifier(self.model.classifier, path)
             _dump(result, {"old_before": before, "old_after": after, "new_held": new_acc,
-                           "replay_frames": len(ts), "scenes": list(self.model.scenes)})
+                           "replay_frames": len(ts), "scenes": list(self.model.scenes),
+                           "parent_scenes": parent_scenes})
         else:
             self.model.classifier = load_classifier(path, self.model.pooled_dim).to(self.model.device)
             self.model.set_trainable("none")
@@ -313,10 +319,20 @@ class AdaptationJob:
         rel = lambda p: str(p.relative_to(self.store.root))  # noqa: E731
         train = _load(self.dir / "train.json")
         g = _load(self.dir / "gate.json")
+        cls = _load(self.dir / "classifier.json")
+
+        def grown_from_current(active: list[BankEntry]) -> None:
+            others = [e for e in active if e.job_id != self.job.id]
+            now = current_classifier_scenes(self.store, others, self.models_dir)
+            if now != cls["parent_scenes"]:
+                raise ClassifierConflict(
+                    f"the bank's classifier changed while this job ran (now {now}, grown from "
+                    f"{cls['parent_scenes']}): registering would drop a scene; regrow from the new one")
+
         entry = self.store.register_set(
             self.name, dest / "set.safetensors", parent=train["init_from"], kind=SET_KIND, scene=self.name,
-            job_id=self.job.id, owner=self.owner,
-            metrics={"trained_as": self.name, "map50_held": g["map50_new"], "map50_fallback_held": g["map50_fallback"],
+            job_id=self.job.id, owner=self.owner, precondition=grown_from_current,
+            metrics={"trained_as": self.name, "classifier_scenes": cls["scenes"], "map50_held": g["map50_new"], "map50_fallback_held": g["map50_fallback"],
                      "cls_drop": g["cls_drop"], "candidate": self.job.candidate_id,
                      "classifier_file": rel(dest / "classifier.safetensors"),
                      "classifier_sha256": file_sha256(dest / "classifier.safetensors"),
@@ -331,6 +347,13 @@ def run_claimed(store: Store, job: Job, owner: str, model: RGBXDetector, models_
     runner = AdaptationJob(store, job, owner, model, models_dir, log)
     try:
         metrics = runner.run()
+    except ClassifierConflict as e:  # another job's classifier landed first: regrow on top of it
+        for stale in ("classifier.json", "classifier.safetensors", "gate.json", "monitor*"):
+            for p in runner.dir.glob(stale):
+                p.unlink()
+        status = store.fail(job.id, str(e), owner=owner, requeue=True)
+        runner.log(f"classifier conflict -> {status}: {e}")
+        return status
     except JobRejected as r:
         metrics = {"scene": runner.name, "seconds": runner.seconds, **r.args[0]}
         store.finish(job.id, "rejected", metrics, owner=owner)

@@ -29,7 +29,7 @@ import time as _time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 from urllib.parse import quote
 
 import numpy as np
@@ -610,19 +610,24 @@ class Store:
                      parent: str | None = None, metrics: dict | None = None,
                      status: str = "active", kind: str = "fusion", scene: str | None = None,
                      sha256: str | None = None, job_id: int | None = None,
-                     owner: str | None = None) -> BankEntry:
+                     owner: str | None = None,
+                     precondition: Callable[[list[BankEntry]], None] | None = None) -> BankEntry:
         """Register a whole set file (hashed now; ``sha256`` if given must match).
 
         ``version`` defaults to the next for ``name``; an ``active`` entry retires the previous
         active version of the same name. With ``job_id`` (and ``owner``, checked against the
         job's lease) a job registers at most one entry per ``kind``: a re-run after a crash gets
-        the existing entry back instead of a duplicate. Bumps ``bank_version``.
+        the existing entry back instead of a duplicate. ``precondition`` is called with the
+        active entries of ``kind`` inside the same transaction and may raise to refuse (optimistic
+        concurrency: "nobody registered what I did not build on"). Bumps ``bank_version``.
         """
         file = Path(file)
         sha, size = _reg.hash_file(file, sha256)
         with self._write("register set") as c:
             if owner is not None and job_id is not None:
                 _jobs._check_owner(c, job_id, owner, "register a set")
+            if precondition is not None:
+                precondition(_reg.entries(c, self.root, status="active", kind=kind))
             return _reg.register(c, self.root, name, file, sha, size, kind, scene, version,
                                  parent, metrics, status, job_id)
 

@@ -139,3 +139,53 @@ def test_a_failure_after_the_registry_write_ends_the_job_done(agent_copy, monkey
         job = st.job(1)
         assert job.metrics["bank_entry"] == "new-1@1" and "injected after register" in job.metrics["error_after_register"]
         assert [e.ref for e in st.active_sets()] == ["new-1@1"]
+
+
+def test_a_classifier_registered_meanwhile_makes_the_job_regrow(agent_copy, monkeypatch):
+    """Two workers: another job's grown classifier lands while this one runs. Registering ours
+    would drop the other's scene, so the job goes back to pending, and its retry grows the
+    classifier on top of the other's (both new scenes kept)."""
+    import json
+    import shutil
+
+    from safetensors import safe_open
+
+    from adapt.bankfiles import load_classifier, save_classifier
+    from detector.checkpoint import file_sha256
+
+    folder = agent_copy / "jobs" / "1"
+
+    def other_job_lands(step: str) -> None:
+        if step != "register":
+            return
+        monkeypatch.setattr(adapt.job, "BEFORE_STEP", None)  # once
+        with Store.open(agent_copy, create=False) as st:
+            dest = st.bank_dir / "other"
+            dest.mkdir(parents=True)
+            mine = json.loads((folder / "classifier.json").read_text())
+            for name in ("set.safetensors", "set.json", "monitor.json"):
+                shutil.copyfile(folder / name, dest / name)
+            arrays = json.loads((folder / "monitor.json").read_text())["arrays"]["file"]
+            shutil.copyfile(folder / arrays, dest / arrays)
+            with safe_open(str(folder / "classifier.safetensors"), "pt") as f:
+                dims = int(f.metadata()["in_features"])
+            clf = load_classifier(folder / "classifier.safetensors", dims)
+            clf.scenes = mine["parent_scenes"] + ["new-99"]
+            save_classifier(clf, dest / "classifier.safetensors")
+            rel = lambda p: str(p.relative_to(st.root))  # noqa: E731
+            st.register_set("new-99", dest / "set.safetensors", kind="fusion", metrics={
+                "trained_as": "new-99", "classifier_file": rel(dest / "classifier.safetensors"),
+                "classifier_sha256": file_sha256(dest / "classifier.safetensors"),
+                "monitor_file": rel(dest / "monitor.json"), "monitor_sha256": file_sha256(dest / "monitor.json")})
+
+    monkeypatch.setattr(adapt.job, "BEFORE_STEP", other_job_lands)
+    assert work(agent_copy, once=True, max_jobs=1, device="cpu") == [{"id": 1, "status": "pending"}]
+    with Store.open(agent_copy, create=False) as st:
+        assert [e.name for e in st.active_sets()] == ["new-99"]  # ours did not land
+        assert "classifier changed" in st.job(1).error
+        assert not (folder / "classifier.json").exists() and (folder / "train.json").exists()
+    assert work(agent_copy, once=True, device="cpu") == [{"id": 1, "status": "done"}]
+    with Store.open(agent_copy, create=False) as st:
+        entry = st.bank_entry("new-1")
+        assert entry.metrics["classifier_scenes"][-2:] == ["new-99", "new-1"]
+        assert sorted(e.name for e in st.active_sets()) == ["new-1", "new-99"]
