@@ -182,8 +182,19 @@ def train_fusion_cmd(
     from detector.train_fusion import train_fusion_set
 
     _threads(threads)
-    model = load_models(models, device=device)
-    ds = _open(data, model.class_names)
+    from detector.errors import ModelError
+
+    if (models is None) == (preset is None):
+        raise ModelError("bench: give exactly one of --models or --preset")
+    if models is None and image_size is not None and (image_size <= 0 or image_size % 128):
+        raise ModelError(f"bench: --image-size must be a multiple of 128 (BiFPN levels 3-7), got {image_size}")
+    if models is not None and (image_size is not None or backbone is not None):
+        raise ModelError("bench: --image-size and --backbone go with --preset, not with --models")
+    if models is not None:
+        model = load_models(models, device=device)
+        ds = _open(data, model.class_names)
+    else:
+        model, ds = _untrained(preset, data, image_size, backbone, device)
     if scene is not None and scene not in ds.scenes:
         raise ModelError(f"--scene {scene!r} is not a scene of {data} ({', '.join(ds.scenes)})")
     if init_from is not None and init_from not in model.sets:
@@ -275,8 +286,14 @@ def eval_cmd(
 
 # ------------------------------------------------------------------------------------ bench
 def bench_cmd(
-    models: Path = typer.Option(..., "--models"),
+    models: Optional[Path] = typer.Option(None, "--models", help="trained models directory"),
     data: Path = typer.Option(..., "--data"),
+    preset: Optional[str] = typer.Option(
+        None, "--preset", help="instead of --models: a fresh untrained stack of this preset (timing "
+        "needs no weights), e.g. to measure the cache speed-up at another size"),
+    image_size: Optional[int] = typer.Option(None, "--image-size", help="with --preset: override its image size"),
+    backbone: Optional[str] = typer.Option(
+        None, "--backbone", help="with --preset: a timm backbone name, or 'native' for the effdet config's own"),
     split: str = typer.Option("test", "--split"),
     frames: int = typer.Option(32, "--frames", help="mixed-scene frames timed"),
     repeats: int = typer.Option(5, "--repeats"),
@@ -294,14 +311,42 @@ def bench_cmd(
     from detector.data import prepare
 
     _threads(threads)
-    model = load_models(models, device=device)
-    ds = _open(data, model.class_names)
+    from detector.errors import ModelError
+
+    if (models is None) == (preset is None):
+        raise ModelError("bench: give exactly one of --models or --preset")
+    if models is None and image_size is not None and (image_size <= 0 or image_size % 128):
+        raise ModelError(f"bench: --image-size must be a multiple of 128 (BiFPN levels 3-7), got {image_size}")
+    if models is not None and (image_size is not None or backbone is not None):
+        raise ModelError("bench: --image-size and --backbone go with --preset, not with --models")
+    if models is not None:
+        model = load_models(models, device=device)
+        ds = _open(data, model.class_names)
+    else:
+        model, ds = _untrained(preset, data, image_size, backbone, device)
     idx = ds.indices(split=None if split == "all" else split) or list(range(len(ds)))
     ps = prepare(ds, idx[: max(frames, train_items) * 4], model.image_size)
     with _bar("bench") as progress:
         res = bench(model, ps, frames=frames, repeats=repeats, train_items=train_items, progress=progress)
     res["torch"] = torch.__version__
     _emit(res, as_json, format_bench(res))
+
+
+def _untrained(preset: str, data: Path, image_size: Optional[int], backbone: Optional[str], device: str):
+    """A random-init stack with every set the data's scenes route to: latency and training
+    speed do not depend on the weights."""
+    from detector.config import get_preset
+    from detector.model import RGBXDetector, resolve_device
+
+    ds = _open(data)
+    p = get_preset(preset)
+    if backbone is not None:
+        p.branch.backbone = None if backbone == "native" else backbone
+    model = RGBXDetector.from_preset(p, list(ds.class_names), scenes=ds.scenes, image_size=image_size)
+    for name in ("agnostic", *ds.scenes):
+        model.add_set(name)
+    model.set_trainable("none")
+    return model.to(resolve_device(device)).eval(), ds
 
 
 def register(app: typer.Typer) -> None:

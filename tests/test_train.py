@@ -275,3 +275,24 @@ def test_train_base_bad_scene_is_one_line_and_writes_nothing(synth, tmp_path, ca
     msg = capsys.readouterr().err.strip().splitlines()
     assert len(msg) == 1 and "mars" in msg[0] and msg[0].startswith("rgbx: error:")
     assert not out.exists()
+
+
+def test_bench_json_on_models_and_on_an_untrained_preset(base, synth):
+    """Both ways of `rgbx bench` print every ratio (a benchmark: nothing about speed is asserted)."""
+    out, _, _ = base
+    small = ["--frames", "4", "--repeats", "1", "--train-items", "8", "--threads", "1", "--device", "cpu", "--json"]
+    for how in (["--models", str(out)], ["--preset", "tiny", "--image-size", "256", "--backbone", "native"]):
+        r = CliRunner().invoke(app, ["bench", "--data", str(synth), *how, *small])
+        assert r.exit_code == 0, r.output
+        res = json.loads(r.stdout)
+        assert set(res["batch1"]["ratios"]) >= {"adaptive_over_agnostic", "agnostic_over_rgb", "sequential_bound"}
+        assert res["fusion_epoch"]["speedup"] > 0 and res["fusion_epoch"]["items"] == 8
+    assert res["image_size"] == 256
+
+
+@pytest.mark.parametrize("args", [[], ["--models", "m", "--preset", "tiny"], ["--preset", "tiny", "--image-size", "200"]])
+def test_bench_bad_options_are_one_line(synth, args, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["bench", "--data", str(synth), *args])
+    assert e.value.code == 2
+    assert capsys.readouterr().err.strip().startswith("rgbx: error:")
