@@ -265,6 +265,26 @@ def memory_import(agent: Path = AGENT, cand: int = typer.Argument(..., help="Can
         out.print(f"imported labels for {n} frames of candidate {cand}")
 
 
+@memory_app.command("prune")
+def memory_prune(agent: Path = AGENT,
+                 keep_last: Optional[int] = typer.Option(None, "--keep-last", help="Keep the newest N frames."),
+                 older_than_days: Optional[float] = typer.Option(
+                     None, "--older-than-days", help="Drop only frames logged more than this many days ago."),
+                 dry_run: bool = typer.Option(False, "--dry-run", help="Count what would go; change nothing."),
+                 as_json: bool = JSON) -> None:
+    """Bound the store's disk: drop old frames that neither the reservoir nor a candidate keeps,
+    the image/feature blobs only they named, and blob files no row names (crash leftovers).
+    Without --keep-last/--older-than-days only the leftovers go."""
+    with _open(agent, write=True) as s:
+        r = s.prune(keep_last, None if older_than_days is None else older_than_days * 86400.0, dry_run)
+    if as_json:
+        _print_json(r)
+    else:
+        verb = "would drop" if dry_run else "dropped"
+        out.print(f"{verb} {r['frames_dropped']} frames, {r['blobs_dropped']} blobs and {r['unnamed_files']} "
+                  f"unnamed blob files: {r['bytes_freed'] / 1e6:.2f} MB")
+
+
 @memory_app.command("bench")
 def memory_bench(frames: int = typer.Option(200, help="Frames to log."),
                  size: int = typer.Option(256, help="Image side in pixels."),

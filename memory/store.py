@@ -39,6 +39,7 @@ from memory import candidates as _cand
 from memory import frames as _frames
 from memory import jobs as _jobs
 from memory import registry as _reg
+from memory import prune as _prune
 from memory import reservoir as _res
 from memory.blobs import (BlobFiles, decode_npy, decode_png, encode_npy, encode_png,
                           normalize_ext, sha256_bytes, write_atomic)
@@ -57,6 +58,10 @@ SQLITE_MAGIC = b"SQLite format 3\x00"
 
 __all__ = ["Store", "StoreConfig", "StoreError", "Frame", "Job", "BankEntry", "Candidate",
            "CandidateItem", "ReservoirItem", "SCHEMA_VERSION"]
+
+
+class _Rollback(Exception):
+    """Raised inside a write block to undo it (a dry run)."""
 
 
 @dataclass
@@ -702,6 +707,38 @@ class Store:
             elif rehash and sha256_bytes(p.read_bytes()) != sha:
                 problems.append(f"blob {sha[:12]}: sha256 mismatch: {p}")
         return problems
+
+    def prune(self, keep_last: int | None = None, older_than_s: float | None = None,
+              dry_run: bool = False, min_file_age_s: float = _prune.STALE_TMP_S) -> dict:
+        """Drop old frames nobody needs (see ``memory.prune``), the blobs only they named, and
+        blob files no row names; returns the counts (what it would do, with ``dry_run``)."""
+        _prune.check_policy(keep_last, older_than_s)
+        now = _time.time()
+        try:
+            with self._write("prune") as c:
+                ids = _prune.victims(c, keep_last, older_than_s, now)
+                gone = _prune.drop_frames(c, ids)
+                if dry_run:
+                    raise _Rollback
+        except _Rollback:
+            pass
+        registered = {r[0] for r in self._read(lambda c: c.execute("SELECT sha FROM blobs").fetchall())}
+        if dry_run:
+            registered -= {sha for sha, _ in gone}
+        files = [self.blobs.path(sha, ext) for sha, ext in gone]
+        orphans = _prune.unnamed_files(self.blobs.root, registered, now, min_file_age_s)
+        freed = 0
+        for p in files + [o for o in orphans if o not in set(files)]:  # after commit: a crash
+            try:                                                       # leaves unnamed files only
+                freed += p.stat().st_size
+                if not dry_run:
+                    p.unlink()
+            except FileNotFoundError:
+                pass
+        if not dry_run:
+            self.blobs.clean_tmp()
+        return {"frames_dropped": len(ids), "blobs_dropped": len(gone), "unnamed_files": len(orphans),
+                "bytes_freed": freed, "dry_run": dry_run}
 
     def stats(self) -> dict:
         """Counts for ``rgbx memory stats``: frames, flagged, reservoir fill, candidates, jobs,

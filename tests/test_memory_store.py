@@ -319,3 +319,65 @@ def test_bench_command_reports_its_figures():
     assert b["frames"] == 6 and b["blob_bytes_per_frame"] > 32 * 32  # 2 PNGs + features
     assert b["ratio_to_inference"] == pytest.approx(b["ms_per_frame"] / 5, rel=1e-3, abs=1e-3)
     assert b["frame_ms_assumed"] is False and b["background_paced_frames"] == 3
+
+
+def test_prune_keeps_what_replay_and_candidates_need_and_frees_the_rest(store):
+    import os
+    import time
+
+    ids = [log(store, i) for i in range(30)]
+    dup = store.log_frame("d0", 99, 9.9, "day", None, 0.0, False, "day", rgb=pair(seed=3)[0])  # shares frame 3's rgb
+    for fid in ids[:10]:
+        store.reservoir_offer("day", fid, np.zeros(4, np.float32))
+    kept_res = {it.frame_id for it in store.reservoir_items()}
+    cid = store.candidate_open(0.0)
+    store.candidate_add(cid, ids[12], 1.2, np.zeros(4, np.float32))
+    orphan_old = store.blobs.root / "ab" / ("ab" * 32 + ".png")
+    orphan_old.parent.mkdir(parents=True, exist_ok=True)
+    orphan_old.write_bytes(b"left by a crash")
+    os.utime(orphan_old, (time.time() - 7200, time.time() - 7200))
+    orphan_new = store.blobs.root / "ab" / ("cd" * 32 + ".png")
+    orphan_new.write_bytes(b"in flight: renamed, row not yet committed")
+    before = store.stats()
+
+    dry = store.prune(keep_last=5, dry_run=True)
+    assert store.stats() == before and orphan_old.exists()
+    r = store.prune(keep_last=5)
+    assert {k: r[k] for k in ("frames_dropped", "blobs_dropped", "unnamed_files")} == \
+        {k: dry[k] for k in ("frames_dropped", "blobs_dropped", "unnamed_files")}
+    left = {f.id for f in store.frames()}
+    newest5 = set((ids + [dup])[-5:])
+    assert left == newest5 | kept_res | {ids[12]}
+    assert r["frames_dropped"] == 31 - len(left) and r["bytes_freed"] > 0
+    assert not orphan_old.exists() and orphan_new.exists()
+    assert store.verify_blobs() == [] and store.integrity_check() == "ok"
+    assert store.get_image(store.frames([dup])[0].rgb).shape == (24, 32, 3)  # shared blob kept
+    n_files = sum(1 for p in store.blobs.root.rglob("*") if p.is_file() and p.parent.name != "tmp")
+    assert n_files == store.stats()["blobs"] + 1  # every file is named, but the one in flight
+    again = store.prune(keep_last=5)
+    assert again["frames_dropped"] == again["blobs_dropped"] == 0
+    assert store.prune(keep_last=1, older_than_s=3600)["frames_dropped"] == 0  # not old enough
+    assert store.frames()[-1].id == dup  # the newest frame always stays
+
+
+@pytest.mark.parametrize("args", [["--keep-last", "0"], ["--keep-last", "-3"], ["--older-than-days", "-1"]])
+def test_prune_bad_policy_is_one_line_and_changes_nothing(store, args, capsys):
+    from adapt.cli import main
+
+    for i in range(4):
+        log(store, i)
+    before = store.stats()
+    with pytest.raises(SystemExit) as e:
+        main(["memory", "prune", str(store.root), *args])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("rgbx: error:"), err
+    assert store.stats() == before
+
+
+def test_prune_cli_json(store):
+    for i in range(6):
+        log(store, i)
+    r = CliRunner().invoke(app, ["memory", "prune", str(store.root), "--keep-last", "2", "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["frames_dropped"] == 4
