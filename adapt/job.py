@@ -22,7 +22,7 @@ import torch
 from adapt.basefit import REPLAY_FILE, Replay, load_base_monitor
 from adapt.bankfiles import SET_KIND, current_classifier_scenes, load_classifier, save_classifier
 from adapt.config import JobConfig
-from adapt.labels import ground_truth, pseudo_labels
+from adapt.labels import ground_truth, pseudo_labels, pseudo_quality
 from adapt.novelty import NoveltyMonitor
 from detector.cache import FeatureCache
 from detector.checkpoint import add_set_file, file_sha256, save_set
@@ -119,6 +119,7 @@ class AdaptationJob:
                 got = [ground_truth(f, "labels" if source == "gt" else "annotations") for f in frames]
             else:
                 raise ModelError(f"job {self.job.id}: label source {source!r} cannot train a set")
+            quality = pseudo_quality(frames, self.cfg.pseudo_stable, self.cfg.pseudo_iou) if source == "pseudo" else None
             rows = [{"frame": f.id, "time": f.time, "boxes": g[0], "labels": g[1], "predicted": f.predicted_scene}
                     for f, g in zip(frames, got) if g is not None]
             if len(rows) < 4:
@@ -127,11 +128,19 @@ class AdaptationJob:
             if not any(len(r["labels"]) for r in rows):  # nothing to learn, and a gate of 0 vs 0 mAP
                 raise ModelError(f"job {self.job.id}: no {source} boxes in {len(rows)} buffered frames"
                                  + (f" (none scored >= {self.cfg.pseudo_threshold})" if source == "pseudo" else ""))
-            _dump(path, {"source": source, "rows": rows})
-        rows = _load(path)["rows"]
+            _dump(path, {"source": source, "rows": rows, "pseudo_quality": quality})
+        saved = _load(path)
+        rows, quality = saved["rows"], saved.get("pseudo_quality")
         boxes = sum(len(r["labels"]) for r in rows)
         self.log(f"labels: {len(rows)} frames, {boxes} boxes ({self.cfg.labels})")
-        return {"labels": self.cfg.labels, "frames_labelled": len(rows), "boxes": boxes}
+        out = {"labels": self.cfg.labels, "frames_labelled": len(rows), "boxes": boxes}
+        if quality:  # the stream also carried ground truth: how good were the pseudo-labels?
+            q = quality.get(f"{self.cfg.pseudo_threshold:g}")
+            if q and q["precision"] is not None:
+                self.log(f"labels: pseudo vs the stream's ground truth at {self.cfg.pseudo_threshold:g}: "
+                         f"precision {q['precision']:.2f}, recall {q['recall']:.2f}")
+            out["pseudo_quality"] = quality
+        return out
 
     # ---- 2. cache -----------------------------------------------------------------------------
     def step_cache(self) -> dict:

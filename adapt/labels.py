@@ -69,3 +69,45 @@ def pseudo_labels(frames: list[Frame], threshold: float, stable: bool = True, io
             keep |= ((m >= iou) & (classes[:, None] == nc[None, :])).any(1)
         out.append((boxes[keep], classes[keep]))
     return out
+
+
+QUALITY_THRESHOLDS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
+
+
+def match_counts(pred: tuple[np.ndarray, np.ndarray], gt: tuple[np.ndarray, np.ndarray],
+                 iou: float = 0.5) -> tuple[int, int, int]:
+    """(true positives, false positives, misses) of one frame's boxes against its ground truth:
+    greedy one-to-one matching by IoU within a class (the COCO rule at one IoU)."""
+    (pb, pc), (gb, gc) = pred, gt
+    if not len(pb) or not len(gb):
+        return 0, len(pb), len(gb)
+    m = box_iou(torch.from_numpy(np.asarray(pb, np.float32)), torch.from_numpy(np.asarray(gb, np.float32))).numpy()
+    m[np.asarray(pc)[:, None] != np.asarray(gc)[None, :]] = 0.0
+    tp, used = 0, set()
+    for i, j in sorted(zip(*np.nonzero(m >= iou)), key=lambda ij: -m[ij]):
+        if i in used or (-1 - j) in used:
+            continue
+        used.update((i, -1 - j))
+        tp += 1
+    return tp, len(pb) - tp, len(gb) - tp
+
+
+def pseudo_quality(frames: list[Frame], stable: bool = True, iou: float = 0.5,
+                   thresholds=QUALITY_THRESHOLDS) -> dict | None:
+    """Precision and recall of the pseudo-labels at several score thresholds against the
+    stream's own ground truth (None when the frames carry none): the evidence for the
+    threshold default, measured on the very frames a job would train on."""
+    have = [k for k, f in enumerate(frames) if f.labels is not None]
+    if not have:
+        return None
+    gts = [ground_truth(frames[k]) for k in have]
+    out = {}
+    for t in thresholds:
+        got = pseudo_labels(frames, t, stable, iou)
+        tp = fp = fn = 0
+        for k, g in zip(have, gts):
+            a, b, c = match_counts(got[k], g, iou)
+            tp, fp, fn = tp + a, fp + b, fn + c
+        out[f"{t:g}"] = {"precision": tp / (tp + fp) if tp + fp else None,
+                         "recall": tp / (tp + fn) if tp + fn else None, "boxes": tp + fp}
+    return out

@@ -107,6 +107,20 @@ def adaptation_table(results: dict) -> list[str]:
                    "old-scene classifier top-1 before -> after", "backward transfer (old-scene mAP)"], rows)
 
 
+def pseudo_quality_table(results: dict) -> list[str]:
+    """Pseudo-labels of the buffered frames scored against the drive's own ground truth, per
+    score threshold: the evidence for the job's ``pseudo_threshold`` default."""
+    rows = []
+    for h in results["hidden"]:
+        e = results["runs"][h]["arms"].get("pseudo")
+        q = ((e or {}).get("labels") or {}).get("pseudo_quality")
+        for t, v in (q or {}).items():
+            rows.append([h, t, fmt(v["precision"]), fmt(v["recall"]), str(v["boxes"])])
+    if not rows:
+        return []
+    return _table(["hidden", "score threshold", "precision", "recall", "boxes kept"], rows)
+
+
 def goals(results: dict) -> list[dict]:
     """The issue's goals per hidden scene and arm: value, target, met, by how much."""
     out = []
@@ -269,6 +283,10 @@ def write_report(results: dict, out: Path) -> list[Path]:
               "null when the denominator is <= 0 (the oracle does not beat the baseline, nothing to recover).", ""]
     rows = [[h, a, fmt(results["runs"][h]["arms"][a]["recovery"])] for h in results["hidden"] for a in results["label_arms"]]
     lines += _table(["hidden", "labels", "recovery"], rows)
+    pq = pseudo_quality_table(results)
+    if pq:
+        lines += ["", "Pseudo-labels of the buffered frames against the drive's ground truth (IoU 0.5, same class, "
+                  "after the temporal-stability filter):", ""] + pq
     lines += ["", "## Forgetting (per-scene mAP@0.5 before / after adaptation)", ""]
     for h in results["hidden"]:
         for a in results["label_arms"]:

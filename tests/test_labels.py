@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 
-from adapt.labels import ground_truth, pseudo_labels
+from adapt.labels import ground_truth, match_counts, pseudo_labels, pseudo_quality
 from adapt.worker import work
 from memory.frames import Frame
 from memory.store import Store
@@ -54,6 +54,22 @@ def test_frames_far_apart_or_of_another_drive_are_not_neighbours():
     assert [len(b) for b, _ in pseudo_labels(apart, 0.5)] == [1, 1]  # nothing to check against: kept
     other = [frame(0, [(A, 0.9, 1)]), frame(1, [(B, 0.9, 0)], drive="e")]
     assert [len(b) for b, _ in pseudo_labels(other, 0.5)] == [1, 1]
+
+
+def test_match_counts_is_one_to_one_within_a_class():
+    gt = (np.array([A, B], np.float32), np.array([1, 0]))
+    twice = (np.array([A, A, B], np.float32), np.array([1, 1, 1]))  # A found twice, B with the wrong class
+    assert match_counts(twice, gt) == (1, 2, 1)
+    assert match_counts((np.zeros((0, 4), np.float32), np.zeros(0, np.int64)), gt) == (0, 0, 2)
+
+
+def test_pseudo_quality_against_the_streams_ground_truth():
+    lab = {"boxes": [A, B], "labels": [1, 0]}
+    frames = [frame(k, [(A, 0.9, 1), (B, 0.35, 0)], labels=lab) for k in range(3)]
+    q = pseudo_quality(frames, stable=True, thresholds=(0.3, 0.5))
+    assert q["0.3"] == {"precision": 1.0, "recall": 1.0, "boxes": 6}
+    assert q["0.5"] == {"precision": 1.0, "recall": 0.5, "boxes": 3}
+    assert pseudo_quality([frame(0, [(A, 0.9, 1)])]) is None  # no ground truth: no evidence
 
 
 def test_ground_truth_and_annotations():
