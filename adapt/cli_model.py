@@ -182,19 +182,8 @@ def train_fusion_cmd(
     from detector.train_fusion import train_fusion_set
 
     _threads(threads)
-    from detector.errors import ModelError
-
-    if (models is None) == (preset is None):
-        raise ModelError("bench: give exactly one of --models or --preset")
-    if models is None and image_size is not None and (image_size <= 0 or image_size % 128):
-        raise ModelError(f"bench: --image-size must be a multiple of 128 (BiFPN levels 3-7), got {image_size}")
-    if models is not None and (image_size is not None or backbone is not None):
-        raise ModelError("bench: --image-size and --backbone go with --preset, not with --models")
-    if models is not None:
-        model = load_models(models, device=device)
-        ds = _open(data, model.class_names)
-    else:
-        model, ds = _untrained(preset, data, image_size, backbone, device)
+    model = load_models(models, device=device)
+    ds = _open(data, model.class_names)
     if scene is not None and scene not in ds.scenes:
         raise ModelError(f"--scene {scene!r} is not a scene of {data} ({', '.join(ds.scenes)})")
     if init_from is not None and init_from not in model.sets:

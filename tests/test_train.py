@@ -296,3 +296,17 @@ def test_bench_bad_options_are_one_line(synth, args, capsys):
         main(["bench", "--data", str(synth), *args])
     assert e.value.code == 2
     assert capsys.readouterr().err.strip().startswith("rgbx: error:")
+
+
+def test_train_fusion_and_classifier_commands_update_the_models_dir(base, synth, tmp_path):
+    out, _, _ = base
+    m = Path(shutil.copytree(out, tmp_path / "m"))
+    r = CliRunner().invoke(app, ["train", "fusion", "--models", str(m), "--data", str(synth), "--name", "dusk-like",
+                                 "--scene", "night", "--init-from", "agnostic", "--max-epochs", "1", "--device", "cpu",
+                                 "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["epochs"] == 1
+    assert "dusk-like" in load_models(m).sets
+    r = CliRunner().invoke(app, ["train", "classifier", "--models", str(m), "--data", str(synth), "--device", "cpu",
+                                 "--json"])
+    assert r.exit_code == 0, r.output
