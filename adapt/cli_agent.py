@@ -204,11 +204,19 @@ def demo(
     text = "\n".join([
         f"held-out scene: {res['hidden']} ({res['test_frames']} test frames, plan {res['plan']}, labels {res['labels']})",
         f"mAP@0.5 on {res['hidden']}: before {m['before']:.3f} (fallback set 'agnostic'; classifier-routed "
-        f"{m['before_adaptive']:.3f}) -> after {m['after']:.3f}",
+        f"{m['before_adaptive']:.3f}) -> after {m['after']:.3f}" + _gain_text(m.get("gain_paired")),
         f"adaptation job: {job.get('status', 'none')}   bank: {', '.join(res['bank'])}",
         "seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in res["seconds"].items()),
     ])
     _emit(res, as_json, text)
+
+
+def _gain_text(g: dict | None) -> str:
+    if not g or not g.get("ci95"):
+        return ""
+    lo, hi = g["ci95"]
+    verdict = "a gain" if lo > 0 else "a loss" if hi < 0 else "a tie"
+    return f" (gain {g['delta']:+.3f}, paired 95% CI [{lo:+.3f}, {hi:+.3f}]: {verdict})"
 
 
 def agent_bench(

@@ -22,6 +22,7 @@ from adapt.experiment import (Stages, adapted_model, agent_config, cached_json, 
                               plan_world, write_json)
 from adapt.novelty import SCORES
 from adapt.sources import spec_source
+from detector.coco import paired_interval
 from detector.checkpoint import file_sha256, load_models
 from detector.data import make_batch, prepare
 from detector.evaluate import evaluate
@@ -66,8 +67,10 @@ def resolve_protocol(plan: LosoPlan, protocol: str | None) -> LosoPlan:
 # ---------------------------------------------------------------------------------- helpers
 def _slim(res: dict) -> dict:
     """The parts of an evaluate() result the report uses (drops per-class APs and COCO extras)."""
-    return {k: res[k] for k in ("modes", "scenes", "images", "map50", "ci95_map50", "routing", "classifier_top1",
-                                "min_confidence", "n_boot")}
+    out = {k: res[k] for k in ("modes", "scenes", "images", "map50", "ci95_map50", "diff_map50", "routing",
+                               "classifier_top1", "min_confidence", "n_boot")}
+    out["draws"] = {k: [None if v is None else round(v, 5) for v in d] for k, d in res["_draws"].items()}
+    return out  # draws: the bootstrap values, so another run on the same images can be paired
 
 
 def _weighted_top1(ev: dict, scenes: list[str]) -> float | None:
@@ -241,6 +244,17 @@ def run_hidden(plan: LosoPlan, ds, hidden: str, arms: list[str], out: Path, orac
     return entry
 
 
+def paired_gain(a_eval: dict, a_mode: str, b_eval: dict, b_mode: str, scene: str) -> dict | None:
+    """a - b on ``scene`` with a paired bootstrap interval (both evaluations drew the same image
+    resamples: same test images, seed and count); None for evaluations cached without draws."""
+    da, db = (a_eval.get("draws") or {}).get(f"{a_mode}/{scene}"), (b_eval.get("draws") or {}).get(f"{b_mode}/{scene}")
+    va, vb = a_eval["map50"].get(a_mode, {}).get(scene), b_eval["map50"].get(b_mode, {}).get(scene)
+    if not da or not db or va is None or vb is None or len(da) != len(db):
+        return None
+    ci = paired_interval(da, db)
+    return {"delta": round(va - vb, 4), "ci95": None if ci is None else [round(ci[0], 4), round(ci[1], 4)]}
+
+
 def arm_entry(hidden: str, known: list[str], base_eval: dict, after: dict, oracle_eval: dict, drive: dict,
               facts: dict, done: list[dict], new_sets: list[str]) -> dict:
     """One label arm's numbers (the adapted agent vs the baseline it started from)."""
@@ -259,6 +273,9 @@ def arm_entry(hidden: str, known: list[str], base_eval: dict, after: dict, oracl
     return {
         "map50_hidden": aft.get(hidden), "ci95_hidden": after["ci95_map50"]["adaptive"].get(hidden),
         "map50_all": aft["all"], "ci95_all": after["ci95_map50"]["adaptive"]["all"],
+        "paired": {"hidden_vs_baseline_agnostic": paired_gain(after, "adaptive", base_eval, "agnostic", hidden),
+                   "all_vs_baseline_adaptive": paired_gain(after, "adaptive", base_eval, "adaptive", "all"),
+                   "all_vs_oracle_adaptive": paired_gain(after, "adaptive", oracle_eval, "adaptive", "all")},
         "recovery": recovery(aft.get(hidden), base_eval["map50"]["agnostic"].get(hidden),
                              oracle_eval["map50"]["adaptive"].get(hidden)),
         "old_scene_cls_acc": {"before": _weighted_top1(base_eval, known), "after": _weighted_top1(after, known),

@@ -30,6 +30,14 @@ def compare(a, ci_a, b, ci_b) -> str:
     return "higher" if a > b else "lower"
 
 
+def compare_paired(gain: dict | None) -> str | None:
+    """'higher' / 'lower' / 'tie' from a paired difference's interval (None without one)."""
+    if not gain or gain.get("ci95") is None:
+        return None
+    lo, hi = gain["ci95"]
+    return "higher" if lo > 0 else "lower" if hi < 0 else "tie"
+
+
 def _table(header: list[str], rows: list[list[str]]) -> list[str]:
     return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + ["| " + " | ".join(r) + " |" for r in rows]
 
@@ -67,6 +75,18 @@ def unknown_table(results: dict) -> list[str]:
     rows += [[f"after: adapted ({arm})"] + [c for h in hs for c in pair(runs[h]["arms"][arm])]
              for arm in results["label_arms"]]
     rows.append(["oracle adaptive"] + [c for h in hs for c in pair(runs[h]["oracle"]["adaptive"])])
+
+    def gain(g: dict | None) -> str:
+        if not g:
+            return "-"
+        ci = g.get("ci95")
+        return f"{g['delta']:+.3f}" + (f" [{ci[0]:+.2f}, {ci[1]:+.2f}]" if ci else "")
+
+    for arm in results["label_arms"]:
+        p = [(runs[h]["arms"][arm].get("paired") or {}) for h in hs]
+        rows.append([f"gain ({arm}): after - baseline agnostic / adaptive, paired"] +
+                    [c for q in p for c in (gain(q.get("hidden_vs_baseline_agnostic")),
+                                             gain(q.get("all_vs_baseline_adaptive")))])
     return _table(header, rows)
 
 
@@ -137,9 +157,13 @@ def goals(results: dict) -> list[dict]:
             out.append({"hidden": h, "arm": arm, "goal": f"recovery >= {target}", "value": r,
                         "met": None if r is None else r >= target, "by": None if r is None else round(r - target, 4),
                         "note": None if r is not None else "recovery undefined (oracle <= baseline agnostic)"})
-            for ref, goal in ((run["baseline"]["adaptive"], "all-scene mAP after >= baseline adaptive"),
-                              (run["oracle"]["adaptive"], "all-scene mAP after close to the oracle (tie or higher)")):
-                rel = compare(e["map50_all"], e["ci95_all"], ref["map50_all"], ref["ci95_all"])
+            paired = e.get("paired") or {}
+            for ref, goal, pkey in ((run["baseline"]["adaptive"], "all-scene mAP after >= baseline adaptive",
+                                     "all_vs_baseline_adaptive"),
+                                    (run["oracle"]["adaptive"], "all-scene mAP after close to the oracle (tie or higher)",
+                                     "all_vs_oracle_adaptive")):
+                rel = compare_paired(paired.get(pkey)) or \
+                    compare(e["map50_all"], e["ci95_all"], ref["map50_all"], ref["ci95_all"])
                 out.append({"hidden": h, "arm": arm, "goal": goal, "value": e["map50_all"],
                             "met": rel in ("higher", "tie"), "note": rel,
                             "by": None if e["map50_all"] is None else round(e["map50_all"] - ref["map50_all"], 4)})

@@ -116,22 +116,36 @@ class CocoScorer:
         return {"map50": mean(prec[t50]), "map75": mean(prec[t75]), "map": mean(prec),
                 "ap50_per_class": {n: mean(prec[t50, :, k]) for k, n in enumerate(self.class_names)}}
 
+    def bootstrap_values(self, positions: Sequence[int] | None = None, n: int = 200, seed: int = 0,
+                         key: str = "map50") -> list[float | None]:
+        """``key`` on each of ``n`` resamples of the images with replacement. The resamples
+        depend only on (positions, n, seed), so two scorers on the same images get the same
+        draws: their per-draw differences give a paired interval."""
+        positions = np.asarray(range(len(self.order)) if positions is None else positions)
+        if n <= 0 or positions.size == 0:
+            return []
+        rng = np.random.default_rng(seed)
+        return [self.stats(rng.choice(positions, positions.size, replace=True))[key] for _ in range(n)]
+
     def bootstrap(self, positions: Sequence[int] | None = None, n: int = 200, seed: int = 0,
                   level: float = 0.95, key: str = "map50") -> tuple[float, float] | None:
         """Percentile interval of ``key`` over images resampled with replacement (seeded)."""
-        positions = np.asarray(range(len(self.order)) if positions is None else positions)
-        if n <= 0 or positions.size == 0:
-            return None
-        rng = np.random.default_rng(seed)
-        values = []
-        for _ in range(n):
-            v = self.stats(rng.choice(positions, positions.size, replace=True))[key]
-            if v is not None:
-                values.append(v)
-        if not values:
-            return None
-        lo, hi = np.quantile(values, [(1 - level) / 2, 1 - (1 - level) / 2])
-        return float(lo), float(hi)
+        return percentile_interval(self.bootstrap_values(positions, n, seed, key), level)
+
+
+def percentile_interval(values: Sequence[float | None], level: float = 0.95) -> tuple[float, float] | None:
+    values = [v for v in values if v is not None]
+    if not values:
+        return None
+    lo, hi = np.quantile(values, [(1 - level) / 2, 1 - (1 - level) / 2])
+    return float(lo), float(hi)
+
+
+def paired_interval(a: Sequence[float | None], b: Sequence[float | None],
+                    level: float = 0.95) -> tuple[float, float] | None:
+    """Interval of a - b over the same bootstrap draws (see ``bootstrap_values``): far tighter
+    than comparing two separate intervals, because both methods see the same hard images."""
+    return percentile_interval([x - y for x, y in zip(a, b) if x is not None and y is not None], level)
 
 
 def map_of(gt: dict, results: list[dict]) -> dict:

@@ -15,7 +15,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from detector.coco import CocoScorer, ground_truth_dict, results_list
+from detector.coco import CocoScorer, ground_truth_dict, paired_interval, percentile_interval, results_list
 from detector.data import PreparedSet, make_batch, prepare
 from detector.errors import ModelError
 from detector.loop import Progress
@@ -74,9 +74,13 @@ def run_modes(model: RGBXDetector, ps: PreparedSet, modes: Sequence[str], batch_
     return {"detections": dets, "sets": sets, "probs": np.concatenate(probs_all)}
 
 
-def _ci(scorer: CocoScorer, positions, n_boot: int, seed: int):
-    ci = scorer.bootstrap(positions, n=n_boot, seed=seed)
+def _round_ci(ci):
     return None if ci is None else [round(ci[0], 4), round(ci[1], 4)]
+
+
+# (fused, control) pairs whose paired difference is reported: fusion must beat each control on
+# the same images (the x-adapter control separates fusion from the gain of any trained adapter)
+DIFF_PAIRS = [(f, c) for f in ("agnostic", "adaptive") for c in ("rgb", "x", "x-adapter")]
 
 
 def _r(v):
@@ -116,6 +120,7 @@ def evaluate(model: RGBXDetector, dataset, modes: Sequence[str] = DEFAULT_MODES,
                  "images": {s: len(g) for s, g in groups.items()}, "n_boot": n_boot, "seed": seed,
                  "min_confidence": min_confidence,
                  "map50": {}, "map75": {}, "map": {}, "ap50_per_class": {}, "ci95_map50": {}, "routing": {}}
+    draws: dict[tuple[str, str], list] = {}
     for m in run:
         scorer = CocoScorer(gt, results_list(ps.image_ids, out["detections"][m]))
         for key in ("map50", "map75", "map", "ap50_per_class", "ci95_map50"):
@@ -124,8 +129,16 @@ def evaluate(model: RGBXDetector, dataset, modes: Sequence[str] = DEFAULT_MODES,
             st = scorer.stats(pos)
             res["map50"][m][s], res["map75"][m][s], res["map"][m][s] = _r(st["map50"]), _r(st["map75"]), _r(st["map"])
             res["ap50_per_class"][m][s] = {c: _r(v) for c, v in st["ap50_per_class"].items()}
-            res["ci95_map50"][m][s] = _ci(scorer, pos, n_boot, seed)
+            draws[m, s] = scorer.bootstrap_values(pos, n_boot, seed)
+            res["ci95_map50"][m][s] = _round_ci(percentile_interval(draws[m, s]))
         res["routing"][m] = {s: _count([out["sets"][m][i] for i in groups[s]]) for s in scene_names}
+    res["diff_map50"] = {}  # "fused-control" -> scene -> {delta, ci95}: paired bootstrap
+    for f, c in DIFF_PAIRS:
+        if f in run and c in run:
+            res["diff_map50"][f"{f}-{c}"] = {
+                s: {"delta": _r(None if res["map50"][f][s] is None or res["map50"][c][s] is None
+                               else res["map50"][f][s] - res["map50"][c][s]),
+                    "ci95": _round_ci(paired_interval(draws[f, s], draws[c, s]))} for s in groups}
     known = list(model.scenes)
     top = out["probs"].argmax(1) if known else np.zeros(len(ps), np.int64)
     cls_top1 = {}
@@ -134,6 +147,7 @@ def evaluate(model: RGBXDetector, dataset, modes: Sequence[str] = DEFAULT_MODES,
         if pos and known:
             cls_top1[s] = _r(np.mean([known[top[i]] == scenes[i] for i in pos]))
     res["classifier_top1"] = cls_top1
+    res["_draws"] = {f"{m}/{s}": v for (m, s), v in draws.items()}  # not JSON: callers pop it
     if keep_detections:
         res["_detections"] = out["detections"]
         res["_image_ids"] = ps.image_ids.tolist()
@@ -173,6 +187,16 @@ def format_table(res: dict, key: str = "map50") -> str:
             ci = res["ci95_map50"][m].get(c) if with_ci else None
             cells.append((cell + (f" [{ci[0]:.2f},{ci[1]:.2f}]" if ci else "")).rjust(width))
         lines.append(m.ljust(11) + "".join(cells))
+    if with_ci and res.get("diff_map50"):
+        lines.append("paired differences (same bootstrap draws; an interval above 0 is a real gain)")
+        for pair, by_scene in res["diff_map50"].items():
+            cells = []
+            for c in cols:
+                d = by_scene.get(c) or {}
+                ci = d.get("ci95")
+                cell = "-" if d.get("delta") is None else f"{d['delta']:+.3f}"
+                cells.append((cell + (f" [{ci[0]:+.2f},{ci[1]:+.2f}]" if ci else "")).rjust(width))
+            lines.append(pair.ljust(11) + "".join(cells))
     top1 = res.get("classifier_top1", {})
     if top1:
         lines.append("classifier top-1: " + ", ".join(f"{s} {v:.3f}" for s, v in top1.items()))

@@ -34,6 +34,7 @@ class LosoPlan:
     seed: int = 0
     known_frames: int = 60  # frames per known segment of the drive
     hidden_frames: int = 200  # frames of the hidden segment
+    drive_fps: float = 10.0  # drive frame rate; the ego moves 10 m/s, so fewer fps = more road per frame
     protocol: str = "deploy"
     seeds: int = 1  # seeds of the adaptation arm (reported beside every figure)
     max_epochs: int | None = None  # cap on detector and fusion-set epochs (None: the preset's)
@@ -70,7 +71,7 @@ class LosoPlan:
                 (k[0], self.known_frames)]
         return DriveSpec.from_dict({
             "name": f"loso-{hidden}", "seed": self.seed + DRIVE_SEED_OFFSET, "size": self.size,
-            "modality": self.modality, "segments": [{"scene": s, "frames": n} for s, n in segs]},
+            "modality": self.modality, "fps": self.drive_fps, "segments": [{"scene": s, "frames": n} for s, n in segs]},
             f"LOSO drive for {hidden!r}")
 
     def with_(self, **changes) -> "LosoPlan":

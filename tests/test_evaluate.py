@@ -11,7 +11,7 @@ import pytest
 from pycocotools.coco import COCO
 from pycocotools.cocoeval import COCOeval
 
-from detector.coco import CocoScorer, ImageDetections, ground_truth_dict, map_of, results_list
+from detector.coco import CocoScorer, ImageDetections, ground_truth_dict, map_of, paired_interval, results_list
 from detector.evaluate import write_detections
 
 CLASSES = ["person", "car", "bicycle"]
@@ -116,6 +116,22 @@ def test_bootstrap_is_seeded_and_brackets_the_estimate():
     lo, hi = a
     assert 0.0 <= lo < hi <= 1.0
     assert lo <= scorer.stats()["map50"] <= hi
+
+
+def test_paired_interval_is_tighter_than_two_intervals_and_exact_for_a_copy():
+    """Two runs on the same images share their bootstrap draws: a constant gap has a zero-width
+    paired interval, and a small real gap shows where the two marginal intervals overlap."""
+    ids, _, _, gt, dets = _case(seed=3, n_images=30)
+    a = CocoScorer(gt, results_list(ids, dets))
+    worse = [ImageDetections(d.boxes, d.scores * (0.5 if k % 3 == 0 else 1.0), d.classes) for k, d in enumerate(dets)]
+    b = CocoScorer(gt, results_list(ids, worse))
+    va, vb = a.bootstrap_values(n=80, seed=1), b.bootstrap_values(n=80, seed=1)
+    assert paired_interval(va, va) == (0.0, 0.0)
+    lo, hi = paired_interval(va, vb)
+    (alo, ahi), (blo, bhi) = a.bootstrap(n=80, seed=1), b.bootstrap(n=80, seed=1)
+    assert hi - lo < min(ahi - alo, bhi - blo)
+    delta = a.stats()["map50"] - b.stats()["map50"]
+    assert lo <= delta <= hi
 
 
 def test_written_detections_load_in_pycocotools(tmp_path):
