@@ -176,9 +176,10 @@ def format_table(res: dict, key: str = "map50") -> str:
     """A readable mode x scene table of ``key``; mAP@0.5 cells carry the bootstrap interval."""
     cols = res["scenes"] + [ALL]
     with_ci = key == "map50"
-    width = max([18 if with_ci else 7] + [len(c) + 1 for c in cols])
+    width = max([21 if with_ci else 7] + [len(c) + 1 for c in cols])
     title = f"{key} (95% bootstrap CI over images, {res['n_boot']} resamples)" if with_ci else key
-    lines = [title, "mode".ljust(11) + "".join(c.rjust(width) for c in cols)]
+    name_w = max([11] + [len(p) + 1 for p in res.get("diff_map50", {}) if with_ci])
+    lines = [title, "mode".ljust(name_w) + "".join(c.rjust(width) for c in cols)]
     for m in res["modes"]:
         cells = []
         for c in cols:
@@ -186,7 +187,7 @@ def format_table(res: dict, key: str = "map50") -> str:
             cell = "-" if v is None else f"{v:.3f}"
             ci = res["ci95_map50"][m].get(c) if with_ci else None
             cells.append((cell + (f" [{ci[0]:.2f},{ci[1]:.2f}]" if ci else "")).rjust(width))
-        lines.append(m.ljust(11) + "".join(cells))
+        lines.append(m.ljust(name_w) + "".join(cells))
     if with_ci and res.get("diff_map50"):
         lines.append("paired differences (same bootstrap draws; an interval above 0 is a real gain)")
         for pair, by_scene in res["diff_map50"].items():
@@ -196,7 +197,7 @@ def format_table(res: dict, key: str = "map50") -> str:
                 ci = d.get("ci95")
                 cell = "-" if d.get("delta") is None else f"{d['delta']:+.3f}"
                 cells.append((cell + (f" [{ci[0]:+.2f},{ci[1]:+.2f}]" if ci else "")).rjust(width))
-            lines.append(pair.ljust(11) + "".join(cells))
+            lines.append(pair.ljust(name_w) + "".join(cells))
     top1 = res.get("classifier_top1", {})
     if top1:
         lines.append("classifier top-1: " + ", ".join(f"{s} {v:.3f}" for s, v in top1.items()))
