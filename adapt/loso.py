@@ -36,7 +36,7 @@ Progress = Callable[[int, int, str], None]
 LABEL_ARMS = ("gt", "pseudo")
 BASE_MODES = ("rgb", "x", "x-adapter", "agnostic", "adaptive")  # the method rows of the paper's table
 RECOVERY_NULL = ("recovery is null when the oracle does not beat the baseline's agnostic set on the hidden scene "
-                 "(denominator <= 0): there is nothing to recover")
+                 "(denominator <= 0, or its paired 95 % interval includes 0): there is nothing to recover")
 
 
 # ----------------------------------------------------------------------------------- inputs
@@ -255,6 +255,10 @@ def paired_gain(a_eval: dict, a_mode: str, b_eval: dict, b_mode: str, scene: str
     return {"delta": round(va - vb, 4), "ci95": None if ci is None else [round(ci[0], 4), round(ci[1], 4)]}
 
 
+def _tie(gain: dict | None) -> bool:
+    return bool(gain and gain.get("ci95") and gain["ci95"][0] <= 0.0)
+
+
 def arm_entry(hidden: str, known: list[str], base_eval: dict, after: dict, oracle_eval: dict, drive: dict,
               facts: dict, done: list[dict], new_sets: list[str]) -> dict:
     """One label arm's numbers (the adapted agent vs the baseline it started from)."""
@@ -270,14 +274,16 @@ def arm_entry(hidden: str, known: list[str], base_eval: dict, after: dict, oracl
     deltas = [per_scene_after[s] - per_scene_before[s] for s in known
               if per_scene_after.get(s) is not None and per_scene_before.get(s) is not None]
     seconds = m.get("seconds") or {}
+    oracle_gap = paired_gain(oracle_eval, "adaptive", base_eval, "agnostic", hidden)
     return {
         "map50_hidden": aft.get(hidden), "ci95_hidden": after["ci95_map50"]["adaptive"].get(hidden),
         "map50_all": aft["all"], "ci95_all": after["ci95_map50"]["adaptive"]["all"],
         "paired": {"hidden_vs_baseline_agnostic": paired_gain(after, "adaptive", base_eval, "agnostic", hidden),
                    "all_vs_baseline_adaptive": paired_gain(after, "adaptive", base_eval, "adaptive", "all"),
                    "all_vs_oracle_adaptive": paired_gain(after, "adaptive", oracle_eval, "adaptive", "all")},
-        "recovery": recovery(aft.get(hidden), base_eval["map50"]["agnostic"].get(hidden),
-                             oracle_eval["map50"]["adaptive"].get(hidden)),
+        "recovery": None if _tie(oracle_gap) else recovery(aft.get(hidden), base_eval["map50"]["agnostic"].get(hidden),
+                                                           oracle_eval["map50"]["adaptive"].get(hidden)),
+        "oracle_gap_hidden": oracle_gap,
         "old_scene_cls_acc": {"before": _weighted_top1(base_eval, known), "after": _weighted_top1(after, known),
                               "job_replay_before": (m.get("old_scene_cls_acc") or {}).get("before"),
                               "job_replay_after": (m.get("old_scene_cls_acc") or {}).get("after")},

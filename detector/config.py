@@ -98,7 +98,8 @@ PRESETS: dict[str, Preset] = {
     # CPU default: the setting measured on this machine (DEVELOPERS.md / DESIGN.md section 8).
     # Patience 6: with 4, the RGB detector stopped at validation mAP 0.259 after 14 epochs on a
     # noisy 225-image validation split, and fusion measured on it measured little RGB.
-    "demo": Preset("demo", BranchConfig(image_size=128), train=TrainConfig(patience=6)),
+    "demo": Preset("demo", BranchConfig(image_size=128), train=TrainConfig(patience=6),
+                   fusion_train=TrainConfig(lr=1e-3, max_epochs=40, patience=8)),
     # The paper's code: EfficientDet v2 dt at 768 px (GPU).
     "paper": Preset(
         "paper",
