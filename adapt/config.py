@@ -22,6 +22,9 @@ class JobConfig:
     gate_margin: float = 0.0  # new set must beat the fallback's held-out mAP@0.5 by more than this
     gate_max_cls_drop: float = 0.02  # old-scene classifier top-1 may drop at most this much
     epochs: int | None = None  # None: the preset's fusion_train.max_epochs
+    # the new set starts as a copy of: "nearest" (the known set the classifier picked most often
+    # for the buffered frames), "fallback" (the agent's fallback set), or a set name
+    init_from: str = "nearest"
     seed: int = 0
 
     def __post_init__(self) -> None:  # a bad value fails here, not as a cryptic error deep in a job
@@ -31,6 +34,8 @@ class JobConfig:
             raise ValueError(f"job epochs must be >= 1 (or None for the preset's), got {self.epochs}")
         if not 0.0 < self.holdout_fraction < 1.0:
             raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
+        if not isinstance(self.init_from, str) or not self.init_from:
+            raise ValueError(f"init_from must be 'nearest', 'fallback' or a set name, got {self.init_from!r}")
         if not 0.0 <= self.pseudo_threshold <= 1.0:
             raise ValueError(f"pseudo_threshold must be in [0, 1], got {self.pseudo_threshold}")
 

@@ -177,6 +177,13 @@ class AdaptationJob:
 
     # ---- 3. train -----------------------------------------------------------------------------
     def init_from(self) -> str:
+        how = self.cfg.init_from
+        if how == "fallback":
+            return self.fallback
+        if how != "nearest":
+            if how not in self.model.sets:
+                raise ModelError(f"job {self.job.id}: init_from {how!r} is not a set of the bank ({', '.join(self.model.sets)})")
+            return how
         rows = _load(self.dir / "labels.json")["rows"]
         votes = Counter(r["predicted"] for r in rows if r["predicted"] in self.model.sets)
         return votes.most_common(1)[0][0] if votes else self.fallback

@@ -43,6 +43,7 @@ class LosoPlan:
     min_frames: int = 60
     min_span_s: float = 3.0
     job_epochs: int | None = None
+    job_init_from: str = "nearest"  # where the new set starts (adapt.config.JobConfig.init_from)
     # novelty score of the agent's monitor (adapt.novelty.SCORES); the ranking of scores flips with
     # the backbone's quality (DESIGN.md section 8), so a plan names the one its evidence supports
     novelty_score: str = "msp"
@@ -97,8 +98,13 @@ PLANS: dict[str, LosoPlan] = {
     # Novelty score from evidence on its own models (`rgbx monitor eval`, README "Novelty score"):
     # with the demo backbones pooled-feature Mahalanobis separates an unseen night where
     # max-softmax does not; an unseen fog is separated by no score at this size.
-    "demo": LosoPlan("demo", "demo", per_scene=300, known_frames=60, hidden_frames=220,
-                     novelty_score="mahalanobis", hysteresis={"m": 15}),
+    # Drive at 2.5 fps (4 m of road per frame) and start the new set from the fallback: chosen on
+    # the night VALIDATION stills among six variants of the night-hidden demo (fps 10 / 2.5, start
+    # nearest / fallback, 220 / 400 hidden frames): only this one gained with its paired interval
+    # above 0 (+0.016 [+0.001, +0.025]); from the nearest set at 10 fps the new set lost -0.016.
+    # One drive's consecutive frames are too alike to train on; docs/results/demo-variants.md.
+    "demo": LosoPlan("demo", "demo", per_scene=300, known_frames=60, hidden_frames=220, drive_fps=2.5,
+                     job_init_from="fallback", novelty_score="mahalanobis", hysteresis={"m": 15}),
 }
 
 

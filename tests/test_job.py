@@ -2,6 +2,7 @@
 retry resumes from the step's saved artefacts); the gate rejects with its figures logged."""
 from __future__ import annotations
 
+import json
 from dataclasses import asdict
 from pathlib import Path
 
@@ -95,7 +96,7 @@ def test_gate_rejects_and_logs_its_figures(agent_copy):
 
 
 @pytest.mark.parametrize("bad", [{"epochs": 0}, {"labels": "maybe"}, {"holdout_fraction": 1.0},
-                                 {"pseudo_threshold": 1.5}])
+                                 {"pseudo_threshold": 1.5}, {"init_from": ""}])
 def test_job_config_refuses_bad_values(bad):
     with pytest.raises(ValueError):
         JobConfig(**bad)
@@ -113,6 +114,19 @@ def test_unknown_label_source_fails_the_job(agent_copy):
     assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "failed"}]
     with Store.open(agent_copy, create=False) as st:
         assert "cannot train a set" in st.job(jid).error
+
+
+def test_init_from_the_fallback_or_a_named_set(agent_copy):
+    jid = requeue_with(agent_copy, init_from="fallback", epochs=1)
+    assert work(agent_copy, once=True, device="cpu")[0]["id"] == jid
+    assert json.loads((agent_copy / "jobs" / str(jid) / "train.json").read_text())["init_from"] == "agnostic"
+    with Store.open(agent_copy, create=False) as st:
+        old = st.job(jid)
+        cfg = JobConfig(**{**old.params["job"], "init_from": "mars"})
+        jid2 = st.enqueue(JOB_KIND, old.candidate_id, {**old.params, "job": asdict(cfg)})
+    assert work(agent_copy, once=True, device="cpu") == [{"id": jid2, "status": "failed"}]
+    with Store.open(agent_copy, create=False) as st:
+        assert "init_from 'mars' is not a set" in st.job(jid2).error
 
 
 def test_worker_on_a_missing_agent_dir(tmp_path):
