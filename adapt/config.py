@@ -13,9 +13,12 @@ class JobConfig:
     """How an adaptation job labels, trains and gates a new fusion set."""
 
     labels: str = "gt"  # gt | pseudo | import | none (none: buffer only, never train)
-    # Pseudo-labels: detections of the fallback set above this score (unbiased-teacher style
-    # detectors use about 0.7; our small CPU detectors are less confident, see README).
-    pseudo_threshold: float = 0.5
+    # Pseudo-labels: detections of the fallback set above this score. Unbiased-teacher style
+    # detectors use about 0.7; measured on the buffered frames of the demo-size LOSO (night and day
+    # hidden, against the drive's ground truth, docs/results/loso.md) 0.3 gave the best F1
+    # (night: precision 0.76 / recall 0.50; at 0.5 it was 0.98 / 0.21, and a set trained on so few
+    # boxes learns to miss the rest).
+    pseudo_threshold: float = 0.3
     pseudo_stable: bool = True  # keep a pseudo box only if a same-class box overlaps in a neighbour frame
     pseudo_iou: float = 0.5
     holdout_fraction: float = 0.25  # last part of the candidate in time: early stopping + gate
