@@ -722,14 +722,13 @@ class Store:
                     raise _Rollback
         except _Rollback:
             pass
+        # the dropped blobs' files are counted once, as dropped blobs, not again as unnamed files
         registered = {r[0] for r in self._read(lambda c: c.execute("SELECT sha FROM blobs").fetchall())}
-        if dry_run:
-            registered -= {sha for sha, _ in gone}
-        files = [self.blobs.path(sha, ext) for sha, ext in gone]
+        registered |= {sha for sha, _ in gone}
         orphans = _prune.unnamed_files(self.blobs.root, registered, now, min_file_age_s)
         freed = 0
-        for p in files + [o for o in orphans if o not in set(files)]:  # after commit: a crash
-            try:                                                       # leaves unnamed files only
+        for p in [self.blobs.path(sha, ext) for sha, ext in gone] + orphans:  # after commit: a crash
+            try:                                                             # leaves unnamed files only
                 freed += p.stat().st_size
                 if not dry_run:
                     p.unlink()

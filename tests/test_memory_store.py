@@ -381,3 +381,20 @@ def test_prune_cli_json(store):
     r = CliRunner().invoke(app, ["memory", "prune", str(store.root), "--keep-last", "2", "--json"])
     assert r.exit_code == 0, r.output
     assert json.loads(r.stdout)["frames_dropped"] == 4
+
+
+def test_prune_counts_an_old_dropped_blob_once(store):
+    import os
+    import time
+
+    for i in range(4):
+        log(store, i)
+    old = time.time() - 7200
+    for p in store.blobs.root.rglob("*"):
+        if p.is_file():
+            os.utime(p, (old, old))
+    r = store.prune(keep_last=1, dry_run=True)
+    assert r["frames_dropped"] == 3 and r["blobs_dropped"] == 9 and r["unnamed_files"] == 0
+    r = store.prune(keep_last=1)
+    assert r["frames_dropped"] == 3 and r["blobs_dropped"] == 9 and r["unnamed_files"] == 0
+    assert store.verify_blobs() == []
