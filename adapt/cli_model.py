@@ -264,7 +264,7 @@ def eval_cmd(
     with _bar("evaluate") as progress:
         res = evaluate(model, ds, mode_list, split=None if split == "all" else split, min_confidence=min_confidence,
                        n_boot=n_boot, seed=seed, progress=progress, keep_detections=detections is not None)
-    res.pop("_draws")
+    res.pop("draws")  # 200 values per mode and scene: for pairing in code, too bulky to print
     if detections is not None:
         write_detections(detections, res.pop("_image_ids"), res.pop("_detections")[mode])
         res["detections_file"] = str(detections)

@@ -12,10 +12,9 @@ from typing import Callable
 
 from adapt.agent import Agent
 from adapt.experiment import Stages, adapted_model, agent_config, ensure_base, plan_world
-from adapt.loso import paired_gain
 from adapt.sources import spec_source
 from detector.checkpoint import load_models
-from detector.evaluate import evaluate
+from detector.evaluate import evaluate, paired_gain
 from detector.model import resolve_device
 from scenarios.loso import get_plan
 
@@ -61,9 +60,7 @@ def run_demo(work: Path, plan_name: str = "demo", hidden: str = "night", labels:
                          "ci95_before": before["ci95_map50"]["agnostic"]["all"],
                          "ci95_after": after["ci95_map50"]["adaptive"]["all"],
                          # same test images and bootstrap draws: the interval of the gain itself
-                         "gain_paired": paired_gain({"map50": after["map50"], "draws": after["_draws"]}, "adaptive",
-                                                    {"map50": before["map50"], "draws": before["_draws"]}, "agnostic",
-                                                    "all")},
+                         "gain_paired": paired_gain(after, "adaptive", before, "agnostic", "all")},
         "routing_after": after["routing"]["adaptive"], "test_frames": len(test),
         "job": job, "bank": summary["bank"], "drive": {k: summary[k] for k in ("frames", "flagged", "fps")},
         "candidates": summary["candidates"], "seconds": st.seconds, "work": str(work),

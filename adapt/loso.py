@@ -22,10 +22,9 @@ from adapt.experiment import (Stages, adapted_model, agent_config, cached_json, 
                               plan_world, write_json)
 from adapt.novelty import SCORES
 from adapt.sources import spec_source
-from detector.coco import paired_interval
 from detector.checkpoint import file_sha256, load_models
 from detector.data import make_batch, prepare
-from detector.evaluate import evaluate
+from detector.evaluate import evaluate, paired_gain
 from detector.model import RGBXDetector, resolve_device
 from scenarios.errors import DataError
 from scenarios.loso import PROTOCOLS, LosoPlan
@@ -69,8 +68,8 @@ def _slim(res: dict) -> dict:
     """The parts of an evaluate() result the report uses (drops per-class APs and COCO extras)."""
     out = {k: res[k] for k in ("modes", "scenes", "images", "map50", "ci95_map50", "diff_map50", "routing",
                                "classifier_top1", "min_confidence", "n_boot")}
-    out["draws"] = {k: [None if v is None else round(v, 5) for v in d] for k, d in res["_draws"].items()}
-    return out  # draws: the bootstrap values, so another run on the same images can be paired
+    out["draws"] = {k: [None if v is None else round(v, 5) for v in d] for k, d in res["draws"].items()}
+    return out
 
 
 def _weighted_top1(ev: dict, scenes: list[str]) -> float | None:
@@ -242,17 +241,6 @@ def run_hidden(plan: LosoPlan, ds, hidden: str, arms: list[str], out: Path, orac
     entry["recovery_null_means"] = RECOVERY_NULL
     entry["arm_of_top_level"] = arms[0]
     return entry
-
-
-def paired_gain(a_eval: dict, a_mode: str, b_eval: dict, b_mode: str, scene: str) -> dict | None:
-    """a - b on ``scene`` with a paired bootstrap interval (both evaluations drew the same image
-    resamples: same test images, seed and count); None for evaluations cached without draws."""
-    da, db = (a_eval.get("draws") or {}).get(f"{a_mode}/{scene}"), (b_eval.get("draws") or {}).get(f"{b_mode}/{scene}")
-    va, vb = a_eval["map50"].get(a_mode, {}).get(scene), b_eval["map50"].get(b_mode, {}).get(scene)
-    if not da or not db or va is None or vb is None or len(da) != len(db):
-        return None
-    ci = paired_interval(da, db)
-    return {"delta": round(va - vb, 4), "ci95": None if ci is None else [round(ci[0], 4), round(ci[1], 4)]}
 
 
 def _tie(gain: dict | None) -> bool:

@@ -74,6 +74,18 @@ def run_modes(model: RGBXDetector, ps: PreparedSet, modes: Sequence[str], batch_
     return {"detections": dets, "sets": sets, "probs": np.concatenate(probs_all)}
 
 
+def paired_gain(a_eval: dict, a_mode: str, b_eval: dict, b_mode: str, scene: str) -> dict | None:
+    """a - b on ``scene`` of two ``evaluate`` results, with the interval of the difference over
+    their shared bootstrap draws (same images, seed and count give the same resamples); the
+    interval is None when either result has no draws (e.g. cached before they were kept)."""
+    va, vb = a_eval["map50"].get(a_mode, {}).get(scene), b_eval["map50"].get(b_mode, {}).get(scene)
+    if va is None or vb is None:
+        return None
+    da, db = (a_eval.get("draws") or {}).get(f"{a_mode}/{scene}"), (b_eval.get("draws") or {}).get(f"{b_mode}/{scene}")
+    ci = paired_interval(da, db) if da and db and len(da) == len(db) else None
+    return {"delta": _r(va - vb), "ci95": _round_ci(ci)}
+
+
 def _round_ci(ci):
     return None if ci is None else [round(ci[0], 4), round(ci[1], 4)]
 
@@ -132,13 +144,10 @@ def evaluate(model: RGBXDetector, dataset, modes: Sequence[str] = DEFAULT_MODES,
             draws[m, s] = scorer.bootstrap_values(pos, n_boot, seed)
             res["ci95_map50"][m][s] = _round_ci(percentile_interval(draws[m, s]))
         res["routing"][m] = {s: _count([out["sets"][m][i] for i in groups[s]]) for s in scene_names}
-    res["diff_map50"] = {}  # "fused-control" -> scene -> {delta, ci95}: paired bootstrap
-    for f, c in DIFF_PAIRS:
-        if f in run and c in run:
-            res["diff_map50"][f"{f}-{c}"] = {
-                s: {"delta": _r(None if res["map50"][f][s] is None or res["map50"][c][s] is None
-                               else res["map50"][f][s] - res["map50"][c][s]),
-                    "ci95": _round_ci(paired_interval(draws[f, s], draws[c, s]))} for s in groups}
+    # the bootstrap values per "mode/scene": another evaluation on the same images can be paired
+    res["draws"] = {f"{m}/{s}": v for (m, s), v in draws.items()}
+    res["diff_map50"] = {f"{f}-{c}": {s: paired_gain(res, f, res, c, s) for s in groups}  # "fused-control"
+                         for f, c in DIFF_PAIRS if f in run and c in run}
     known = list(model.scenes)
     top = out["probs"].argmax(1) if known else np.zeros(len(ps), np.int64)
     cls_top1 = {}
@@ -147,7 +156,6 @@ def evaluate(model: RGBXDetector, dataset, modes: Sequence[str] = DEFAULT_MODES,
         if pos and known:
             cls_top1[s] = _r(np.mean([known[top[i]] == scenes[i] for i in pos]))
     res["classifier_top1"] = cls_top1
-    res["_draws"] = {f"{m}/{s}": v for (m, s), v in draws.items()}  # not JSON: callers pop it
     if keep_detections:
         res["_detections"] = out["detections"]
         res["_image_ids"] = ps.image_ids.tolist()

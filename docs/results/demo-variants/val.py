@@ -3,9 +3,8 @@ from pathlib import Path
 import torch
 torch.set_num_threads(1)
 from adapt.experiment import adapted_model, plan_world
-from adapt.loso import paired_gain
 from detector.checkpoint import load_models
-from detector.evaluate import evaluate
+from detector.evaluate import evaluate, paired_gain
 from scenarios.loso import get_plan
 work = Path("/work/runs/demo-w2"); models = work / "models-without-night"
 ds = plan_world(get_plan("demo"), work / "world")
@@ -13,5 +12,5 @@ val = ds.indices({"night"}, "val")
 before = evaluate(load_models(models, "cpu"), ds, ["agnostic"], indices=val, min_confidence=0.8)
 for name in sys.argv[1:]:
     after = evaluate(adapted_model(models, Path(f"/work/runs/exp/agent-{name}"), "cpu"), ds, ["adaptive"], indices=val, min_confidence=0.8)
-    g = paired_gain({"map50": after["map50"], "draws": after["_draws"]}, "adaptive", {"map50": before["map50"], "draws": before["_draws"]}, "agnostic", "all")
+    g = paired_gain(after, "adaptive", before, "agnostic", "all")
     print(json.dumps({"variant": name, "val_before": before["map50"]["agnostic"]["all"], "val_after": after["map50"]["adaptive"]["all"], "gain": g}))

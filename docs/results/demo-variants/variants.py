@@ -6,10 +6,9 @@ import torch
 torch.set_num_threads(1)
 from adapt.agent import Agent
 from adapt.experiment import adapted_model, agent_config, plan_world
-from adapt.loso import paired_gain
 from adapt.sources import spec_source
 from detector.checkpoint import load_models
-from detector.evaluate import evaluate
+from detector.evaluate import evaluate, paired_gain
 from scenarios.loso import get_plan
 
 work = Path("/work/runs/demo-w2"); models = work / "models-without-night"
@@ -32,8 +31,7 @@ finally:
 test = ds.indices({"night"}, "test")
 before = evaluate(load_models(models, "cpu"), ds, ["agnostic"], indices=test, min_confidence=cfg.min_confidence)
 after = evaluate(adapted_model(models, adir, "cpu"), ds, ["adaptive"], indices=test, min_confidence=cfg.min_confidence)
-g = paired_gain({"map50": after["map50"], "draws": after["_draws"]}, "adaptive",
-                {"map50": before["map50"], "draws": before["_draws"]}, "agnostic", "all")
+g = paired_gain(after, "adaptive", before, "agnostic", "all")
 job = summary["jobs"][-1] if summary["jobs"] else {}
 print(json.dumps({"variant": name, "kv": kv, "before": before["map50"]["agnostic"]["all"],
                   "after": after["map50"]["adaptive"]["all"], "gain": g, "job": job.get("status"),
