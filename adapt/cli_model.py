@@ -301,8 +301,6 @@ def bench_cmd(
     from detector.data import prepare
 
     _threads(threads)
-    from detector.errors import ModelError
-
     if (models is None) == (preset is None):
         raise ModelError("bench: give exactly one of --models or --preset")
     if models is None and image_size is not None and (image_size <= 0 or image_size % 128):

@@ -83,12 +83,12 @@ def match_counts(pred: tuple[np.ndarray, np.ndarray], gt: tuple[np.ndarray, np.n
         return 0, len(pb), len(gb)
     m = box_iou(torch.from_numpy(np.asarray(pb, np.float32)), torch.from_numpy(np.asarray(gb, np.float32))).numpy()
     m[np.asarray(pc)[:, None] != np.asarray(gc)[None, :]] = 0.0
-    tp, used = 0, set()
+    used_p, used_g = set(), set()
     for i, j in sorted(zip(*np.nonzero(m >= iou)), key=lambda ij: -m[ij]):
-        if i in used or (-1 - j) in used:
-            continue
-        used.update((i, -1 - j))
-        tp += 1
+        if i not in used_p and j not in used_g:
+            used_p.add(i)
+            used_g.add(j)
+    tp = len(used_p)
     return tp, len(pb) - tp, len(gb) - tp
 
 
