@@ -212,11 +212,10 @@ def demo(
 
 
 def _gain_text(g: dict | None) -> str:
-    if not g or not g.get("ci95"):
-        return ""
-    lo, hi = g["ci95"]
-    verdict = "a gain" if lo > 0 else "a loss" if hi < 0 else "a tie"
-    return f" (gain {g['delta']:+.3f}, paired 95% CI [{lo:+.3f}, {hi:+.3f}]: {verdict})"
+    from detector.evaluate import format_gain, paired_verdict
+
+    verdict = {"higher": "a gain", "lower": "a loss", "tie": "a tie"}.get(paired_verdict(g))
+    return f" (gain {format_gain(g)}, paired 95% interval: {verdict})" if verdict else ""
 
 
 def agent_bench(

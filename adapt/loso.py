@@ -24,7 +24,7 @@ from adapt.novelty import SCORES
 from adapt.sources import spec_source
 from detector.checkpoint import file_sha256, load_models
 from detector.data import make_batch, prepare
-from detector.evaluate import evaluate, paired_gain
+from detector.evaluate import evaluate, paired_gain, paired_verdict
 from detector.model import RGBXDetector, resolve_device
 from scenarios.errors import DataError
 from scenarios.loso import PROTOCOLS, LosoPlan
@@ -243,10 +243,6 @@ def run_hidden(plan: LosoPlan, ds, hidden: str, arms: list[str], out: Path, orac
     return entry
 
 
-def _tie(gain: dict | None) -> bool:
-    return bool(gain and gain.get("ci95") and gain["ci95"][0] <= 0.0)
-
-
 def arm_entry(hidden: str, known: list[str], base_eval: dict, after: dict, oracle_eval: dict, drive: dict,
               facts: dict, done: list[dict], new_sets: list[str]) -> dict:
     """One label arm's numbers (the adapted agent vs the baseline it started from)."""
@@ -269,7 +265,7 @@ def arm_entry(hidden: str, known: list[str], base_eval: dict, after: dict, oracl
         "paired": {"hidden_vs_baseline_agnostic": paired_gain(after, "adaptive", base_eval, "agnostic", hidden),
                    "all_vs_baseline_adaptive": paired_gain(after, "adaptive", base_eval, "adaptive", "all"),
                    "all_vs_oracle_adaptive": paired_gain(after, "adaptive", oracle_eval, "adaptive", "all")},
-        "recovery": None if _tie(oracle_gap) else recovery(aft.get(hidden), base_eval["map50"]["agnostic"].get(hidden),
+        "recovery": None if paired_verdict(oracle_gap) in ("tie", "lower") else recovery(aft.get(hidden), base_eval["map50"]["agnostic"].get(hidden),
                                                            oracle_eval["map50"]["adaptive"].get(hidden)),
         "oracle_gap_hidden": oracle_gap,
         "old_scene_cls_acc": {"before": _weighted_top1(base_eval, known), "after": _weighted_top1(after, known),

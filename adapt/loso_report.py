@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from detector.evaluate import format_gain, paired_verdict
+
 MODEL_ROWS = ("rgb", "x", "x-adapter", "agnostic", "adaptive")
 
 
@@ -28,14 +30,6 @@ def compare(a, ci_a, b, ci_b) -> str:
     if inside:
         return "tie"
     return "higher" if a > b else "lower"
-
-
-def compare_paired(gain: dict | None) -> str | None:
-    """'higher' / 'lower' / 'tie' from a paired difference's interval (None without one)."""
-    if not gain or gain.get("ci95") is None:
-        return None
-    lo, hi = gain["ci95"]
-    return "higher" if lo > 0 else "lower" if hi < 0 else "tie"
 
 
 def _table(header: list[str], rows: list[list[str]]) -> list[str]:
@@ -76,17 +70,11 @@ def unknown_table(results: dict) -> list[str]:
              for arm in results["label_arms"]]
     rows.append(["oracle adaptive"] + [c for h in hs for c in pair(runs[h]["oracle"]["adaptive"])])
 
-    def gain(g: dict | None) -> str:
-        if not g:
-            return "-"
-        ci = g.get("ci95")
-        return f"{g['delta']:+.3f}" + (f" [{ci[0]:+.2f}, {ci[1]:+.2f}]" if ci else "")
-
     for arm in results["label_arms"]:
         p = [(runs[h]["arms"][arm].get("paired") or {}) for h in hs]
         rows.append([f"gain ({arm}): after - baseline agnostic / adaptive, paired"] +
-                    [c for q in p for c in (gain(q.get("hidden_vs_baseline_agnostic")),
-                                             gain(q.get("all_vs_baseline_adaptive")))])
+                    [c for q in p for c in (format_gain(q.get("hidden_vs_baseline_agnostic")),
+                                             format_gain(q.get("all_vs_baseline_adaptive")))])
     return _table(header, rows)
 
 
@@ -156,13 +144,13 @@ def goals(results: dict) -> list[dict]:
             r = e["recovery"]
             out.append({"hidden": h, "arm": arm, "goal": f"recovery >= {target}", "value": r,
                         "met": None if r is None else r >= target, "by": None if r is None else round(r - target, 4),
-                        "note": None if r is not None else "recovery undefined (oracle <= baseline agnostic)"})
+                        "note": None if r is not None else "recovery undefined (the oracle does not beat the baseline agnostic beyond its paired interval)"})
             paired = e.get("paired") or {}
             for ref, goal, pkey in ((run["baseline"]["adaptive"], "all-scene mAP after >= baseline adaptive",
                                      "all_vs_baseline_adaptive"),
                                     (run["oracle"]["adaptive"], "all-scene mAP after close to the oracle (tie or higher)",
                                      "all_vs_oracle_adaptive")):
-                rel = compare_paired(paired.get(pkey)) or \
+                rel = paired_verdict(paired.get(pkey)) or \
                     compare(e["map50_all"], e["ci95_all"], ref["map50_all"], ref["ci95_all"])
                 out.append({"hidden": h, "arm": arm, "goal": goal, "value": e["map50_all"],
                             "met": rel in ("higher", "tie"), "note": rel,
@@ -304,7 +292,7 @@ def write_report(results: dict, out: Path) -> list[Path]:
     lines += [""] + [f"![novelty {h} {a}](novelty_{h}_{a}.png)" for h in results["hidden"] for a in results["label_arms"]]
     lines += ["", "## Adaptation", ""] + adaptation_table(results)
     lines += ["", "Recovery = (after - baseline agnostic) / (oracle adaptive - baseline agnostic) on the hidden scene; "
-              "null when the denominator is <= 0 (the oracle does not beat the baseline, nothing to recover).", ""]
+              "null when the denominator is <= 0 or the oracle's gap is inside its paired interval (nothing to recover).", ""]
     rows = [[h, a, fmt(results["runs"][h]["arms"][a]["recovery"])] for h in results["hidden"] for a in results["label_arms"]]
     lines += _table(["hidden", "labels", "recovery"], rows)
     pq = pseudo_quality_table(results)

@@ -86,6 +86,22 @@ def paired_gain(a_eval: dict, a_mode: str, b_eval: dict, b_mode: str, scene: str
     return {"delta": _r(va - vb), "ci95": _round_ci(ci)}
 
 
+def paired_verdict(gain: dict | None) -> str | None:
+    """'higher' / 'lower' / 'tie' of a ``paired_gain`` by its interval (None without one)."""
+    if not gain or gain.get("ci95") is None:
+        return None
+    lo, hi = gain["ci95"]
+    return "higher" if lo > 0 else "lower" if hi < 0 else "tie"
+
+
+def format_gain(gain: dict | None) -> str:
+    """'+0.044 [+0.03, +0.06]' (the interval left out when there is none; '-' for no gain)."""
+    if not gain or gain.get("delta") is None:
+        return "-"
+    ci = gain.get("ci95")
+    return f"{gain['delta']:+.3f}" + (f" [{ci[0]:+.2f}, {ci[1]:+.2f}]" if ci else "")
+
+
 def _round_ci(ci):
     return None if ci is None else [round(ci[0], 4), round(ci[1], 4)]
 
@@ -184,7 +200,7 @@ def format_table(res: dict, key: str = "map50") -> str:
     """A readable mode x scene table of ``key``; mAP@0.5 cells carry the bootstrap interval."""
     cols = res["scenes"] + [ALL]
     with_ci = key == "map50"
-    width = max([21 if with_ci else 7] + [len(c) + 1 for c in cols])
+    width = max([22 if with_ci else 7] + [len(c) + 1 for c in cols])
     title = f"{key} (95% bootstrap CI over images, {res['n_boot']} resamples)" if with_ci else key
     name_w = max([11] + [len(p) + 1 for p in res.get("diff_map50", {}) if with_ci])
     lines = [title, "mode".ljust(name_w) + "".join(c.rjust(width) for c in cols)]
@@ -199,13 +215,7 @@ def format_table(res: dict, key: str = "map50") -> str:
     if with_ci and res.get("diff_map50"):
         lines.append("paired differences (same bootstrap draws; an interval above 0 is a real gain)")
         for pair, by_scene in res["diff_map50"].items():
-            cells = []
-            for c in cols:
-                d = by_scene.get(c) or {}
-                ci = d.get("ci95")
-                cell = "-" if d.get("delta") is None else f"{d['delta']:+.3f}"
-                cells.append((cell + (f" [{ci[0]:+.2f},{ci[1]:+.2f}]" if ci else "")).rjust(width))
-            lines.append(pair.ljust(name_w) + "".join(cells))
+            lines.append(pair.ljust(name_w) + "".join(format_gain(by_scene.get(c)).rjust(width) for c in cols))
     top1 = res.get("classifier_top1", {})
     if top1:
         lines.append("classifier top-1: " + ", ".join(f"{s} {v:.3f}" for s, v in top1.items()))
