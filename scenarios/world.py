@@ -33,7 +33,8 @@ SEG_LEN = 9.0  # length of one building along the road
 POLE_EVERY = 27.0  # street light spacing
 LAMP_ARM, LAMP_HEIGHT = 1.2, 6.1  # street-lamp head: reach over the road and height (m)
 LAMP_POOL = 0.4  # illuminance right under a street lamp at the scene's full ``lamp`` (0..1 of daylight)
-LAMP_RGB = np.array([1.0, 0.85, 0.55], np.float32)  # sodium-ish lamp colour
+LAMP_COLOUR = (1.0, 0.85, 0.55)  # sodium-ish street-lamp colour: the lamp head and the light it casts
+LAMP_RGB = np.array(LAMP_COLOUR, np.float32)
 PARTS_PER_OBJECT = 16  # part ids per object in the id map
 DEFAULT_DENSITY = 8.0  # mean objects placed per still frame (some are then dropped)
 MIN_VISIBLE = 0.35  # drop an object when less of it than this is visible (occlusion)
@@ -381,7 +382,7 @@ def spawn(rng: np.random.Generator, cls: str, track_id: int, z_range: tuple[floa
         speed = rng.uniform(*oc.speed)
         if oc.crosses_road and on_road:
             vx = speed * (1 if rng.random() < 0.5 else -1)
-        elif not (oc.parks_off_road and not on_road):
+        elif not parked:
             direction = (-1.0 if lane < 0 else 1.0) if oc.keeps_right else rng.choice([-1.0, 1.0])
             vz = speed * direction
     return Thing(track_id, cls, float(x), float(z), float(vx), float(vz), oc.build(rng),
@@ -427,7 +428,7 @@ def poles(street: Street, ego: float, far: float = 80.0) -> list[Thing]:
             arm = -side * LAMP_ARM
             parts = [Part("metal", (0.35, 0.36, 0.38), [("poly", [(-0.08, 0), (0.08, 0), (0.06, 6.0), (-0.06, 6.0)]),
                                                          ("line", (0, 6.0), (arm, 6.2), 0.08)], nir=0.35),
-                     Part("lamp", (1.0, 0.85, 0.55), [("poly", [(arm - 0.25, 6.1), (arm + 0.25, 6.1), (arm + 0.25, 6.25), (arm - 0.25, 6.25)])])]
+                     Part("lamp", LAMP_COLOUR, [("poly", [(arm - 0.25, 6.1), (arm + 0.25, 6.1), (arm + 0.25, 6.25), (arm - 0.25, 6.25)])])]
             out.append(Thing(-1, None, x, z, 0.0, 0.0, parts))
     return out
 

@@ -159,7 +159,6 @@ def test_a_classifier_registered_meanwhile_makes_the_job_regrow(agent_copy, monk
     """Two workers: another job's grown classifier lands while this one runs. Registering ours
     would drop the other's scene, so the job goes back to pending, and its retry grows the
     classifier on top of the other's (both new scenes kept)."""
-    import json
     import shutil
 
     from safetensors import safe_open
