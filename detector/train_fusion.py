@@ -7,6 +7,8 @@ it measures what an adapter in front of the head gains without fusion (DESIGN.md
 """
 from __future__ import annotations
 
+import zlib
+
 import numpy as np
 import torch
 from effdet.anchors import AnchorLabeler
@@ -87,13 +89,22 @@ def evaluate_set_on_cache(model: RGBXDetector, name: str, cache: FeatureCache) -
     return 0.0 if v is None else float(v)
 
 
-def _prepare_set(model: RGBXDetector, name: str, init_from: str | None, class_names) -> None:
+def set_init_seed(seed: int, name: str) -> int:
+    """The seed of a fresh set's random init: from the run's seed and the set's name, so a set
+    starts the same whatever ran before it in the process (a resumed run and an uninterrupted
+    one used to get different sets from the global generator)."""
+    return (seed * 1_000_003 + zlib.crc32(name.encode())) % 2**31
+
+
+def _prepare_set(model: RGBXDetector, name: str, init_from: str | None, class_names, seed: int) -> None:
     if list(class_names) != list(model.class_names):
         raise ModelError(f"data classes {list(class_names)} differ from the model's {model.class_names}")
     if init_from is not None and init_from not in model.sets:
         raise ModelError(f"cannot initialise {name!r} from unknown set {init_from!r}; bank has: {', '.join(model.sets)}")
     if name not in model.sets:
-        model.add_set(name, init_from=init_from)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(set_init_seed(seed, name))
+            model.add_set(name, init_from=init_from)
 
 
 def _trained_module(model: RGBXDetector, name: str, train_head: bool | None) -> torch.nn.Module:
@@ -118,7 +129,7 @@ def train_fusion_set(model: RGBXDetector, name: str, train_cache: FeatureCache, 
     cfg = cfg or TrainConfig(lr=1e-3, max_epochs=30, patience=4)
     if len(train_cache) == 0 or len(val_cache) == 0:
         raise ModelError(f"fusion set {name!r}: empty training or validation cache")
-    _prepare_set(model, name, init_from, train_cache.class_names)
+    _prepare_set(model, name, init_from, train_cache.class_names, cfg.seed)
     model.eval()
     model.set_trainable(f"fusion:{name}")
     loss_fn = detection_loss(model)
@@ -146,7 +157,7 @@ def train_fusion_set_full(model: RGBXDetector, name: str, train: PreparedSet, va
     images and labelling anchors on the fly (what caching saves). Validation uses the cache so
     only the training step differs."""
     cfg = cfg or TrainConfig(lr=1e-3, max_epochs=30, patience=4)
-    _prepare_set(model, name, init_from, train.class_names)
+    _prepare_set(model, name, init_from, train.class_names, cfg.seed)
     model.eval()
     model.set_trainable(f"fusion:{name}")
     loss_fn, labeler = detection_loss(model), anchor_labeler(model)

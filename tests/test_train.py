@@ -191,6 +191,24 @@ def test_cached_fusion_training_matches_full_forward(base, synth):
     np.testing.assert_allclose(l1, l2, rtol=1e-2)
 
 
+def test_fresh_set_does_not_depend_on_what_ran_before(base, synth):
+    """A resumed base run and an uninterrupted one must train the same sets: a fresh set's init
+    comes from the run's seed and its name, not from the global generator's state."""
+    out, _, _ = base
+    ds = PairedDataset(synth)
+    cfg = TrainConfig(batch_size=8, lr=1e-3, max_epochs=1, patience=10, warmup_steps=0, seed=0)
+    states = []
+    for burn in (0, 1000):
+        model = load_models(out)
+        cache = FeatureCache.build(model, prepare(ds, ds.indices(set(SCENES), "train")[:16], model.image_size))
+        torch.manual_seed(123)
+        torch.rand(burn)  # whatever ran earlier in the process
+        train_fusion_set(model, "fresh", cache, cache, init_from=None, cfg=cfg)
+        states.append({k: v.clone() for k, v in model.bank["fresh"].state_dict().items()})
+    assert states[0].keys() == states[1].keys()
+    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+
+
 # ------------------------------------------------------------------------------ resume, DDP
 
 
