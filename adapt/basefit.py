@@ -9,7 +9,7 @@ through any known scene.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -82,6 +82,16 @@ def _cap(idx: list[int], scenes: list[str | None], cap: int, seed: int) -> list[
     return sorted(out)
 
 
+def model_monitor_config(model: RGBXDetector, config: MonitorConfig | None = None) -> MonitorConfig:
+    """``config`` (default MonitorConfig()) with the feature scores reading the model's style
+    statistics when it has them and no columns were chosen: they flag weather the last map
+    misses (DESIGN.md 8)."""
+    config = config or MonitorConfig()
+    if config.columns is None and model.style_columns is not None:
+        config = replace(config, columns=list(model.style_columns))
+    return config
+
+
 def fit_base_monitor(model: RGBXDetector, models_dir: str | Path, dataset, config: MonitorConfig | None = None,
                      per_scene_cap: int = 300, seed: int = 0, progress=None) -> dict:
     """Fit + calibrate the monitor on the model's known scenes (train split fits, val split
@@ -101,7 +111,7 @@ def fit_base_monitor(model: RGBXDetector, models_dir: str | Path, dataset, confi
     vp, vl = pooled_and_logits(model, prepare(dataset, val, model.image_size, progress))
     ty = np.asarray([model.scenes.index(scenes_of[i]) for i in train])
     vy = np.asarray([model.scenes.index(scenes_of[i]) for i in val])
-    monitor = NoveltyMonitor(config or MonitorConfig(), info={"scenes": list(model.scenes)})
+    monitor = NoveltyMonitor(model_monitor_config(model, config), info={"scenes": list(model.scenes)})
     monitor.fit(logits=tl, features=tp, labels=ty)
     threshold = monitor.calibrate(logits=vl, features=vp)
     monitor.save(models_dir, MONITOR_NAME)
@@ -118,12 +128,13 @@ def load_base_monitor(models_dir: str | Path) -> NoveltyMonitor:
 
 
 def monitor_evidence(model: RGBXDetector, dataset, novel: list[str] | None = None, split: str = "test",
-                     per_scene_cap: int = 300, seed: int = 0) -> dict:
+                     per_scene_cap: int = 300, seed: int = 0, config: MonitorConfig | None = None) -> dict:
     """AUROC / FPR@95TPR of every novelty score: fitted on the known scenes' train split, scored
     on ``split`` frames of known scenes vs frames of ``novel`` scenes (default: every scene of
     the dataset the classifier does not know). Per novel scene and pooled over them."""
     from adapt.novelty import compare_scores
 
+    config = model_monitor_config(model, config)
     known = list(model.scenes)
     scenes_of = [inf.scene for inf in dataset.infos]
     novel = [s for s in dataset.scenes if s not in known] if novel is None else list(novel)
@@ -152,8 +163,8 @@ def monitor_evidence(model: RGBXDetector, dataset, novel: list[str] | None = Non
         pooled_p.append(p)
         pooled_l.append(lg)
         out["per_scene"][s] = compare_scores(train_logits=tl, train_features=tp, train_labels=ty, known_logits=kl,
-                                             known_features=kp, novel_logits=lg, novel_features=p)
+                                             known_features=kp, novel_logits=lg, novel_features=p, config=config)
     out["all"] = compare_scores(train_logits=tl, train_features=tp, train_labels=ty, known_logits=kl,
                                 known_features=kp, novel_logits=np.concatenate(pooled_l),
-                                novel_features=np.concatenate(pooled_p))
+                                novel_features=np.concatenate(pooled_p), config=config)
     return out

@@ -64,6 +64,15 @@ def _features(features, what: str, normalize: bool) -> np.ndarray:
     return x
 
 
+def _columns(columns) -> list[int] | None:
+    if columns is None:
+        return None
+    c = [int(v) for v in columns]
+    if len(c) != 2 or not 0 <= c[0] < c[1]:
+        raise ValueError(f"feature columns must be [start, stop) with 0 <= start < stop, got {list(columns)}")
+    return c
+
+
 def _check_width(got: int, fitted: int, what: str, kind: str) -> None:
     if got != fitted:
         raise ModelError(
@@ -164,9 +173,17 @@ class EnergyScore(_LogitScore):
 
 class _FeatureScore(NoveltyScore):
     needs = "features"
+    columns: list[int] | None = None
 
     def _prep(self, features) -> np.ndarray:
-        return _features(features, self.name, self.normalize)
+        x = features
+        if self.columns is not None and features is not None:
+            x = np.asarray(features)
+            if x.ndim != 2 or x.shape[1] < self.columns[1]:
+                raise ModelError(f"novelty score {self.name!r} uses feature columns {self.columns[0]}:{self.columns[1]}, "
+                                 f"got features of shape {x.shape}: refit the monitor after the model changes")
+            x = x[:, self.columns[0]:self.columns[1]]
+        return _features(x, self.name, self.normalize)
 
 
 class MahalanobisScore(_FeatureScore):
@@ -175,12 +192,13 @@ class MahalanobisScore(_FeatureScore):
     and a known scene has few frames, so the plain sample covariance is singular."""
 
     name = "mahalanobis"
-    params = ("normalize",)
+    params = ("normalize", "columns")
     _scalars = ("shrinkage_",)
     _arrays = ("classes_", "means_", "precision_")
 
-    def __init__(self, normalize: bool = True):
+    def __init__(self, normalize: bool = True, columns: Sequence[int] | None = None):
         self.normalize = bool(normalize)
+        self.columns = _columns(columns)
 
     def fit(self, logits=None, features=None, labels=None) -> "MahalanobisScore":
         x = self._prep(features)
@@ -217,14 +235,16 @@ class KNNScore(_FeatureScore):
     features: no Gaussian assumption, so it copes with scenes that are not one blob."""
 
     name = "knn"
-    params = ("neighbors", "normalize", "max_bank", "seed")
+    params = ("neighbors", "normalize", "max_bank", "seed", "columns")
     _arrays = ("bank_",)
 
-    def __init__(self, neighbors: int = 5, normalize: bool = True, max_bank: int = 5000, seed: int = 0):
+    def __init__(self, neighbors: int = 5, normalize: bool = True, max_bank: int = 5000, seed: int = 0,
+                 columns: Sequence[int] | None = None):
         if neighbors < 1 or max_bank < 1:
             raise ValueError(f"knn needs neighbors >= 1 and max_bank >= 1, got {neighbors}, {max_bank}")
         self.neighbors, self.normalize = int(neighbors), bool(normalize)
         self.max_bank, self.seed = int(max_bank), int(seed)
+        self.columns = _columns(columns)
 
     def fit(self, logits=None, features=None, labels=None) -> "KNNScore":
         x = self._prep(features)
@@ -258,7 +278,9 @@ class MonitorConfig(HysteresisConfig):
     """Which score, the calibration target and the temporal logic (k, n, m, smoothing, alpha,
     window: see HysteresisConfig). temperature: msp/energy; normalize: L2-normalise pooled
     features for mahalanobis/knn; neighbors/max_bank/seed: knn (the bank is a seeded subsample of
-    at most max_bank training frames: about 1.5 ms per frame at 3000 x 576-d on one core)."""
+    at most max_bank training frames: about 1.5 ms per frame at 3000 x 576-d on one core);
+    columns: [start, stop) of the pooled vector the feature scores read (None = all; the base
+    fit sets the model's style statistics, ``RGBXDetector.style_columns``)."""
 
     score: str = "msp"
     tpr: float = 0.95
@@ -267,6 +289,7 @@ class MonitorConfig(HysteresisConfig):
     neighbors: int = 5
     max_bank: int = 5000
     seed: int = 0
+    columns: list[int] | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -274,6 +297,7 @@ class MonitorConfig(HysteresisConfig):
             raise ValueError(f"unknown novelty score {self.score!r}; choose from {sorted(SCORES)}")
         if not 0.0 < self.tpr < 1.0:
             raise ValueError(f"calibration tpr must be in (0, 1), got {self.tpr}")
+        self.columns = _columns(self.columns)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "MonitorConfig":

@@ -58,6 +58,11 @@ class ModelConfig:
     # Top-k candidates before NMS. effdet's default 5000 made NMS 6-9 ms/frame on one CPU thread
     # at 128 px (more than the whole fused network); 1000 took 1.5 ms (torchvision RetinaNet's k).
     max_detection_points: int = 1000
+    # The frame vector (classifier input, novelty features) appends the per-channel mean and std
+    # of the first ``style_maps`` RGB backbone maps to the pooled last map: weather and light
+    # change early-layer statistics ("style") far more than the detection-tuned last map, which
+    # left fog, snow and overcast unflagged (DESIGN.md 8). 0 = the last map only (older models).
+    style_maps: int = 0
 
 
 @dataclass
@@ -85,6 +90,7 @@ class Preset:
     fusion: FusionConfig = field(default_factory=FusionConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     fusion_train: TrainConfig = field(default_factory=lambda: TrainConfig(lr=1e-3, max_epochs=30, patience=4))
+    style_maps: int = 2  # see ModelConfig.style_maps
 
 
 PRESETS: dict[str, Preset] = {

@@ -3,7 +3,7 @@ classifier, and per-frame routing between the sets.
 
 Data flow of one frame (fusion modes)::
 
-    rgb -> RGB backbone -> (pooled last map -> classifier -> scene probs -> route -> set name)
+    rgb -> RGB backbone -> (pooled maps -> classifier -> scene probs -> route -> set name)
                         -> RGB BiFPN --\
     x   -> X backbone   -> X BiFPN  ----> fusion set[name] (5 levels) -> head -> decode
 
@@ -67,8 +67,8 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
 class Features:
     """Frozen features of a batch: what a fusion-set cache stores.
 
-    rgb, x: num_levels BiFPN maps each (B, C, H_l, W_l); pooled: (B, D) global average of the
-    RGB backbone's last feature map (the classifier's input).
+    rgb, x: num_levels BiFPN maps each (B, C, H_l, W_l); pooled: (B, D) the frame vector of
+    ``RGBXDetector.pool`` (the classifier's and the novelty monitor's input).
     """
 
     rgb: list[torch.Tensor]
@@ -208,7 +208,11 @@ class RGBXDetector(nn.Module):
         self.head = FusedHead(nn.Identity(), nn.Identity())
         self.sync_head()
         self.bank = ModuleBank(ec.fpn_channels, ec.num_levels, config.fusion)
-        self.classifier = SceneClassifier(self.rgb.backbone.feature_info.channels()[-1], list(scenes or []))
+        chans = self.rgb.backbone.feature_info.channels()
+        if not 0 <= config.style_maps <= len(chans):
+            raise ModelError(f"style_maps must be in 0..{len(chans)} (the RGB backbone has {len(chans)} maps), "
+                             f"got {config.style_maps}")
+        self.classifier = SceneClassifier(chans[-1] + 2 * sum(chans[: config.style_maps]), list(scenes or []))
         self.anchors = Anchors.from_config(self.x.config)
         self.register_buffer("rgb_mean", torch.tensor(RGB_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("rgb_std", torch.tensor(RGB_STD).view(1, 3, 1, 1), persistent=False)
@@ -233,7 +237,7 @@ class RGBXDetector(nn.Module):
             rgb.image_size = image_size
         x = copy.deepcopy(rgb)
         x.in_chans = x_in_chans
-        return cls(ModelConfig(p.name, rgb, x, fusion or p.fusion, list(class_names)), scenes)
+        return cls(ModelConfig(p.name, rgb, x, fusion or p.fusion, list(class_names), style_maps=p.style_maps), scenes)
 
     # ---- properties -------------------------------------------------------------------------
     @property
@@ -319,10 +323,20 @@ class RGBXDetector(nn.Module):
         """Backbone maps -> num_levels BiFPN maps. Passes a copy: effdet's BiFpn appends to its input."""
         return getattr(self, branch).fpn(list(feats))
 
-    @staticmethod
-    def pool(feats: list[torch.Tensor]) -> torch.Tensor:
-        """Global average of the last backbone map: (B, D)."""
-        return feats[-1].mean(dim=(2, 3))
+    def pool(self, feats: list[torch.Tensor]) -> torch.Tensor:
+        """The frame vector (B, D) of the classifier and the novelty monitor: global average of
+        the last backbone map, then per-channel mean and std of the first ``style_maps`` maps
+        (see ModelConfig.style_maps; ``style_columns`` says where they sit)."""
+        parts = [feats[-1].mean(dim=(2, 3))]
+        for m in feats[: self.config.style_maps]:
+            parts += [m.mean(dim=(2, 3)), m.float().std(dim=(2, 3), correction=0).to(m.dtype)]
+        return torch.cat(parts, 1)
+
+    @property
+    def style_columns(self) -> tuple[int, int] | None:
+        """[start, stop) of the style statistics in the pooled vector (None without them)."""
+        start = self.rgb.backbone.feature_info.channels()[-1]
+        return (start, self.pooled_dim) if self.pooled_dim > start else None
 
     def inputs(self, rgb: torch.Tensor, x: torch.Tensor, normalized: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """Branch inputs: normalise [0, 1] images, or only check shapes of normalised ones."""

@@ -158,7 +158,10 @@ def train_base(data, out: str | Path, preset: str = "tiny", exclude_scene: str |
         path = stages / f"cache_{split}"
         if (path / "cache.json").is_file():
             caches[split] = FeatureCache.load(path, mmap=False)
-        else:
+        if split in caches and caches[split].data["pooled"].shape[1] != model.pooled_dim:
+            note(f"cache {split}", "stale (other frame vector), rebuilding")
+            del caches[split]
+        if split not in caches:
             note(f"cache {split}", "start")
             caches[split] = FeatureCache.build(model, ps, progress=prog)
             caches[split].save(path)

@@ -92,11 +92,6 @@ def test_hidden_scene_is_novel(study, h):
     assert nov["auroc"] >= 0.8, nov
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "tiny detectors (val mAP@0.5 rgb 0.032, x 0.066) give noisy frame scores: the hidden segment opens 2 "
-    "candidates (night: one of 61 frames that adapts, then a second discarded after 19; day: 80 adapted, then 18 "
-    "discarded) although 0 open in known segments; leaving 'unknown' already needs 12 known frames in a row "
-    "(k/n/m 6/10/12)"))
 @pytest.mark.parametrize("h", HIDDEN)
 def test_one_candidate_for_the_hidden_segment(study, h):
     r = _run(study, h)["arms"]["gt"]

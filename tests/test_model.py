@@ -1,4 +1,6 @@
 """RGBXDetector: features, routing, modes, trainable parts, frozen BN, classifier growth."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -46,6 +48,26 @@ def test_frozen_features_shapes_and_no_list_mutation(model):
     assert all(torch.equal(a, b) for a, b in zip(f.rgb + f.x, g.rgb + g.x))
     sub = f.index([1])
     assert torch.equal(sub.rgb[0][0], f.rgb[0][1]) and len(Features.cat([sub, sub])) == 2
+
+
+def test_pooled_vector_is_last_map_average_then_style_statistics(model):
+    """Layout of the frame vector: [GAP(last map) | mean, std of each of the first style_maps
+    maps]; a model config without style_maps (older model.json) keeps the last map only."""
+    rgb, x = _images()
+    maps = model.backbone("rgb", model.normalize_rgb(rgb))
+    p = model.pool(maps)
+    k = model.config.style_maps
+    assert k == 2
+    chans = [m.shape[1] for m in maps]
+    start, stop = model.style_columns
+    assert start == chans[-1] and stop == p.shape[1] == model.pooled_dim == chans[-1] + 2 * sum(chans[:k])
+    torch.testing.assert_close(p[:, :start], maps[-1].mean(dim=(2, 3)))
+    torch.testing.assert_close(p[:, start:start + chans[0]], maps[0].mean(dim=(2, 3)))
+    torch.testing.assert_close(p[:, start + chans[0]:start + 2 * chans[0]], maps[0].std(dim=(2, 3), correction=0))
+    old = RGBXDetector(replace(model.config, style_maps=0), scenes=["day"])
+    assert old.pooled_dim == chans[-1] and old.style_columns is None
+    with pytest.raises(ModelError, match="style_maps"):
+        RGBXDetector(replace(model.config, style_maps=len(chans) + 1))
 
 
 def test_rgb_backbone_runs_once_per_batch(model):

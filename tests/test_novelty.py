@@ -113,6 +113,27 @@ def test_monitor_refuses_inputs_of_another_width_until_refit(world):
         fitted("knn", train).score(features=np.zeros((2, 8)))
 
 
+@pytest.mark.parametrize("name", ["mahalanobis", "knn"])
+def test_feature_scores_read_only_their_columns(tmp_path, world, name):
+    """The pooled vector carries the last map's average and the style statistics; a monitor with
+    ``columns`` scores on its slice alone (junk elsewhere changes nothing) and keeps it on disk."""
+    _, train, val, test, _ = world
+    junk = np.random.default_rng(1)
+
+    def wide(d):
+        return {**d, "features": np.c_[junk.normal(size=(len(d["features"]), 5)), d["features"]]}
+
+    plain = fitted(name, train, val)
+    mon = fitted(name, wide(train), wide(val), columns=[5, 5 + D])
+    np.testing.assert_allclose(mon.score(**inputs(wide(test))), plain.score(**inputs(test)))
+    mon.save(tmp_path, "m")
+    again = NoveltyMonitor.load(tmp_path, "m")
+    assert again.config.columns == [5, 5 + D]
+    np.testing.assert_allclose(again.score(**inputs(wide(test))), plain.score(**inputs(test)))
+    with pytest.raises(ModelError, match="columns 5:21"):
+        mon.score(features=test["features"])  # a vector without the style part
+
+
 def test_config_rejects_bad_values():
     with pytest.raises(ValueError, match="unknown novelty score"):
         MonitorConfig(score="odin")
@@ -120,6 +141,8 @@ def test_config_rejects_bad_values():
         MonitorConfig(k=9, n=8)
     with pytest.raises(ValueError, match="smoothing"):
         HysteresisConfig(smoothing="kalman")
+    with pytest.raises(ValueError, match="start < stop"):
+        MonitorConfig(columns=[4, 4])
     with pytest.raises(ValueError, match="logits"):
         NoveltyMonitor(MonitorConfig(score="energy")).fit(features=np.zeros((3, 2)))
 
