@@ -95,9 +95,9 @@ PLANS: dict[str, LosoPlan] = {
                      hidden_frames=120, protocol="paper", max_epochs=8, trigger_frames=80, min_frames=40,
                      novelty_score="mahalanobis", hysteresis={"k": 6, "n": 10, "m": 12}),
     # The committed full run (docs/results/loso.md).
-    # Novelty score from evidence on its own models (`rgbx monitor eval`, README "Novelty score"):
-    # with the demo backbones pooled-feature Mahalanobis separates an unseen night where
-    # max-softmax does not; an unseen fog is separated by no score at this size.
+    # Novelty score from evidence on its own models (`rgbx monitor eval`, README): Mahalanobis on
+    # the frame vector's style statistics separates every held-out scene on validation stills
+    # (docs/results/novelty-style.md) where max-softmax does not.
     # Drive at 2.5 fps (4 m of road per frame) and start the new set from the fallback: chosen on
     # the night VALIDATION stills among six variants of the night-hidden demo (fps 10 / 2.5, start
     # nearest / fallback, 220 / 400 hidden frames): only this one gained with its paired interval
