@@ -16,7 +16,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from adapt.config import ADAPT_MODES, LABEL_SOURCES, AgentConfig, JobConfig
+from adapt.config import ADAPT_MODES, DEFAULT_SCORE, LABEL_SOURCES, AgentConfig, JobConfig
 
 err = Console(stderr=True)
 monitor_app = typer.Typer(help="Fit the novelty monitor of a models directory, or compare scores.",
@@ -137,7 +137,7 @@ def worker(
 def monitor_fit(
     models: Path = typer.Option(..., "--models", help="models directory to add the monitor to"),
     data: Path = typer.Option(..., "--data", help="dataset with train/val splits of the known scenes"),
-    score: str = typer.Option("msp", "--score", help="msp | energy | mahalanobis | knn"),
+    score: str = typer.Option(DEFAULT_SCORE, "--score", help="msp | energy | mahalanobis | knn"),
     tpr: float = typer.Option(0.95, "--tpr", help="fraction of known validation frames accepted"),
     device: str = typer.Option("auto", "--device"),
     as_json: bool = typer.Option(False, "--json"),

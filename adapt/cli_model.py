@@ -16,6 +16,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from adapt.config import DEFAULT_SCORE
 from detector.errors import ModelError
 
 train_app = typer.Typer(help="Train the base stack or one part of it.", no_args_is_help=True)
@@ -71,7 +72,7 @@ def train_base_cmd(
     max_epochs: Optional[int] = typer.Option(None, "--max-epochs", help="cap detector and set epochs"),
     seed: int = typer.Option(0, "--seed"),
     threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads"),
-    score: str = typer.Option("msp", "--score", help="novelty score of the monitor fitted afterwards "
+    score: str = typer.Option(DEFAULT_SCORE, "--score", help="novelty score of the monitor fitted afterwards "
                               "(msp | energy | mahalanobis | knn)"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as one JSON object"),
 ) -> None:

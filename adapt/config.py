@@ -5,6 +5,9 @@ import dataclasses
 from dataclasses import dataclass, field
 
 LABEL_SOURCES = ("gt", "pseudo", "import", "none")
+# Default novelty score, chosen from `rgbx monitor eval` evidence (README, "Novelty"): Mahalanobis
+# on the frame vector's style statistics beat msp/energy on every tiny and demo model measured.
+DEFAULT_SCORE = "mahalanobis"
 ADAPT_MODES = ("inline", "worker", "off")
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 from adapt.bankfiles import BankSync
-from adapt.config import AgentConfig, JobConfig
+from adapt.config import DEFAULT_SCORE, AgentConfig, JobConfig
 from adapt.basefit import fit_base_monitor, load_base_monitor
 from adapt.novelty import MonitorConfig
 from detector.checkpoint import load_models
@@ -24,8 +24,6 @@ from scenarios.world import render_dataset
 Log = Callable[[str], None]
 Progress = Callable[[int, int, str], None]
 
-# Default novelty score: chosen from `rgbx monitor eval` evidence (README, "Novelty score").
-DEFAULT_SCORE = "msp"
 
 
 class Stages:

@@ -31,6 +31,7 @@ from scipy.special import logsumexp
 from sklearn.covariance import LedoitWolf
 from sklearn.neighbors import NearestNeighbors
 
+from adapt.config import DEFAULT_SCORE
 from adapt.hysteresis import Hysteresis, HysteresisConfig
 from adapt.ood_metrics import evaluate_scores, threshold_at_tpr
 from detector.errors import ModelError
@@ -282,7 +283,7 @@ class MonitorConfig(HysteresisConfig):
     columns: [start, stop) of the pooled vector the feature scores read (None = all; the base
     fit sets the model's style statistics, ``RGBXDetector.style_columns``)."""
 
-    score: str = "msp"
+    score: str = DEFAULT_SCORE
     tpr: float = 0.95
     temperature: float = 1.0
     normalize: bool = True

@@ -46,7 +46,7 @@ class LosoPlan:
     job_init_from: str = "nearest"  # where the new set starts (adapt.config.JobConfig.init_from)
     # novelty score of the agent's monitor (adapt.novelty.SCORES); the ranking of scores flips with
     # the backbone's quality (DESIGN.md section 8), so a plan names the one its evidence supports
-    novelty_score: str = "msp"
+    novelty_score: str = "mahalanobis"
     hysteresis: dict = field(default_factory=dict)  # overrides of the monitor's k/n/m and smoothing
 
     def __post_init__(self) -> None:

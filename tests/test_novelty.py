@@ -253,7 +253,7 @@ def test_load_rejects_missing_and_corrupt_files(tmp_path, world):
     first = fitted("knn", train, val)
     first.save(tmp_path)
     with pytest.raises(TypeError):  # not JSON-able: nothing on disk changes
-        NoveltyMonitor(MonitorConfig(), info={"bad": object()}).fit(logits=train["logits"]).save(tmp_path)
+        NoveltyMonitor(MonitorConfig(score="msp"), info={"bad": object()}).fit(logits=train["logits"]).save(tmp_path)
     assert NoveltyMonitor.load(tmp_path).config.score == "knn"
     mon = fitted("mahalanobis", train, val)
     mon.save(tmp_path)  # overwriting removes the old arrays file
