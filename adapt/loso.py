@@ -259,14 +259,15 @@ def arm_entry(hidden: str, known: list[str], base_eval: dict, after: dict, oracl
               if per_scene_after.get(s) is not None and per_scene_before.get(s) is not None]
     seconds = m.get("seconds") or {}
     oracle_gap = paired_gain(oracle_eval, "adaptive", base_eval, "agnostic", hidden)
+    nothing_to_recover = paired_verdict(oracle_gap) in ("tie", "lower")  # RECOVERY_NULL
     return {
         "map50_hidden": aft.get(hidden), "ci95_hidden": after["ci95_map50"]["adaptive"].get(hidden),
         "map50_all": aft["all"], "ci95_all": after["ci95_map50"]["adaptive"]["all"],
         "paired": {"hidden_vs_baseline_agnostic": paired_gain(after, "adaptive", base_eval, "agnostic", hidden),
                    "all_vs_baseline_adaptive": paired_gain(after, "adaptive", base_eval, "adaptive", "all"),
                    "all_vs_oracle_adaptive": paired_gain(after, "adaptive", oracle_eval, "adaptive", "all")},
-        "recovery": None if paired_verdict(oracle_gap) in ("tie", "lower") else recovery(aft.get(hidden), base_eval["map50"]["agnostic"].get(hidden),
-                                                           oracle_eval["map50"]["adaptive"].get(hidden)),
+        "recovery": None if nothing_to_recover else recovery(aft.get(hidden), base_eval["map50"]["agnostic"].get(hidden),
+                                                             oracle_eval["map50"]["adaptive"].get(hidden)),
         "oracle_gap_hidden": oracle_gap,
         "old_scene_cls_acc": {"before": _weighted_top1(base_eval, known), "after": _weighted_top1(after, known),
                               "job_replay_before": (m.get("old_scene_cls_acc") or {}).get("before"),

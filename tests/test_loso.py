@@ -86,19 +86,22 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys):
 
 
 # ------------------------------------------------------------------------------- the study
+def night_and_day_xfail(day_reason: str) -> list:
+    """HIDDEN with day an expected failure (non-strict: tiny detectors on another CPU may train
+    either way), for the checks tiny day misses; night must pass."""
+    return ["night", pytest.param("day", marks=pytest.mark.xfail(strict=False, reason=day_reason))]
+
+
 @pytest.mark.parametrize("h", HIDDEN)
 def test_hidden_scene_is_novel(study, h):
     nov = _run(study, h)["novelty"]
     assert nov["auroc"] >= 0.95 and nov["fpr95"] <= 0.10, nov  # 1.000 / 0.000 measured with style statistics
 
 
-@pytest.mark.parametrize("h", [
-    "night",
-    pytest.param("day", marks=pytest.mark.xfail(strict=False, reason=(
-        "tiny detectors (val mAP@0.5 below 0.1): after the first day job is accepted (80 frames, frames 67-147), "
-        "the refitted monitor scores the rest of the day segment around its threshold (313-531 vs 337) and a "
-        "second candidate opens (its job is then rejected by the classifier-drop gate); night opens one"))),
-])
+@pytest.mark.parametrize("h", night_and_day_xfail(
+    "tiny detectors (val mAP@0.5 below 0.1): after the first day job is accepted (80 frames, frames 67-147), "
+    "the refitted monitor scores the rest of the day segment around its threshold (313-531 vs 337) and a "
+    "second candidate opens (its job is then rejected by the classifier-drop gate); night opens one"))
 def test_one_candidate_for_the_hidden_segment(study, h):
     r = _run(study, h)["arms"]["gt"]
     assert r["candidates_hidden"] == 1, r["drive"]["segments"]
@@ -126,24 +129,17 @@ def test_a_job_adapts_a_new_set_into_the_bank(study, h):
     assert r["adapt_seconds"] > 0
 
 
-@pytest.mark.parametrize("h", [
-    "night",
-    pytest.param("day", marks=pytest.mark.xfail(strict=False, reason=(
-        "borderline at tiny size: tiny backbones confuse day with snow; with the last map alone 9 of 18 day test "
-        "stills went to new-1, with style statistics in the frame vector 11 of 18 (0.61). Non-strict: a "
-        "different CPU may train it either way"))),
-])
+@pytest.mark.parametrize("h", night_and_day_xfail(
+    "borderline at tiny size: tiny backbones confuse day with snow; with the last map alone 9 of 18 day test "
+    "stills went to new-1, with style statistics in the frame vector 11 of 18 (0.61)"))
 def test_hidden_test_frames_are_routed_to_the_new_set(study, h):
     r = _run(study, h)["arms"]["gt"]
     assert r["routing_hidden_to_new"] > 0.5, r["routing_hidden"]
 
 
-@pytest.mark.parametrize("h", [
-    "night",
-    pytest.param("day", marks=pytest.mark.xfail(strict=False, reason=(
-        "a tie at tiny size: day after adaptation 0.057 vs fallback 0.064, paired -0.008 [-0.035, +0.018] "
-        "(mAP@0.5 below 0.1 on 18 test stills); measured with style statistics in the frame vector"))),
-])
+@pytest.mark.parametrize("h", night_and_day_xfail(
+    "a tie at tiny size: day after adaptation 0.057 vs fallback 0.064, paired -0.008 [-0.035, +0.018] "
+    "(mAP@0.5 below 0.1 on 18 test stills); measured with style statistics in the frame vector"))
 def test_hidden_scene_map_rises_above_the_fallback(study, h):
     m = _run(study, h)["map50_hidden"]
     assert m["after"] > m["agnostic"], m

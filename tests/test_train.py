@@ -197,10 +197,11 @@ def test_fresh_set_does_not_depend_on_what_ran_before(base, synth):
     out, _, _ = base
     ds = PairedDataset(synth)
     cfg = TrainConfig(batch_size=8, lr=1e-3, max_epochs=1, patience=10, warmup_steps=0, seed=0)
+    model = load_models(out)
+    cache = FeatureCache.build(model, prepare(ds, ds.indices(set(SCENES), "train")[:16], model.image_size))
     states = []
     for burn in (0, 1000):
         model = load_models(out)
-        cache = FeatureCache.build(model, prepare(ds, ds.indices(set(SCENES), "train")[:16], model.image_size))
         torch.manual_seed(123)
         torch.rand(burn)  # whatever ran earlier in the process
         train_fusion_set(model, "fresh", cache, cache, init_from=None, cfg=cfg)
