@@ -133,7 +133,7 @@ class Agent:
         ps = prepare_samples([s], 1, m.image_size, m.class_names)
         r, t = m.inputs(to_unit(ps.rgb).to(self.device), to_unit(ps.x).to(self.device))
         rb = m.backbone("rgb", r)
-        pooled = m.pool(rb)
+        pooled = m.pool(rb, r)
         logits = m.classifier(pooled)
         probs = torch.softmax(logits, dim=1)
         score = float(self.monitor.score(logits=logits.float().cpu().numpy(), features=pooled.float().cpu().numpy())[0])

@@ -34,7 +34,7 @@ def pooled_and_logits(model: RGBXDetector, ps: PreparedSet, batch_size: int = 32
         rgb = to_unit(ps.rgb[a:a + batch_size]).to(model.device)
         x = to_unit(ps.x[a:a + batch_size]).to(model.device)
         r, _ = model.inputs(rgb, x)
-        p = model.pool(model.backbone("rgb", r))
+        p = model.pool(model.backbone("rgb", r), r)
         pooled.append(p.float().cpu().numpy())
         logits.append(model.classifier(p).float().cpu().numpy())
     return np.concatenate(pooled), np.concatenate(logits)
@@ -84,11 +84,15 @@ def _cap(idx: list[int], scenes: list[str | None], cap: int, seed: int) -> list[
 
 def model_monitor_config(model: RGBXDetector, config: MonitorConfig | None = None) -> MonitorConfig:
     """``config`` (default MonitorConfig()) with the feature scores reading the model's style
-    statistics when it has them and no columns were chosen: they flag weather the last map
-    misses (DESIGN.md 8)."""
+    statistics (L2-normalised) and image statistics (standardised) when it has them and no
+    columns were chosen: they flag weather the last map misses (DESIGN.md 8,
+    docs/results/novelty-style.md)."""
     config = config or MonitorConfig()
-    if config.columns is None and model.style_columns is not None:
-        config = replace(config, columns=list(model.style_columns))
+    if config.columns is None and config.zscore_columns is None:
+        if model.style_columns is not None:
+            config = replace(config, columns=list(model.style_columns))
+        if model.image_columns is not None:
+            config = replace(config, zscore_columns=list(model.image_columns))
     return config
 
 

@@ -12,7 +12,7 @@ from typing import Callable, Iterator
 
 from adapt.bankfiles import BankSync
 from adapt.config import DEFAULT_SCORE, AgentConfig, JobConfig
-from adapt.basefit import fit_base_monitor, load_base_monitor
+from adapt.basefit import fit_base_monitor, load_base_monitor, model_monitor_config
 from adapt.novelty import MonitorConfig
 from detector.checkpoint import load_models
 from detector.model import RGBXDetector, resolve_device
@@ -78,7 +78,8 @@ def ensure_base(ds, out: Path, preset: str, exclude: str | None = None, score: s
     out = Path(out)
     monitor = MonitorConfig(score=score, **(hysteresis or {}))
     if (out / "model.json").is_file() and (out / "monitor.json").is_file():
-        if load_base_monitor(out).config == monitor:
+        # compared as fitted: the base fit fills in the model's feature columns
+        if load_base_monitor(out).config == model_monitor_config(load_models(out, resolve_device("cpu")), monitor):
             return out
     if branches_from is not None:
         src, dst = Path(branches_from) / "stages", out / "stages"

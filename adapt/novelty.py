@@ -101,9 +101,12 @@ class NoveltyScore:
     def get_params(self) -> dict[str, Any]:
         return {p: getattr(self, p) for p in self.params}
 
+    def _state_arrays(self) -> tuple[str, ...]:
+        return self._arrays
+
     @property
     def is_fitted(self) -> bool:
-        return all(hasattr(self, a) for a in self._scalars + self._arrays)
+        return all(hasattr(self, a) for a in self._scalars + self._state_arrays())
 
     def _require_fitted(self) -> None:
         if not self.is_fitted:
@@ -118,16 +121,17 @@ class NoveltyScore:
     def get_state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         self._require_fitted()
         scalars = {a: getattr(self, a) for a in self._scalars}
-        arrays = {a: np.ascontiguousarray(getattr(self, a)) for a in self._arrays}
+        arrays = {a: np.ascontiguousarray(getattr(self, a)) for a in self._state_arrays()}
         return scalars, arrays
 
     def set_state(self, scalars: dict[str, Any], arrays: dict[str, np.ndarray]) -> "NoveltyScore":
-        missing = [a for a in self._scalars if a not in scalars] + [a for a in self._arrays if a not in arrays]
+        names = self._state_arrays()
+        missing = [a for a in self._scalars if a not in scalars] + [a for a in names if a not in arrays]
         if missing:
             raise ModelError(f"novelty score {self.name!r} state lacks {missing}")
         for a in self._scalars:
             setattr(self, a, scalars[a])
-        for a in self._arrays:
+        for a in names:
             setattr(self, a, np.asarray(arrays[a]))
         return self
 
@@ -173,18 +177,43 @@ class EnergyScore(_LogitScore):
 
 
 class _FeatureScore(NoveltyScore):
+    """Features are read as two parts: ``columns`` (L2-normalised when ``normalize``) and
+    ``zscore_columns`` (standardised by their training mean and std, fitted state ``zmean_``/
+    ``zstd_``), concatenated. Why two: image statistics have units of their own and are a few
+    columns next to a hundred style columns; L2-normalising them together drowned them (the
+    unseen fog went from AUROC 1.000 to 0.66, docs/results/novelty-style.md)."""
+
     needs = "features"
     columns: list[int] | None = None
+    zscore_columns: list[int] | None = None
 
-    def _prep(self, features) -> np.ndarray:
-        x = features
-        if self.columns is not None and features is not None:
+    def _state_arrays(self) -> tuple[str, ...]:
+        return self._arrays + (("zmean_", "zstd_") if self.zscore_columns is not None else ())
+
+    def _prep(self, features, fit: bool = False) -> np.ndarray:
+        x, z = features, None
+        if features is not None and (self.columns is not None or self.zscore_columns is not None):
             x = np.asarray(features)
-            if x.ndim != 2 or x.shape[1] < self.columns[1]:
-                raise ModelError(f"novelty score {self.name!r} uses feature columns {self.columns[0]}:{self.columns[1]}, "
+            need = max(c[1] for c in (self.columns, self.zscore_columns) if c is not None)
+            if x.ndim != 2 or x.shape[1] < need:
+                spans = ", ".join(f"{c[0]}:{c[1]}" for c in (self.columns, self.zscore_columns) if c is not None)
+                raise ModelError(f"novelty score {self.name!r} uses feature columns {spans}, "
                                  f"got features of shape {x.shape}: refit the monitor after the model changes")
-            x = x[:, self.columns[0]:self.columns[1]]
-        return _features(x, self.name, self.normalize)
+            if self.zscore_columns is not None:
+                a, b = self.zscore_columns
+                z = _features(x[:, a:b], self.name, normalize=False)
+                keep = np.r_[0:a, b:x.shape[1]] if self.columns is None else np.r_[self.columns[0]:self.columns[1]]
+                x = x[:, keep]
+            elif self.columns is not None:
+                x = x[:, self.columns[0]:self.columns[1]]
+        x = _features(x, self.name, self.normalize)
+        if z is None:
+            return x
+        if fit:
+            self.zmean_, self.zstd_ = z.mean(axis=0), np.maximum(z.std(axis=0), 1e-6)
+        elif not hasattr(self, "zmean_"):
+            self._require_fitted()
+        return np.concatenate([x, (z - self.zmean_) / self.zstd_], axis=1)
 
 
 class MahalanobisScore(_FeatureScore):
@@ -193,16 +222,17 @@ class MahalanobisScore(_FeatureScore):
     and a known scene has few frames, so the plain sample covariance is singular."""
 
     name = "mahalanobis"
-    params = ("normalize", "columns")
+    params = ("normalize", "columns", "zscore_columns")
     _scalars = ("shrinkage_",)
     _arrays = ("classes_", "means_", "precision_")
 
-    def __init__(self, normalize: bool = True, columns: Sequence[int] | None = None):
+    def __init__(self, normalize: bool = True, columns: Sequence[int] | None = None,
+                 zscore_columns: Sequence[int] | None = None):
         self.normalize = bool(normalize)
-        self.columns = _columns(columns)
+        self.columns, self.zscore_columns = _columns(columns), _columns(zscore_columns)
 
     def fit(self, logits=None, features=None, labels=None) -> "MahalanobisScore":
-        x = self._prep(features)
+        x = self._prep(features, fit=True)
         if x.shape[0] < 2:
             raise ValueError("mahalanobis needs at least 2 training frames")
         y = np.zeros(x.shape[0], dtype=np.int64) if labels is None else np.asarray(labels).ravel()
@@ -236,25 +266,28 @@ class KNNScore(_FeatureScore):
     features: no Gaussian assumption, so it copes with scenes that are not one blob."""
 
     name = "knn"
-    params = ("neighbors", "normalize", "max_bank", "seed", "columns")
+    params = ("neighbors", "normalize", "max_bank", "seed", "columns", "zscore_columns")
     _arrays = ("bank_",)
 
     def __init__(self, neighbors: int = 5, normalize: bool = True, max_bank: int = 5000, seed: int = 0,
-                 columns: Sequence[int] | None = None):
+                 columns: Sequence[int] | None = None, zscore_columns: Sequence[int] | None = None):
         if neighbors < 1 or max_bank < 1:
             raise ValueError(f"knn needs neighbors >= 1 and max_bank >= 1, got {neighbors}, {max_bank}")
         self.neighbors, self.normalize = int(neighbors), bool(normalize)
         self.max_bank, self.seed = int(max_bank), int(seed)
-        self.columns = _columns(columns)
+        self.columns, self.zscore_columns = _columns(columns), _columns(zscore_columns)
 
     def fit(self, logits=None, features=None, labels=None) -> "KNNScore":
-        x = self._prep(features)
+        x = self._prep(features, fit=True)
         if x.shape[0] > self.max_bank:  # a seeded subsample keeps per-frame queries cheap
             keep = np.sort(np.random.default_rng(self.seed).choice(x.shape[0], self.max_bank, replace=False))
             x = x[keep]
         if x.shape[0] < self.neighbors:
             raise ValueError(f"knn with neighbors={self.neighbors} needs that many training frames, got {x.shape[0]}")
-        return self.set_state({}, {"bank_": x})
+        arrays = {"bank_": x}
+        if self.zscore_columns is not None:
+            arrays.update(zmean_=self.zmean_, zstd_=self.zstd_)
+        return self.set_state({}, arrays)
 
     def set_state(self, scalars, arrays) -> "KNNScore":
         super().set_state(scalars, arrays)
@@ -280,8 +313,10 @@ class MonitorConfig(HysteresisConfig):
     window: see HysteresisConfig). temperature: msp/energy; normalize: L2-normalise pooled
     features for mahalanobis/knn; neighbors/max_bank/seed: knn (the bank is a seeded subsample of
     at most max_bank training frames: about 1.5 ms per frame at 3000 x 576-d on one core);
-    columns: [start, stop) of the pooled vector the feature scores read (None = all; the base
-    fit sets the model's style statistics, ``RGBXDetector.style_columns``)."""
+    columns: [start, stop) of the pooled vector the feature scores read L2-normalised (None =
+    all outside zscore_columns; the base fit sets the model's style statistics,
+    ``RGBXDetector.style_columns``); zscore_columns: [start, stop) read standardised instead (the
+    base fit sets the image statistics, ``RGBXDetector.image_columns``)."""
 
     score: str = DEFAULT_SCORE
     tpr: float = 0.95
@@ -291,6 +326,7 @@ class MonitorConfig(HysteresisConfig):
     max_bank: int = 5000
     seed: int = 0
     columns: list[int] | None = None
+    zscore_columns: list[int] | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -299,6 +335,10 @@ class MonitorConfig(HysteresisConfig):
         if not 0.0 < self.tpr < 1.0:
             raise ValueError(f"calibration tpr must be in (0, 1), got {self.tpr}")
         self.columns = _columns(self.columns)
+        self.zscore_columns = _columns(self.zscore_columns)
+        if self.columns and self.zscore_columns and max(self.columns[0], self.zscore_columns[0]) < min(
+                self.columns[1], self.zscore_columns[1]):
+            raise ValueError(f"feature columns {self.columns} and zscore columns {self.zscore_columns} overlap")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "MonitorConfig":

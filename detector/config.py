@@ -63,6 +63,10 @@ class ModelConfig:
     # change early-layer statistics ("style") far more than the detection-tuned last map, which
     # left fog, snow and overcast unflagged (DESIGN.md 8). 0 = the last map only (older models).
     style_maps: int = 0
+    # ...and then ``IMAGE_STATS`` statistics of the RGB image itself (detector/frame_stats.py):
+    # they flag a fog the backbone never saw, which the style statistics put inside snow.
+    # False = no image statistics (older models).
+    image_stats: bool = False
 
 
 @dataclass
@@ -91,6 +95,7 @@ class Preset:
     train: TrainConfig = field(default_factory=TrainConfig)
     fusion_train: TrainConfig = field(default_factory=lambda: TrainConfig(lr=1e-3, max_epochs=30, patience=4))
     style_maps: int = 2  # see ModelConfig.style_maps
+    image_stats: bool = True  # see ModelConfig.image_stats
 
 
 PRESETS: dict[str, Preset] = {

@@ -54,7 +54,7 @@ def run_modes(model: RGBXDetector, ps: PreparedSet, modes: Sequence[str], batch_
             b = make_batch(ps, range(start, min(len(ps), start + batch_size)))
             r, t = model.inputs(b.rgb.to(model.device), b.x.to(model.device))
             rb = model.backbone("rgb", r)
-            pooled = model.pool(rb)
+            pooled = model.pool(rb, r)
             probs = model.classify(pooled)
             feats = Features(model.bifpn("rgb", rb), model.bifpn("x", model.backbone("x", t)), pooled)
             scale = b.target["img_scale"]

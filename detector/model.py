@@ -39,6 +39,7 @@ from detector.classifier import SceneClassifier
 from detector.config import FusionConfig, ModelConfig, Preset, get_preset
 from detector.data import NORMALISATION
 from detector.errors import ModelError
+from detector.frame_stats import IMAGE_STATS, image_statistics, style_statistics
 from detector.fusion import FusionSet, count_parameters
 
 RGB_MEAN, RGB_STD = NORMALISATION["rgb"]
@@ -212,7 +213,8 @@ class RGBXDetector(nn.Module):
         if not 0 <= config.style_maps <= len(chans):
             raise ModelError(f"style_maps must be in 0..{len(chans)} (the RGB backbone has {len(chans)} maps), "
                              f"got {config.style_maps}")
-        self.classifier = SceneClassifier(chans[-1] + 2 * sum(chans[: config.style_maps]), list(scenes or []))
+        width = chans[-1] + 2 * sum(chans[: config.style_maps]) + (IMAGE_STATS if config.image_stats else 0)
+        self.classifier = SceneClassifier(width, list(scenes or []))
         self.anchors = Anchors.from_config(self.x.config)
         self.register_buffer("rgb_mean", torch.tensor(RGB_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("rgb_std", torch.tensor(RGB_STD).view(1, 3, 1, 1), persistent=False)
@@ -237,7 +239,8 @@ class RGBXDetector(nn.Module):
             rgb.image_size = image_size
         x = copy.deepcopy(rgb)
         x.in_chans = x_in_chans
-        return cls(ModelConfig(p.name, rgb, x, fusion or p.fusion, list(class_names), style_maps=p.style_maps), scenes)
+        return cls(ModelConfig(p.name, rgb, x, fusion or p.fusion, list(class_names),
+                               style_maps=p.style_maps, image_stats=p.image_stats), scenes)
 
     # ---- properties -------------------------------------------------------------------------
     @property
@@ -323,20 +326,30 @@ class RGBXDetector(nn.Module):
         """Backbone maps -> num_levels BiFPN maps. Passes a copy: effdet's BiFpn appends to its input."""
         return getattr(self, branch).fpn(list(feats))
 
-    def pool(self, feats: list[torch.Tensor]) -> torch.Tensor:
+    def pool(self, feats: list[torch.Tensor], rgb: torch.Tensor | None = None) -> torch.Tensor:
         """The frame vector (B, D) of the classifier and the novelty monitor: global average of
-        the last backbone map, then per-channel mean and std of the first ``style_maps`` maps
-        (see ModelConfig.style_maps; ``style_columns`` says where they sit)."""
-        parts = [feats[-1].mean(dim=(2, 3))]
-        for m in feats[: self.config.style_maps]:
-            parts += [m.mean(dim=(2, 3)), m.float().std(dim=(2, 3), correction=0).to(m.dtype)]
+        the last backbone map, then per-channel mean and std of the first ``style_maps`` maps,
+        then the image statistics of ``rgb`` (the NORMALISED RGB input the maps came from; needed
+        when ModelConfig.image_stats). ``style_columns``/``image_columns`` say where they sit."""
+        parts = [feats[-1].mean(dim=(2, 3))] + style_statistics(feats[: self.config.style_maps])
+        if self.config.image_stats:
+            if rgb is None:
+                raise ModelError("this model's frame vector holds image statistics: pass the RGB input to pool()")
+            parts.append(image_statistics(rgb * self.rgb_std + self.rgb_mean).to(parts[0].dtype))
         return torch.cat(parts, 1)
 
     @property
     def style_columns(self) -> tuple[int, int] | None:
         """[start, stop) of the style statistics in the pooled vector (None without them)."""
-        start = self.rgb.backbone.feature_info.channels()[-1]
-        return (start, self.pooled_dim) if self.pooled_dim > start else None
+        chans = self.rgb.backbone.feature_info.channels()
+        start = chans[-1]
+        stop = start + 2 * sum(chans[: self.config.style_maps])
+        return (start, stop) if stop > start else None
+
+    @property
+    def image_columns(self) -> tuple[int, int] | None:
+        """[start, stop) of the image statistics in the pooled vector (None without them)."""
+        return (self.pooled_dim - IMAGE_STATS, self.pooled_dim) if self.config.image_stats else None
 
     def inputs(self, rgb: torch.Tensor, x: torch.Tensor, normalized: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """Branch inputs: normalise [0, 1] images, or only check shapes of normalised ones."""
@@ -356,7 +369,7 @@ class RGBXDetector(nn.Module):
         the classifier and the detector."""
         r, t = self.inputs(rgb, x, normalized)
         rb = self.backbone("rgb", r)
-        return Features(self.bifpn("rgb", rb), self.bifpn("x", self.backbone("x", t)), self.pool(rb))
+        return Features(self.bifpn("rgb", rb), self.bifpn("x", self.backbone("x", t)), self.pool(rb, r))
 
     # ---- classifier and routing -------------------------------------------------------------
     def classify(self, pooled: torch.Tensor) -> torch.Tensor:
@@ -474,7 +487,7 @@ class RGBXDetector(nn.Module):
             with torch.autocast("cuda", dtype=torch.float16, enabled=use_amp):
                 r, t = self.inputs(rgb, x, normalized)
                 rb = self.backbone("rgb", r)
-                pooled = self.pool(rb)
+                pooled = self.pool(rb, r)
                 probs = self.classify(pooled.float())
                 names: list[str | None]
                 if mode == "rgb":

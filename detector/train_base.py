@@ -18,6 +18,7 @@ from typing import Callable
 
 import numpy as np
 import torch
+from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from detector.bank import AGNOSTIC, X_ADAPTER
@@ -54,6 +55,12 @@ def _load_part(module: torch.nn.Module, path: Path) -> None:
         module.load_state_dict(state, strict=True)
     except RuntimeError as e:
         raise ModelError(f"{path}: stage weights do not fit this run ({str(e).splitlines()[0]})") from None
+
+
+def _width(path: Path, key: str) -> int:
+    """Input width of a saved linear layer, read without loading the tensors."""
+    with safe_open(str(path), "pt") as f:
+        return f.get_slice(key).get_shape()[1]
 
 
 def split_indices(dataset, scenes: set[str], seed: int, val_fraction: float = 0.15) -> tuple[list[int], list[int]]:
@@ -201,6 +208,9 @@ def train_base(data, out: str | Path, preset: str = "tiny", exclude_scene: str |
 
     # ---- classifier on cached pooled RGB features
     weights, done = stages / "classifier.safetensors", stages / "classifier.json"
+    if done.is_file() and weights.is_file() and _width(weights, "linear.weight") != model.pooled_dim:
+        note("classifier", "stale (other frame vector), retraining")
+        done.unlink()
     if done.is_file() and weights.is_file():
         _load_part(model.classifier, weights)
         summary["stages"]["classifier"] = json.loads(done.read_text())

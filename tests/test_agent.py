@@ -52,7 +52,10 @@ def test_one_long_unknown_segment_opens_one_candidate_and_one_job(queued_agent):
 
 def test_isolated_odd_frames_open_no_candidate(agent_world, drive_frames, tmp_path):
     ag = Agent(agent_world.models, tmp_path / "agent", agent_config(), adapt="inline", device="cpu")
-    odd = {8, 9, 20, 27}  # single fog stills (and one pair) spliced into a day drive
+    # single fog stills (and one pair) spliced into a day drive, away from its frames 16-19: there
+    # a pedestrian filling much of the 64 px frame lifts the image statistics over the threshold
+    # for four frames on its own (under k=5, so the drive alone opens nothing)
+    odd = {3, 4, 10, 27}
     over = []
     try:
         for k, s in enumerate(drive_frames[:30]):

@@ -24,9 +24,9 @@ from adapt.loso_report import compare
 from scenarios.errors import DataError
 from scenarios.loso import get_plan
 
-# night and day: in a development run of this plan (same seeds) the Mahalanobis score separated
-# them from the other scenes (AUROC 0.94 / 0.88); no score separated fog (<= 0.08: tiny backbones
-# put fog inside snow) and snow only with energy (0.97). A regression test, not a benchmark claim.
+# night and day: the first scenes whose loop worked at this size. In a development run with style
+# statistics (docs/results/loso-tiny.md) fog and snow were novel too (AUROC 1.000), but their jobs
+# were rejected by the classifier-drop gate (0.022 > 0.02). A regression test, not a benchmark claim.
 HIDDEN = ["night", "day"]
 PLAN = "tiny"
 ROOT = Path(__file__).resolve().parents[1]
@@ -99,9 +99,10 @@ def test_hidden_scene_is_novel(study, h):
 
 
 @pytest.mark.parametrize("h", night_and_day_xfail(
-    "tiny detectors (val mAP@0.5 below 0.1): after the first day job is accepted (80 frames, frames 67-147), "
-    "the refitted monitor scores the rest of the day segment around its threshold (313-531 vs 337) and a "
-    "second candidate opens (its job is then rejected by the classifier-drop gate); night opens one"))
+    "tiny detectors (val mAP@0.5 below 0.1): after the first day job is accepted (80 frames buffered from "
+    "frame 67), the refitted monitor (threshold 120) scores the rest of the day segment at 115-181 (5-95 %) "
+    "and a second candidate opens at frame 147; its job is accepted too (classifier drop 0.018, under the "
+    "0.02 gate); night opens one"))
 def test_one_candidate_for_the_hidden_segment(study, h):
     r = _run(study, h)["arms"]["gt"]
     assert r["candidates_hidden"] == 1, r["drive"]["segments"]
@@ -121,9 +122,12 @@ def test_no_candidate_in_known_segments_and_hidden_frames_flagged_far_more(study
 @pytest.mark.parametrize("h", HIDDEN)
 def test_a_job_adapts_a_new_set_into_the_bank(study, h):
     r = _run(study, h)["arms"]["gt"]
-    # one accepted job; a later candidate in the same segment may be rejected by its gate
-    assert [j["status"] for j in r["jobs"]].count("done") == 1, (r["jobs"], r["gate"])
-    assert len(r["new_sets"]) == 1 and r["new_sets"][0] in r["bank"]
+    # at least one accepted job, each from a candidate of the hidden segment (a later candidate
+    # there, see test_one_candidate_for_the_hidden_segment, may be accepted or rejected by its gate),
+    # and one new set in the bank per accepted job
+    done = [j["status"] for j in r["jobs"]].count("done")
+    assert 1 <= done <= r["candidates_hidden"], (r["jobs"], r["gate"], r["drive"]["segments"])
+    assert len(r["new_sets"]) == done and all(s in r["bank"] for s in r["new_sets"]), r["new_sets"]
     assert r["frames_buffered"] >= get_plan(PLAN).min_frames
     assert r["labels"]["source"] == "gt" and r["labels"]["frames"] > 0 and r["labels"]["boxes"] > 0
     assert r["adapt_seconds"] > 0
@@ -131,15 +135,15 @@ def test_a_job_adapts_a_new_set_into_the_bank(study, h):
 
 @pytest.mark.parametrize("h", night_and_day_xfail(
     "borderline at tiny size: tiny backbones confuse day with snow; with the last map alone 9 of 18 day test "
-    "stills went to new-1, with style statistics in the frame vector 11 of 18 (0.61)"))
+    "stills went to new-1, with style statistics 11 of 18, with style and image statistics 10 of 18 to the new sets"))
 def test_hidden_test_frames_are_routed_to_the_new_set(study, h):
     r = _run(study, h)["arms"]["gt"]
     assert r["routing_hidden_to_new"] > 0.5, r["routing_hidden"]
 
 
 @pytest.mark.parametrize("h", night_and_day_xfail(
-    "a tie at tiny size: day after adaptation 0.057 vs fallback 0.064, paired -0.008 [-0.035, +0.018] "
-    "(mAP@0.5 below 0.1 on 18 test stills); measured with style statistics in the frame vector"))
+    "a tie at tiny size: day after adaptation (two new sets) 0.052 vs fallback 0.064, paired -0.012 "
+    "[-0.032, +0.009] (mAP@0.5 below 0.1 on 18 test stills); measured with style and image statistics"))
 def test_hidden_scene_map_rises_above_the_fallback(study, h):
     m = _run(study, h)["map50_hidden"]
     assert m["after"] > m["agnostic"], m

@@ -1,6 +1,7 @@
 """RGBXDetector: features, routing, modes, trainable parts, frozen BN, classifier growth."""
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -9,6 +10,7 @@ from detector.classifier import SceneClassifier
 from detector.config import FusionConfig
 from detector.data import NORMALISATION
 from detector.errors import ModelError
+from detector.frame_stats import IMAGE_STATS
 from detector.model import Features, RGBXDetector, resolve_device, to_batch
 
 torch.set_num_threads(1)
@@ -50,22 +52,32 @@ def test_frozen_features_shapes_and_no_list_mutation(model):
     assert torch.equal(sub.rgb[0][0], f.rgb[0][1]) and len(Features.cat([sub, sub])) == 2
 
 
-def test_pooled_vector_is_last_map_average_then_style_statistics(model):
+def test_pooled_vector_is_last_map_average_then_style_then_image_statistics(model):
     """Layout of the frame vector: [GAP(last map) | mean, std of each of the first style_maps
-    maps]; a model config without style_maps (older model.json) keeps the last map only."""
+    maps | image statistics of the RGB input]; an older model.json (no style_maps, no
+    image_stats) keeps the last map only."""
     rgb, x = _images()
-    maps = model.backbone("rgb", model.normalize_rgb(rgb))
-    p = model.pool(maps)
+    r = model.normalize_rgb(rgb)
+    maps = model.backbone("rgb", r)
+    p = model.pool(maps, r)
     k = model.config.style_maps
-    assert k == 2
+    assert k == 2 and model.config.image_stats
     chans = [m.shape[1] for m in maps]
     start, stop = model.style_columns
-    assert start == chans[-1] and stop == p.shape[1] == model.pooled_dim == chans[-1] + 2 * sum(chans[:k])
+    assert start == chans[-1] and stop == start + 2 * sum(chans[:k])
+    assert model.image_columns == (stop, stop + IMAGE_STATS) and p.shape[1] == model.pooled_dim == stop + IMAGE_STATS
     torch.testing.assert_close(p[:, :start], maps[-1].mean(dim=(2, 3)))
     torch.testing.assert_close(p[:, start:start + chans[0]], maps[0].mean(dim=(2, 3)))
     torch.testing.assert_close(p[:, start + chans[0]:start + 2 * chans[0]], maps[0].std(dim=(2, 3), correction=0))
-    old = RGBXDetector(replace(model.config, style_maps=0), scenes=["day"])
-    assert old.pooled_dim == chans[-1] and old.style_columns is None
+    # image statistics of the [0, 1] image, as OpenCV computes them
+    img = rgb[0].permute(1, 2, 0).numpy().astype(np.float32)
+    lap = cv2.Laplacian(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), cv2.CV_32F, borderType=cv2.BORDER_ISOLATED)[1:-1, 1:-1]
+    want = np.r_[img.mean((0, 1)), img.std((0, 1)), np.log(lap.var() + 1e-6)]
+    np.testing.assert_allclose(p[0, stop:].numpy(), want, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ModelError, match="pass the RGB input"):
+        model.pool(maps)
+    old = RGBXDetector(replace(model.config, style_maps=0, image_stats=False), scenes=["day"])
+    assert old.pooled_dim == chans[-1] and old.style_columns is None and old.image_columns is None
     with pytest.raises(ModelError, match="style_maps"):
         RGBXDetector(replace(model.config, style_maps=len(chans) + 1))
 

@@ -134,6 +134,38 @@ def test_feature_scores_read_only_their_columns(tmp_path, world, name):
         mon.score(features=test["features"])  # a vector without the style part
 
 
+@pytest.mark.parametrize("name", ["mahalanobis", "knn"])
+def test_zscore_columns_keep_a_few_small_unit_columns_from_drowning(tmp_path, name):
+    """Novelty that lives only in a few columns of their own units (image statistics beside
+    style statistics): L2-normalised together with the rest it is lost; standardised on their
+    own (``zscore_columns``) it is found, and the fitted mean/std survive a save and load."""
+    rng = np.random.default_rng(3)
+
+    def frames(n, shift):
+        style = 10.0 + rng.normal(0.0, 1.0, (n, D))  # the same for known and novel frames
+        image = 0.01 * (rng.normal(0.0, 1.0, (n, 3)) + shift) - 5.0  # tiny units, large offset
+        return np.c_[style, image]
+
+    train, val, known, novel = frames(1500, 0.0), frames(500, 0.0), frames(500, 0.0), frames(500, 4.0)
+
+    def auc(**cfg):
+        mon = NoveltyMonitor(MonitorConfig(score=name, **cfg)).fit(features=train)
+        mon.calibrate(features=val)
+        return mon, evaluate_scores({"s": mon.score(features=known)}, {"s": mon.score(features=novel)})["s"]["auroc"]
+
+    _, together = auc()
+    mon, apart = auc(columns=[0, D], zscore_columns=[D, D + 3])
+    assert together < 0.75 and apart > 0.95, (together, apart)
+    mon.save(tmp_path, "m")
+    again = NoveltyMonitor.load(tmp_path, "m")
+    assert again.config.zscore_columns == [D, D + 3]
+    np.testing.assert_allclose(again.score(features=novel), mon.score(features=novel))
+    with pytest.raises(ModelError, match="columns 0:16, 16:19"):
+        mon.score(features=novel[:, :D])
+    with pytest.raises(ValueError, match="overlap"):
+        MonitorConfig(columns=[0, D], zscore_columns=[D - 1, D + 3])
+
+
 def test_config_rejects_bad_values():
     with pytest.raises(ValueError, match="unknown novelty score"):
         MonitorConfig(score="odin")
