@@ -92,9 +92,10 @@ class Agent:
         self._new_stream()
 
     def _check_fallback(self, config: AgentConfig) -> None:
-        if config.fallback not in self.model.sets:
-            raise ModelError(f"{self.models_dir}: fallback set {config.fallback!r} is not in the bank "
-                             f"({', '.join(self.model.sets)})")
+        for what, name in (("fallback", config.fallback), ("unknown-scene", config.unknown_set)):
+            if name is not None and name not in self.model.sets:
+                raise ModelError(f"{self.models_dir}: {what} set {name!r} is not in the bank "
+                                 f"({', '.join(self.model.sets)})")
 
     # ---- state --------------------------------------------------------------------------------
     @property
@@ -139,7 +140,7 @@ class Agent:
         score = float(self.monitor.score(logits=logits.float().cpu().numpy(), features=pooled.float().cpu().numpy())[0])
         status = self.tracker.step(score)
         if status.state == "unknown":
-            set_name = self.config.fallback
+            set_name = self.config.unknown_set or self.config.fallback
         else:
             set_name = m.route(probs, "adaptive", self.config.min_confidence)[0]
         feats = Features(m.bifpn("rgb", rb), m.bifpn("x", m.backbone("x", t)), pooled)

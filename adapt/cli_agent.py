@@ -56,6 +56,8 @@ def drive(
     adapt: str = typer.Option("inline", "--adapt", help="inline (run jobs here) | worker (enqueue only) | off"),
     trigger_frames: Optional[int] = typer.Option(None, "--trigger-frames", help="buffered frames that start a job"),
     min_confidence: Optional[float] = typer.Option(None, "--min-confidence", help="classifier confidence to use a scene set"),
+    unknown_set: Optional[str] = typer.Option(None, "--unknown-set", help="set for frames the monitor calls unknown "
+                                              "(default: the fallback set; x-adapter = thermal path only)"),
     max_frames: Optional[int] = typer.Option(None, "--max-frames", help="stop after this many frames"),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as one JSON object"),
@@ -87,6 +89,8 @@ def drive(
         cfg.min_frames = min(cfg.min_frames, trigger_frames)
     if min_confidence is not None:
         cfg.min_confidence = min_confidence
+    if unknown_set is not None:
+        cfg.unknown_set = unknown_set
     ag = Agent(models, agent, cfg, adapt=adapt, device=device, log=_log)
     try:
         with Progress(TextColumn("[bold]drive {task.fields[name]}"), BarColumn(), MofNCompleteColumn(),

@@ -336,3 +336,23 @@ def test_a_renamed_set_is_still_routed_to(agent_world, agent_copy, drive_frames)
         assert routed and all(scene == set_name for scene, set_name in routed)
     finally:
         ag.close()
+
+
+def test_unknown_frames_take_the_unknown_set_and_unsure_known_frames_the_fallback(agent_world, drive_frames,
+                                                                                   tmp_path):
+    from adapt.config import AgentConfig
+    from detector.errors import ModelError
+
+    with pytest.raises(ModelError, match="unknown-scene set 'nope'"):
+        Agent(agent_world.models, tmp_path / "bad", AgentConfig(unknown_set="nope"), device="cpu")
+    assert not (tmp_path / "bad").exists()
+    cfg = agent_config()
+    cfg.unknown_set = "x-adapter"
+    ag = Agent(agent_world.models, tmp_path / "agent", cfg, adapt="off", device="cpu")
+    try:
+        res = [ag.step(s) for s in drive_frames[20:50]]  # day, then the fog from frame 30
+    finally:
+        ag.close()
+    assert {r.set_name for r in res if r.state == "unknown"} == {"x-adapter"}
+    assert {r.set_name for r in res if r.state == "known"} == {"agnostic"}  # the classifier is never sure
+    assert any(r.state == "unknown" for r in res) and any(r.state == "known" for r in res)
