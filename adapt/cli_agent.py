@@ -210,6 +210,8 @@ def demo(
         f"mAP@0.5 on {res['hidden']}: before {m['before']:.3f} (fallback set 'agnostic'; classifier-routed "
         f"{m['before_adaptive']:.3f}) -> after {m['after']:.3f}" + _gain_text(m.get("gain_paired")),
         f"adaptation job: {job.get('status', 'none')}   bank: {', '.join(res['bank'])}",
+        f"on the road (detections logged while driving, unknown frames on '{res['unknown_set']}'): "
+        + ", ".join(f"{k} {v['map50']:.3f}" for k, v in res["on_road_map50"].items() if v["map50"] is not None),
         "seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in res["seconds"].items()),
     ])
     _emit(res, as_json, text)

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Callable
 
 from adapt.agent import Agent
+from adapt.drive_eval import drive_map50
 from adapt.experiment import Stages, adapted_model, agent_config, ensure_base, plan_world
 from adapt.sources import spec_source
 from detector.checkpoint import load_models
@@ -43,6 +44,7 @@ def run_demo(work: Path, plan_name: str = "demo", hidden: str = "night", labels:
         agent = Agent(models, agent_dir, cfg, adapt="inline", device=device, log=log)
         try:
             summary = agent.run(spec_source(plan.drive(hidden)), on_frame=on_frame)
+            on_road = drive_map50(agent.store.frames(), ds.class_names, seed=plan.seed)
         finally:
             agent.close()
     test = ds.indices({hidden}, "test")
@@ -64,4 +66,7 @@ def run_demo(work: Path, plan_name: str = "demo", hidden: str = "night", labels:
         "routing_after": after["routing"]["adaptive"], "test_frames": len(test),
         "job": job, "bank": summary["bank"], "drive": {k: summary[k] for k in ("frames", "flagged", "fps")},
         "candidates": summary["candidates"], "seconds": st.seconds, "work": str(work),
+        # what the car detected while driving (the hidden segment includes the job's training frames)
+        "on_road_map50": {k: v for k, v in on_road.items() if k in (hidden, "all")},
+        "unknown_set": cfg.unknown_set or cfg.fallback,
     }

@@ -22,20 +22,28 @@ def _dets(f: Frame) -> ImageDetections:
                            np.asarray(d.get("classes", []), np.int64).reshape(-1))
 
 
-def drive_map50(frames: Sequence[Frame], class_names: Sequence[str],
-                group: Callable[[Frame], str | None] = lambda f: f.true_scene,
-                n_boot: int = 200, seed: int = 0) -> dict[str, dict]:
-    """{group: {"frames", "map50", "ci95"}} plus "all", over the frames that carry ground truth
-    (a frame without labels is skipped). Known frames are logged without images, so without a
-    size: bbox AP does not read it, 0 stands in."""
+def drive_scorer(frames: Sequence[Frame], class_names: Sequence[str]) -> tuple[CocoScorer | None, list[Frame]]:
+    """A scorer over the frames that carry ground truth (a frame without labels is skipped), and
+    those frames in scorer order. Two drives over the same stream give the same rows, so their
+    bootstrap draws pair (``detector.coco.paired_interval``). Known frames are logged without
+    images, so without a size: bbox AP does not read it, 0 stands in."""
     rows = [f for f in frames if f.labels is not None]
     if not rows:
-        return {}
+        return None, []
     ids = list(range(1, len(rows) + 1))
     gts = [f.boxes_labels("labels") for f in rows]
     gt = ground_truth_dict(ids, [(f.width or 0, f.height or 0) for f in rows], [g[0] for g in gts], [g[1] for g in gts],
                            class_names)
-    scorer = CocoScorer(gt, results_list(ids, [_dets(f) for f in rows]))
+    return CocoScorer(gt, results_list(ids, [_dets(f) for f in rows])), rows
+
+
+def drive_map50(frames: Sequence[Frame], class_names: Sequence[str],
+                group: Callable[[Frame], str | None] = lambda f: f.true_scene,
+                n_boot: int = 200, seed: int = 0) -> dict[str, dict]:
+    """{group: {"frames", "map50", "ci95"}} plus "all", over the frames that carry ground truth."""
+    scorer, rows = drive_scorer(frames, class_names)
+    if scorer is None:
+        return {}
     groups: dict[str, list[int]] = {}
     for k, f in enumerate(rows):
         g = group(f)

@@ -18,6 +18,7 @@ import torch
 
 from adapt.agent import Agent
 from adapt.basefit import monitor_evidence
+from adapt.drive_eval import drive_map50
 from adapt.experiment import (Stages, adapted_model, agent_config, cached_json, ensure_base,
                               plan_world, write_json)
 from adapt.novelty import SCORES
@@ -26,6 +27,7 @@ from detector.checkpoint import file_sha256, load_models
 from detector.data import make_batch, prepare
 from detector.evaluate import evaluate, paired_gain, paired_verdict
 from detector.model import RGBXDetector, resolve_device
+from memory.store import Store
 from scenarios.errors import DataError
 from scenarios.loso import PROTOCOLS, LosoPlan
 
@@ -215,6 +217,8 @@ def run_hidden(plan: LosoPlan, ds, hidden: str, arms: list[str], out: Path, orac
             drive = cached_for(adir / "drive.json", key, lambda: drive_arm(plan, hidden, models, adir / "agent", arm,
                                                                            device, log))
         facts = drive_facts(plan, hidden, drive)
+        with Store.open(adir / "agent", create=False, readonly=True) as store:  # what the car detected on the road
+            on_road = drive_map50(store.frames(), ds.class_names, seed=plan.seed)
         done = [j for j in drive["jobs"] if j["status"] == "done"]
         new_sets = [s for s in drive["summary"]["bank"] if s not in base_sets]
         with st.stage(f"{hidden}/{arm}: evaluate the adapted agent"):
@@ -229,6 +233,7 @@ def run_hidden(plan: LosoPlan, ds, hidden: str, arms: list[str], out: Path, orac
                 return ev
             after = cached_for(adir / "eval_after.json", key, after_eval)
         entry["arms"][arm] = arm_entry(hidden, known, base_eval, after, oracle_eval, drive, facts, done, new_sets)
+        entry["arms"][arm]["drive_map50"] = on_road
     first = entry["arms"][arms[0]]
     b, o = entry["baseline"], entry["oracle"]
     for key in ("map50_hidden", "map50_all"):

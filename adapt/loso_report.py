@@ -115,6 +115,17 @@ def adaptation_table(results: dict) -> list[str]:
                    "old-scene classifier top-1 before -> after", "backward transfer (old-scene mAP)"], rows)
 
 
+def on_road_table(results: dict) -> list[str]:
+    rows = []
+    for h in results["hidden"]:
+        for arm, e in results["runs"][h]["arms"].items():
+            road = e.get("drive_map50") or {}
+            if road:
+                rows.append([h, arm] + [fmt((road.get(k) or {}).get("map50"), (road.get(k) or {}).get("ci95"))
+                                        + f" ({(road.get(k) or {}).get('frames', 0)} frames)" for k in (h, "all")])
+    return _table(["hidden", "labels", "hidden-scene drive frames", "all drive frames"], rows) if rows else []
+
+
 def pseudo_quality_table(results: dict) -> list[str]:
     """Pseudo-labels of the buffered frames scored against the drive's own ground truth, per
     score threshold: the evidence for the job's ``pseudo_threshold`` default."""
@@ -295,6 +306,12 @@ def write_report(results: dict, out: Path) -> list[Path]:
               "null when the denominator is <= 0 or the oracle's gap is inside its paired interval (nothing to recover).", ""]
     rows = [[h, a, fmt(results["runs"][h]["arms"][a]["recovery"])] for h in results["hidden"] for a in results["label_arms"]]
     lines += _table(["hidden", "labels", "recovery"], rows)
+    road = on_road_table(results)
+    if road:
+        lines += ["", "What the agent detected on the road (mAP@0.5 of the detections it logged while driving, "
+                  "against the drive's ground truth; the hidden segment's frames include those the job trained on, "
+                  f"so this is not a held-out figure; unknown frames used `{results['plan'].get('unknown_set') or 'the fallback'}`):",
+                  ""] + road
     pq = pseudo_quality_table(results)
     if pq:
         lines += ["", "Pseudo-labels of the buffered frames against the drive's ground truth (IoU 0.5, same class, "

@@ -44,6 +44,7 @@ class LosoPlan:
     min_span_s: float = 3.0
     job_epochs: int | None = None
     job_init_from: str = "nearest"  # where the new set starts (adapt.config.JobConfig.init_from)
+    unknown_set: str | None = "x-adapter"  # the set for frames the monitor calls unknown (AgentConfig.unknown_set)
     # novelty score of the agent's monitor (adapt.novelty.SCORES); the ranking of scores flips with
     # the backbone's quality (DESIGN.md section 8), so a plan names the one its evidence supports
     novelty_score: str = "mahalanobis"

@@ -30,8 +30,9 @@ def test_one_long_unknown_segment_opens_one_candidate_and_one_job(queued_agent):
     assert len(enters) == 1 and enters[0] in FOG, events
     assert len(exits) == 1 and exits[0] > FOG[-1], events  # left after the fog ended (m frames under)
     assert all(r.state == "known" for r in res[:FOG[0]])  # the first day segment never flags
-    # while unknown the fallback set detects, whatever the classifier says
-    assert all(r.set_name == "agnostic" for r in res if r.state == "unknown")
+    # while unknown the unknown-scene set (default x-adapter, the thermal path) detects, whatever
+    # the classifier says
+    assert all(r.set_name == "x-adapter" for r in res if r.state == "unknown")
     assert summary["flagged"] == sum(r.state == "unknown" for r in res) >= 30
     assert len(summary["candidates"]) == 1 and summary["candidates"][0]["status"] == "queued"
     assert [j["status"] for j in summary["jobs"]] == ["pending"]
