@@ -63,8 +63,10 @@ def main(argv: list[str] | None = None) -> None:
     except CLICK_ABORT:
         print("rgbx: aborted", file=sys.stderr)
         sys.exit(130)
-    except CLICK_ERROR as e:
-        e.show()
+    except CLICK_ERROR as e:  # a bad option or value: one line, like every other input error
+        ctx = getattr(e, "ctx", None)
+        hint = f" (see {ctx.command_path} --help)" if ctx is not None else ""
+        print(f"rgbx: error: {e.format_message()}{hint}", file=sys.stderr)
         sys.exit(e.exit_code)
     except USER_ERRORS as e:
         print(f"rgbx: error: {e}", file=sys.stderr)
