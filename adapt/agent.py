@@ -220,7 +220,8 @@ class Agent:
         times = np.asarray([it.time for it in items])
         split = find_conditions(feats, times, max_clusters=self.config.max_clusters, min_size=self.config.min_frames,
                                 seed=self.config.job.seed)
-        params = {"job": asdict(self.config.job), "fallback": self.config.fallback}
+        params = {"job": asdict(self.config.job), "fallback": self.config.fallback,
+                  "unknown_set": self.config.unknown_set}
         groups = [cand_id]
         if split.n_conditions > 1:
             # the store has no "split" status: the parent is closed and names its children

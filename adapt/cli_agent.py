@@ -271,7 +271,8 @@ def adapt_candidate(
         saved = store.meta_get("agent_config")
         cfg = AgentConfig.from_dict(saved) if saved else AgentConfig()
         job_cfg = JobConfig(**{**asdict(cfg.job), "labels": labels})
-        jid = store.enqueue(JOB_KIND, cand.id, {"job": asdict(job_cfg), "fallback": cfg.fallback})
+        jid = store.enqueue(JOB_KIND, cand.id, {"job": asdict(job_cfg), "fallback": cfg.fallback,
+                                                "unknown_set": cfg.unknown_set})
     res = {"job": jid, "candidate": candidate, "labels": labels, "status": "pending"}
     if run:
         from adapt.worker import work

@@ -68,6 +68,8 @@ class AdaptationJob:
         self.models_dir = Path(models_dir)
         self.cfg = JobConfig(**job.params.get("job", {}))
         self.fallback = job.params.get("fallback", model.config.fallback)
+        # the set the agent detects this scene with until the job lands (its frames are unknown)
+        self.unknown_set = job.params.get("unknown_set")
         self.name = f"new-{job.id}"
         self.dir = store.root / "jobs" / str(job.id)
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -304,17 +306,26 @@ class AdaptationJob:
             _, held = self.splits()
             new = evaluate_set_on_cache(self.model, self.name, held)
             fb = evaluate_set_on_cache(self.model, self.fallback, held)
+            # the new set must beat what the agent does for this scene without it: the fallback,
+            # and the unknown-scene set its frames were detected with while unknown
+            rivals = {"the fallback": fb}
+            unk = None
+            if self.unknown_set not in (None, self.fallback) and self.unknown_set in self.model.sets:
+                unk = evaluate_set_on_cache(self.model, self.unknown_set, held)
+                rivals[f"the unknown-scene set {self.unknown_set}"] = unk
             cls = _load(self.dir / "classifier.json")
             drop = cls["old_before"] - cls["old_after"]
-            reasons = []
-            if not new > fb + self.cfg.gate_margin:
-                reasons.append(f"held-out mAP@0.5 {new:.3f} does not beat the fallback's {fb:.3f}")
+            reasons = [f"held-out mAP@0.5 {new:.3f} does not beat {who}'s {v:.3f}"
+                       for who, v in rivals.items() if not new > v + self.cfg.gate_margin]
             if drop > self.cfg.gate_max_cls_drop:
                 reasons.append(f"old-scene classifier top-1 drops {drop:.3f} (> {self.cfg.gate_max_cls_drop})")
-            _dump(result, {"map50_new": new, "map50_fallback": fb, "cls_drop": drop, "accepted": not reasons,
-                           "reasons": reasons})
+            _dump(result, {"map50_new": new, "map50_fallback": fb, "map50_unknown_set": unk,
+                           "unknown_set": self.unknown_set if unk is not None else None, "cls_drop": drop,
+                           "accepted": not reasons, "reasons": reasons})
         g = _load(result)
-        self.log(f"gate: new {g['map50_new']:.3f} vs fallback {g['map50_fallback']:.3f}, classifier drop "
+        unk = g.get("map50_unknown_set")
+        self.log(f"gate: new {g['map50_new']:.3f} vs fallback {g['map50_fallback']:.3f}"
+                 + (f" and {g['unknown_set']} {unk:.3f}" if unk is not None else "") + ", classifier drop "
                  f"{g['cls_drop']:.3f} -> {'accepted' if g['accepted'] else 'rejected: ' + '; '.join(g['reasons'])}")
         out = {"gate": g}
         if not g["accepted"]:

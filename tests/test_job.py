@@ -86,9 +86,13 @@ def test_gate_rejects_and_logs_its_figures(agent_copy):
         job = st.job(jid)
         assert job.status == "rejected" and job.error is None
         g = job.metrics["gate"]
-        assert not g["accepted"] and len(g["reasons"]) == 2
-        assert "does not beat the fallback" in g["reasons"][0] and "classifier top-1 drops" in g["reasons"][1]
+        # the new set must beat both ways the agent detected this scene without it
+        assert not g["accepted"] and len(g["reasons"]) == 3, g["reasons"]
+        assert "does not beat the fallback" in g["reasons"][0]
+        assert "does not beat the unknown-scene set x-adapter" in g["reasons"][1]
+        assert "classifier top-1 drops" in g["reasons"][2]
         assert 0.0 <= g["map50_new"] <= 1.0 and 0.0 <= g["map50_fallback"] <= 1.0
+        assert g["unknown_set"] == "x-adapter" and 0.0 <= g["map50_unknown_set"] <= 1.0
         assert set(job.metrics["seconds"]) == set(STEPS[:-1])  # never reached register
         assert any(line.startswith("gate: new") and "rejected" in line for _, line in st.job_logs(jid))
         assert st.bank() == [] and st.bank_version() == 0 and bank_files(st) == []
