@@ -54,7 +54,7 @@ class AgentConfig:
     fallback: str = "agnostic"  # the set used while a frame is unknown or the classifier unsure
     # The set for frames the monitor calls unknown. "x-adapter" (the fusion block trained with the
     # RGB input zeroed, in every base stack) keeps an RGB branch that may never have seen the scene
-    # out of the detections: on the road it lifted unseen night by +0.045 and unseen fog by +0.106
+    # out of the detections: on the road it lifted unseen night by +0.045 and unseen fog by +0.118
     # mAP@0.5 over the fused fallback (docs/results/unknown-set.md). None = the fallback.
     unknown_set: str | None = "x-adapter"
     min_confidence: float = 0.8  # route to a scene's set only this confident (misrouting is costly)
