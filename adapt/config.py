@@ -25,7 +25,7 @@ class JobConfig:
     pseudo_stable: bool = True  # keep a pseudo box only if a same-class box overlaps in a neighbour frame
     pseudo_iou: float = 0.5
     holdout_fraction: float = 0.25  # last part of the candidate in time: early stopping + gate
-    # the new set must beat the held-out mAP@0.5 of the fallback and of the unknown-scene set by more
+    # the new set must beat the held-out mAP@0.5 of the fallback and of the unknown-scene set by more than:
     gate_margin: float = 0.0
     gate_max_cls_drop: float = 0.02  # old-scene classifier top-1 may drop at most this much
     epochs: int | None = None  # None: the preset's fusion_train.max_epochs
