@@ -1,5 +1,5 @@
 """`rgbx demo --plan tiny`, the README's first command at smoke size, through adapt.cli.main:
-from an empty folder it trains, drives into the unseen night, adapts once and reports; a second
+from an empty folder it trains, drives into the unseen night, runs one job to its gate, reports; a second
 run in the same folder reuses the base stack and prints the same figures (seeded end to end);
 bad options end in one error line and write nothing."""
 from __future__ import annotations
@@ -21,13 +21,16 @@ def threads():
     torch.set_num_threads(old)
 
 
-def test_demo_from_an_empty_folder_adapts_once_and_repeats_itself(tmp_path, capsys, threads):
+def test_demo_from_an_empty_folder_runs_one_job_and_repeats_itself(tmp_path, capsys, threads):
     work = tmp_path / "work"
     code, out, err = run_cli(capsys, "demo", "--plan", "tiny", "--work", work, "--json", "--device", "cpu")
     assert code == 0, err[-2000:]
     res = json.loads(out.strip().splitlines()[-1])
     assert res["hidden"] == "night" and res["plan"] == "tiny" and res["test_frames"] > 0
-    assert res["job"]["status"] == "done" and res["job"]["scene"] in res["bank"]
+    # one job ran to its gate; at tiny size (mAP below 0.1) whether its set beats the fallback
+    # and x-adapter is noise, so either verdict is fine as long as the bank agrees with it
+    assert res["job"]["status"] in ("done", "rejected")
+    assert (res["job"]["scene"] in res["bank"]) == (res["job"]["status"] == "done")
     assert res["bank"][:2] == ["agnostic", "x-adapter"] and "night" not in res["bank"]
     assert sum(res["routing_after"]["night"].values()) == res["test_frames"]
     assert res["unknown_set"] == "x-adapter" and res["on_road_map50"]["night"]["frames"] > 0
