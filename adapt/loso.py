@@ -150,6 +150,13 @@ def drive_arm(plan: LosoPlan, hidden: str, models: Path, agent_dir: Path, labels
     return {"summary": summary, "trace": trace, "jobs": jobs, "config": cfg.to_dict()}
 
 
+def _on_road(agent_dir: Path, ds, seed: int) -> dict:
+    """mAP@0.5 of the detections the agent logged while driving, per true scene (seconds of
+    bootstrap: cached beside the drive)."""
+    with Store.open(agent_dir, create=False, readonly=True) as store:
+        return drive_map50(store.frames(), ds.class_names, seed=seed)
+
+
 def drive_facts(plan: LosoPlan, hidden: str, drive: dict) -> dict:
     """What the drive did, per segment: frames flagged, candidates opened."""
     tr, segs = drive["trace"], segments_of(plan, hidden)
@@ -217,8 +224,8 @@ def run_hidden(plan: LosoPlan, ds, hidden: str, arms: list[str], out: Path, orac
             drive = cached_for(adir / "drive.json", key, lambda: drive_arm(plan, hidden, models, adir / "agent", arm,
                                                                            device, log))
         facts = drive_facts(plan, hidden, drive)
-        with Store.open(adir / "agent", create=False, readonly=True) as store:  # what the car detected on the road
-            on_road = drive_map50(store.frames(), ds.class_names, seed=plan.seed)
+        with st.stage(f"{hidden}/{arm}: score what the agent detected on the road"):
+            on_road = cached_for(adir / "on_road.json", key, lambda: {"map50": _on_road(adir / "agent", ds, plan.seed)})
         done = [j for j in drive["jobs"] if j["status"] == "done"]
         new_sets = [s for s in drive["summary"]["bank"] if s not in base_sets]
         with st.stage(f"{hidden}/{arm}: evaluate the adapted agent"):
@@ -233,7 +240,7 @@ def run_hidden(plan: LosoPlan, ds, hidden: str, arms: list[str], out: Path, orac
                 return ev
             after = cached_for(adir / "eval_after.json", key, after_eval)
         entry["arms"][arm] = arm_entry(hidden, known, base_eval, after, oracle_eval, drive, facts, done, new_sets)
-        entry["arms"][arm]["drive_map50"] = on_road
+        entry["arms"][arm]["drive_map50"] = on_road["map50"]
     first = entry["arms"][arms[0]]
     b, o = entry["baseline"], entry["oracle"]
     for key in ("map50_hidden", "map50_all"):
