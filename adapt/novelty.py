@@ -211,8 +211,6 @@ class _FeatureScore(NoveltyScore):
             return x
         if fit:
             self.zmean_, self.zstd_ = z.mean(axis=0), np.maximum(z.std(axis=0), 1e-6)
-        elif not hasattr(self, "zmean_"):
-            self._require_fitted()
         return np.concatenate([x, (z - self.zmean_) / self.zstd_], axis=1)
 
 

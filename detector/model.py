@@ -213,7 +213,7 @@ class RGBXDetector(nn.Module):
         if not 0 <= config.style_maps <= len(chans):
             raise ModelError(f"style_maps must be in 0..{len(chans)} (the RGB backbone has {len(chans)} maps), "
                              f"got {config.style_maps}")
-        width = chans[-1] + 2 * sum(chans[: config.style_maps]) + (IMAGE_STATS if config.image_stats else 0)
+        width = self._style_stop() + (IMAGE_STATS if config.image_stats else 0)
         self.classifier = SceneClassifier(width, list(scenes or []))
         self.anchors = Anchors.from_config(self.x.config)
         self.register_buffer("rgb_mean", torch.tensor(RGB_MEAN).view(1, 3, 1, 1), persistent=False)
@@ -338,12 +338,16 @@ class RGBXDetector(nn.Module):
             parts.append(image_statistics(rgb * self.rgb_std + self.rgb_mean).to(parts[0].dtype))
         return torch.cat(parts, 1)
 
+    def _style_stop(self) -> int:
+        """End of the style statistics in the pooled vector: last map's channels + mean and std
+        of each of the first ``style_maps`` maps."""
+        chans = self.rgb.backbone.feature_info.channels()
+        return chans[-1] + 2 * sum(chans[: self.config.style_maps])
+
     @property
     def style_columns(self) -> tuple[int, int] | None:
         """[start, stop) of the style statistics in the pooled vector (None without them)."""
-        chans = self.rgb.backbone.feature_info.channels()
-        start = chans[-1]
-        stop = start + 2 * sum(chans[: self.config.style_maps])
+        start, stop = self.rgb.backbone.feature_info.channels()[-1], self._style_stop()
         return (start, stop) if stop > start else None
 
     @property
