@@ -119,6 +119,18 @@ def set_status(conn: sqlite3.Connection, cand_id: int, status: str,
                      "WHERE id = ?", [status, closed, json.dumps(info), int(cand_id)])
 
 
+def reopen(conn: sqlite3.Connection, cand_id: int, info: dict) -> Candidate:
+    """Buffer into a candidate again (its scene is back as unknown frames); ``info`` is merged
+    into its own, with ``seen_at_reopen`` (what it had seen before). Only an adapted candidate
+    reopens: a queued one is a job's input, a discarded one backs no scene."""
+    c = get(conn, cand_id)
+    if c.status != "adapted":
+        raise StoreError(f"candidate {cand_id} is {c.status}: only an adapted one reopens")
+    conn.execute("UPDATE candidates SET status = 'open', closed = NULL, info = ? WHERE id = ?",
+                 [json.dumps({**c.info, **info, "seen_at_reopen": c.seen}), c.id])
+    return get(conn, cand_id)
+
+
 def all_(conn: sqlite3.Connection, status: str | None = None) -> list[Candidate]:
     if status is None:
         rows = conn.execute(f"SELECT {_COLS} FROM candidates ORDER BY id").fetchall()

@@ -544,6 +544,11 @@ class Store:
         with self._write("close candidate") as c:
             _cand.set_status(c, cand_id, status, info)
 
+    def candidate_reopen(self, cand_id: int, info: dict | None = None) -> Candidate:
+        """Buffer into an adapted candidate again; ``info`` is merged into its own."""
+        with self._write("reopen candidate") as c:
+            return _cand.reopen(c, cand_id, info or {})
+
     def candidate(self, cand_id: int) -> Candidate:
         return self._read(lambda c: _cand.get(c, cand_id))
 

@@ -113,6 +113,23 @@ def test_candidate_buffer_capacity_and_span(store):
     assert store.candidates("closed")[0].info == {"scene": "fog?"}
 
 
+def test_only_an_adapted_candidate_reopens_and_it_remembers_what_it_had_seen(store):
+    cid = store.candidate_open(0.0, info={"job": 1})
+    fids = [log(store, i, flagged=True, images=False) for i in range(3)]
+    store.candidate_add(cid, fids[0], 0.0)
+    store.candidate_add(cid, fids[1], 1.0)
+    with pytest.raises(StoreError, match="only an adapted one reopens"):
+        store.candidate_reopen(cid)  # still open
+    store.candidate_close(cid, "adapted", {"job": 1, "set": "new-1"})
+    c = store.candidate_reopen(cid, {"refine": "new-1"})
+    assert c.status == "open" and c.closed is None
+    assert c.info == {"job": 1, "set": "new-1", "refine": "new-1", "seen_at_reopen": 2}
+    assert store.candidate_add(cid, fids[2], 2.0) and store.candidate(cid).seen == 3
+    store.candidate_close(cid, "discarded")
+    with pytest.raises(StoreError, match="is discarded"):
+        store.candidate_reopen(cid)
+
+
 def test_job_state_machine(store):
     a = store.enqueue("adapt", None, {"lr": 0.01})
     b = store.enqueue("adapt", None, {})
