@@ -7,7 +7,7 @@ import copy
 import os
 import socket
 import time as _time
-from collections import deque
+from collections import Counter, deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -15,7 +15,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from adapt.bankfiles import BankSync
+from adapt.bankfiles import SET_KIND, BankSync
 from adapt.basefit import load_base_monitor
 from adapt.conditions import find_conditions
 from adapt.config import ADAPT_MODES, AgentConfig
@@ -48,6 +48,11 @@ class FrameResult:
     detections: int
     candidate: int | None
     jobs: list[int] = field(default_factory=list)
+
+
+def _fresh(c) -> int:
+    """Frames buffered since the candidate (re)opened: a reopened one already holds its scene's."""
+    return c.seen - int(c.info["seen_at_reopen"]) if c.info.get("refine") else c.count
 
 
 def owner_name() -> str:
@@ -167,7 +172,7 @@ class Agent:
             labels=labels, true_scene=s.scene)
         if not unknown and not st.over and scene is not None and conf >= self.config.min_confidence:
             self.store.reservoir_offer(scene, fid, pooled)
-        self.recent.append((st.index, fid, t, pooled, keep_images))
+        self.recent.append((st.index, fid, t, pooled, keep_images, scene))
         jobs = self._buffer(st, fid, t, pooled)
         return FrameResult(fid, s.frame_index, t, scene, conf, st.raw, st.smoothed, st.state, st.event, set_name,
                            len(det), self.candidate, jobs)
@@ -178,23 +183,31 @@ class Agent:
         if st.event == "enter":
             onset = st.onset if st.onset is not None else st.index
             first = [r for r in self.recent if r[0] >= onset and r[4]]
-            self.candidate = self.store.candidate_open(first[0][2] if first else t)
+            # who the classifier says the stretch is: its first frames and the few before its onset
+            target = self._refine_target([r[5] for r in self.recent]) if self.config.refine else None
+            if target is not None:
+                self.candidate, scene = target
+                self.store.candidate_reopen(self.candidate, {"refine": scene})
+                self.log(f"frame {st.index}: unknown frames the classifier calls {scene}; candidate "
+                         f"{self.candidate}, which made it, reopened to refine it")
+            else:
+                self.candidate = self.store.candidate_open(first[0][2] if first else t)
+                self.log(f"frame {st.index}: entered an unknown scene; candidate {self.candidate} opened")
             self.candidate_queued = False
-            self.log(f"frame {st.index}: entered an unknown scene; candidate {self.candidate} opened")
-            for _, f, tt, p, _ in first:
+            for _, f, tt, p, _, _ in first:
                 self.store.candidate_add(self.candidate, f, tt, p)
         elif st.state == "unknown" and self.candidate is not None and not self.candidate_queued:
             self.store.candidate_add(self.candidate, fid, t, pooled)
         if self.candidate is not None and not self.candidate_queued:
             c = self.store.candidate(self.candidate)
-            full = c.count >= self.config.trigger_frames and c.span >= self.config.min_span_s
+            fresh = _fresh(c)
+            full = fresh >= self.config.trigger_frames and c.span >= self.config.min_span_s
             ended = st.event == "exit"
-            if full or (ended and c.count >= self.config.min_frames and c.span >= self.config.min_span_s):
+            if full or (ended and fresh >= self.config.min_frames and c.span >= self.config.min_span_s):
                 self.candidate_queued = True  # before an inline job's reload looks at it
                 jobs = self._enqueue(self.candidate)
             elif ended:
-                self.store.candidate_close(self.candidate, "discarded", {"reason": f"only {c.count} frames"})
-                self.log(f"frame {st.index}: left the unknown scene; candidate {self.candidate} discarded ({c.count} frames)")
+                self._too_few(c, f"frame {st.index}: left the unknown scene")
         if st.event == "exit":
             self.candidate, self.candidate_queued = None, False
         return jobs
@@ -207,23 +220,51 @@ class Agent:
         if cand is None or queued:
             return []
         c = self.store.candidate(cand)
-        if c.count >= self.config.min_frames and c.span >= self.config.min_span_s:
+        if _fresh(c) >= self.config.min_frames and c.span >= self.config.min_span_s:
             return self._enqueue(cand)
-        self.store.candidate_close(cand, "discarded", {"reason": f"stream ended with only {c.count} frames"})
-        self.log(f"stream ended; candidate {cand} discarded ({c.count} frames)")
+        self._too_few(c, "stream ended")
         return []
+
+    def _too_few(self, c, when: str) -> None:
+        """A stretch ended with too few frames: a new candidate is discarded, a reopened one goes
+        back to backing its scene (its new frames stay, for the next refinement)."""
+        if c.info.get("refine"):
+            info = {k: v for k, v in c.info.items() if k not in ("refine", "seen_at_reopen")}
+            self.store.candidate_close(c.id, "adapted", info)
+            self.log(f"{when}; candidate {c.id} back to adapted ({_fresh(c)} new frames, too few to refine)")
+        else:
+            self.store.candidate_close(c.id, "discarded", {"reason": f"only {c.count} frames"})
+            self.log(f"{when}; candidate {c.id} discarded ({c.count} frames)")
+
+    def _refine_target(self, predicted: list[str | None]) -> tuple[int, str] | None:
+        """(candidate, scene) when most of ``predicted`` (the scenes the classifier gave the frames
+        around an unknown stretch's onset) is a scene a job made from that (adapted) candidate."""
+        votes = Counter(p for p in predicted if p is not None).most_common(1)
+        if not votes or 2 * votes[0][1] <= len(predicted):
+            return None
+        scene = votes[0][0]
+        for e in self.store.active_sets(SET_KIND):
+            cand = e.metrics.get("candidate")
+            if e.name == scene and cand is not None and self.store.candidate(cand).status == "adapted":
+                return int(cand), scene
+        return None
 
     def _enqueue(self, cand_id: int) -> list[int]:
         """Close the candidate and enqueue one job per condition it holds (GMM split)."""
         items = self.store.candidate_frames(cand_id)
-        feats = np.stack([it.features for it in items]).astype(np.float32)
-        times = np.asarray([it.time for it in items])
-        split = find_conditions(feats, times, max_clusters=self.config.max_clusters, min_size=self.config.min_frames,
-                                seed=self.config.job.seed)
+        refine = self.store.candidate(cand_id).info.get("refine")
         params = {"job": asdict(self.config.job), "fallback": self.config.fallback,
                   "unknown_set": self.config.unknown_set}
+        split = None
+        if refine:  # one scene by construction: its next version trains on the whole buffer
+            params["refine"] = refine
+        else:
+            feats = np.stack([it.features for it in items]).astype(np.float32)
+            times = np.asarray([it.time for it in items])
+            split = find_conditions(feats, times, max_clusters=self.config.max_clusters,
+                                    min_size=self.config.min_frames, seed=self.config.job.seed)
         groups = [cand_id]
-        if split.n_conditions > 1:
+        if split is not None and split.n_conditions > 1:
             # the store has no "split" status: the parent is closed and names its children
             self.store.candidate_close(cand_id, "closed", {"split": split.n_conditions, "reason": split.reason})
             groups = []
@@ -246,7 +287,8 @@ class Agent:
             self.store.candidate_close(cid, "queued")
             jid = self.store.enqueue(JOB_KIND, cid, params)
             jobs.append(jid)
-            self.log(f"candidate {cid}: {self.store.candidate(cid).count} frames buffered; adaptation job {jid} queued")
+            self.log(f"candidate {cid}: {self.store.candidate(cid).count} frames buffered; adaptation job {jid} queued"
+                     + (f" (refines {refine})" if refine else ""))
         if self.adapt == "inline":
             for jid in jobs:
                 self.run_job_inline(jid)

@@ -28,6 +28,9 @@ class JobConfig:
     # the new set must beat the held-out mAP@0.5 of the fallback and of the unknown-scene set by more than:
     gate_margin: float = 0.0
     gate_max_cls_drop: float = 0.02  # old-scene classifier top-1 may drop at most this much
+    # When the unknown-scene set beats the trained set and the fallback on the held-out tail, the
+    # scene keeps it: a copy becomes the new set (the scene turns known, with the better detector).
+    adopt_unknown_set: bool = True
     epochs: int | None = None  # None: the preset's fusion_train.max_epochs
     # the new set starts as a copy of: "nearest" (the known set the classifier picked most often
     # for the buffered frames), "fallback" (the agent's fallback set), or a set name
@@ -63,6 +66,10 @@ class AgentConfig:
     min_frames: int = 60  # a candidate that ends (scene left) with at least this many still adapts
     min_span_s: float = 3.0  # buffered frames must span this much stream time
     max_clusters: int = 3  # a buffer holding several new conditions is split (scikit-learn GMM)
+    # Unknown frames that the classifier calls a scene a job made are more of that scene (its job
+    # saw only the frames buffered up to the trigger): they reopen its candidate, and a job on
+    # the grown buffer trains the scene's next version instead of another new scene.
+    refine: bool = True
     job: JobConfig = field(default_factory=JobConfig)
 
     def to_dict(self) -> dict:

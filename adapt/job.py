@@ -70,7 +70,11 @@ class AdaptationJob:
         self.fallback = job.params.get("fallback", model.config.fallback)
         # the set the agent detects this scene with until the job lands (its frames are unknown)
         self.unknown_set = job.params.get("unknown_set")
-        self.name = f"new-{job.id}"
+        # a refinement trains the next version of a scene a job made (its candidate, reopened);
+        # its working set must not overwrite the bank's current one until the gate has compared them
+        self.refine = job.params.get("refine")
+        self.name = self.refine or f"new-{job.id}"  # the scene: classifier class and bank entry name
+        self.set_name = f"{self.refine}-r{job.id}" if self.refine else self.name  # in the job's model
         self.dir = store.root / "jobs" / str(job.id)
         self.dir.mkdir(parents=True, exist_ok=True)
         self._log = log or (lambda line: None)
@@ -179,6 +183,8 @@ class AdaptationJob:
 
     # ---- 3. train -----------------------------------------------------------------------------
     def init_from(self) -> str:
+        if self.refine:
+            return self.refine
         how = self.cfg.init_from
         if how == "fallback":
             return self.fallback
@@ -200,14 +206,14 @@ class AdaptationJob:
             if self.cfg.epochs is not None:
                 cfg.max_epochs = self.cfg.epochs
             cfg.seed = self.cfg.seed
-            self.log(f"train: set {self.name} from {init} on {len(train)} frames, {len(held)} held out")
-            m = train_fusion_set(self.model, self.name, train, held, init_from=init, cfg=cfg,
+            self.log(f"train: set {self.set_name} from {init} on {len(train)} frames, {len(held)} held out")
+            m = train_fusion_set(self.model, self.set_name, train, held, init_from=init, cfg=cfg,
                                  progress=self.heartbeat)
-            save_set(self.model, self.name, path, {"scene": self.name, "parent": init, "job": self.job.id})
+            save_set(self.model, self.set_name, path, {"scene": self.name, "parent": init, "job": self.job.id})
             _dump(result, {"init_from": init, "best_map50": m.get("best_map50"), "epochs": m.get("epochs"),
                            "train_frames": len(train), "held_frames": len(held)})
-        elif self.name not in self.model.sets:
-            add_set_file(self.model, path, name=self.name)
+        elif self.set_name not in self.model.sets:
+            add_set_file(self.model, path, name=self.set_name)
         r = _load(result)
         return {"init_from": r["init_from"], "train_frames": r["train_frames"], "held_frames": r["held_frames"],
                 "epochs": r["epochs"]}
@@ -253,7 +259,7 @@ class AdaptationJob:
             tp, ts, vp, vs = self.replay()
             old_val = [self.model.scenes.index(s) for s in vs]
             before = classifier_top1(self.model, vp, np.asarray(old_val))
-            parent_scenes = [s for s in self.model.scenes if s != self.name]
+            parent_scenes = [s for s in self.model.scenes if s != self.name or self.refine]
             if self.name not in self.model.scenes:
                 self.model.grow_classifier(self.name)
             x = np.concatenate([tp, train.pooled().astype(np.float32)])
@@ -304,33 +310,62 @@ class AdaptationJob:
         result = self.dir / "gate.json"
         if not result.exists():
             _, held = self.splits()
-            new = evaluate_set_on_cache(self.model, self.name, held)
+            new = evaluate_set_on_cache(self.model, self.set_name, held)
             fb = evaluate_set_on_cache(self.model, self.fallback, held)
             # the new set must beat what the agent does for this scene without it: the fallback,
-            # and the unknown-scene set its frames were detected with while unknown
+            # the unknown-scene set its frames were detected with while unknown, and for a
+            # refinement the scene's current version
             rivals = {"the fallback": fb}
-            unk = None
+            unk = cur = None
             if self.unknown_set not in (None, self.fallback) and self.unknown_set in self.model.sets:
                 unk = evaluate_set_on_cache(self.model, self.unknown_set, held)
                 rivals[f"the unknown-scene set {self.unknown_set}"] = unk
+            if self.refine:
+                cur = evaluate_set_on_cache(self.model, self.refine, held)
+                rivals[f"the current {self.refine}"] = cur
+            # a trained set that loses to the unknown-scene set need not cost the scene its entry:
+            # if that set also beats the other rivals, a copy of it is the better set for this scene
+            adopt = (self.cfg.adopt_unknown_set and unk is not None and unk > new
+                     and all(unk > v + self.cfg.gate_margin for v in (fb, cur) if v is not None))
             cls = _load(self.dir / "classifier.json")
             drop = cls["old_before"] - cls["old_after"]
-            reasons = [f"held-out mAP@0.5 {new:.3f} does not beat {who}'s {v:.3f}"
-                       for who, v in rivals.items() if not new > v + self.cfg.gate_margin]
+            reasons = [] if adopt else [f"held-out mAP@0.5 {new:.3f} does not beat {who}'s {v:.3f}"
+                                        for who, v in rivals.items() if not new > v + self.cfg.gate_margin]
             if drop > self.cfg.gate_max_cls_drop:
                 reasons.append(f"old-scene classifier top-1 drops {drop:.3f} (> {self.cfg.gate_max_cls_drop})")
-            _dump(result, {"map50_new": new, "map50_fallback": fb, "map50_unknown_set": unk,
+            # written before the copy replaces the trained weights, so a resumed job copies again
+            _dump(result, {"map50_new": new, "map50_fallback": fb, "map50_unknown_set": unk, "map50_current": cur,
                            "unknown_set": self.unknown_set if unk is not None else None, "cls_drop": drop,
+                           "adopted": self.unknown_set if adopt else "trained",
+                           "map50_adopted": unk if adopt else new,
                            "accepted": not reasons, "reasons": reasons})
         g = _load(result)
         unk = g.get("map50_unknown_set")
+        adopted = g.get("adopted", "trained")
+        cur = g.get("map50_current")
         self.log(f"gate: new {g['map50_new']:.3f} vs fallback {g['map50_fallback']:.3f}"
-                 + (f" and {g['unknown_set']} {unk:.3f}" if unk is not None else "") + ", classifier drop "
-                 f"{g['cls_drop']:.3f} -> {'accepted' if g['accepted'] else 'rejected: ' + '; '.join(g['reasons'])}")
+                 + (f" and {g['unknown_set']} {unk:.3f}" if unk is not None else "")
+                 + (f" and the current {self.refine} {cur:.3f}" if cur is not None else "") + ", classifier drop "
+                 f"{g['cls_drop']:.3f} -> {'accepted' if g['accepted'] else 'rejected: ' + '; '.join(g['reasons'])}"
+                 + (f" (keeps a copy of {adopted})" if g["accepted"] and adopted != "trained" else ""))
         out = {"gate": g}
         if not g["accepted"]:
             raise JobRejected(out)
+        if adopted != "trained":
+            self._adopt(adopted)
         return out
+
+    def _adopt(self, source: str) -> None:
+        """Replace the trained weights in the job folder by a copy of bank set ``source`` (once:
+        a resumed job finds the copy already there)."""
+        path = self.dir / "set.safetensors"
+        meta = path.with_suffix(".json")
+        if meta.is_file() and _load(meta).get("meta", {}).get("copied_from") == source:
+            return
+        self.model.remove_set(self.set_name)
+        self.model.add_set(self.set_name, init_from=source)
+        save_set(self.model, self.set_name, path, {"scene": self.name, "parent": source, "job": self.job.id,
+                                                    "copied_from": source})
 
     # ---- 7. register --------------------------------------------------------------------------
     def step_register(self) -> dict:
@@ -356,10 +391,12 @@ class AdaptationJob:
                     f"the bank's classifier changed while this job ran (now {now}, grown from "
                     f"{cls['parent_scenes']}): registering would drop a scene; regrow from the new one")
 
+        adopted = g.get("adopted", "trained")  # gate.json of jobs gated before adoption existed
         entry = self.store.register_set(
-            self.name, dest / "set.safetensors", parent=train["init_from"], kind=SET_KIND, scene=self.name,
-            job_id=self.job.id, owner=self.owner, precondition=grown_from_current,
-            metrics={"trained_as": self.name, "classifier_scenes": cls["scenes"], "map50_held": g["map50_new"], "map50_fallback_held": g["map50_fallback"],
+            self.name, dest / "set.safetensors", parent=train["init_from"] if adopted == "trained" else adopted,
+            kind=SET_KIND, scene=self.name, job_id=self.job.id, owner=self.owner, precondition=grown_from_current,
+            metrics={"trained_as": self.name, "classifier_scenes": cls["scenes"], "adopted": adopted,
+                     "map50_held": g.get("map50_adopted", g["map50_new"]), "map50_fallback_held": g["map50_fallback"],
                      "cls_drop": g["cls_drop"], "candidate": self.job.candidate_id,
                      "classifier_file": rel(dest / "classifier.safetensors"),
                      "classifier_sha256": file_sha256(dest / "classifier.safetensors"),
@@ -384,7 +421,9 @@ def run_claimed(store: Store, job: Job, owner: str, model: RGBXDetector, models_
     except JobRejected as r:
         metrics = {"scene": runner.name, "seconds": runner.seconds, **r.args[0]}
         store.finish(job.id, "rejected", metrics, owner=owner)
-        runner.log("rejected")
+        if runner.refine and job.candidate_id is not None:  # the buffer still backs the current version
+            store.candidate_close(job.candidate_id, "adapted", {"set": runner.name, "refine_rejected": job.id})
+        runner.log("rejected" + (f": {runner.refine} keeps its current version" if runner.refine else ""))
         return "rejected"
     except Exception as e:  # noqa: BLE001 - any failure must end the job, visibly, and leave the bank alone
         msg = f"{type(e).__name__}: {e}"

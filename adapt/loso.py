@@ -158,19 +158,25 @@ def _on_road(agent_dir: Path, ds, seed: int) -> dict:
 
 
 def drive_facts(plan: LosoPlan, hidden: str, drive: dict) -> dict:
-    """What the drive did, per segment: frames flagged, candidates opened."""
+    """What the drive did, per segment: frames flagged, candidates opened (an unknown stretch
+    that reopened the candidate of a scene a job made counts as reopened, not opened)."""
     tr, segs = drive["trace"], segments_of(plan, hidden)
-    opened = [i for i, e in zip(tr["index"], tr["event"]) if e == "enter"]
+    opened, reopened, had = [], [], set()
+    for i, e, c in zip(tr["index"], tr["event"], tr["candidate"]):
+        if e == "enter":
+            (reopened if c is not None and c in had else opened).append(i)
+        had.add(c)
     per_seg = []
     for s in segs:
         idx = [k for k, i in enumerate(tr["index"]) if s["start"] <= i < s["end"]]
         per_seg.append({**s, "flagged": round(float(np.mean([tr["state"][k] == "unknown" for k in idx])), 4)
-                        if idx else None, "opened": sum(s["start"] <= i < s["end"] for i in opened)})
+                        if idx else None, "opened": sum(s["start"] <= i < s["end"] for i in opened),
+                        "reopened": sum(s["start"] <= i < s["end"] for i in reopened)})
     hid = [s for s in per_seg if s["hidden"]]
     jobs = drive["jobs"]
     queued = {j["candidate"] for j in jobs}
     cands = drive["summary"]["candidates"]
-    return {"segments": per_seg, "candidates_opened": len(opened),
+    return {"segments": per_seg, "candidates_opened": len(opened), "candidates_reopened": len(reopened),
             "candidates_hidden": sum(s["opened"] for s in hid),
             "candidates_known": sum(s["opened"] for s in per_seg if not s["hidden"]),
             "frames_buffered": sum(c["count"] for c in cands if c["id"] in queued),
@@ -270,6 +276,8 @@ def arm_entry(hidden: str, known: list[str], base_eval: dict, after: dict, oracl
     deltas = [per_scene_after[s] - per_scene_before[s] for s in known
               if per_scene_after.get(s) is not None and per_scene_before.get(s) is not None]
     seconds = m.get("seconds") or {}
+    # every job's time (a refinement's too, and a rejected one's: it was spent adapting)
+    spent = [v for j in drive["jobs"] for v in ((j.get("metrics") or {}).get("seconds") or {}).values()]
     oracle_gap = paired_gain(oracle_eval, "adaptive", base_eval, "agnostic", hidden)
     nothing_to_recover = paired_verdict(oracle_gap) in ("tie", "lower")  # RECOVERY_NULL
     return {
@@ -288,12 +296,13 @@ def arm_entry(hidden: str, known: list[str], base_eval: dict, after: dict, oracl
         "new_sets": new_sets, "bank": drive["summary"]["bank"],
         "job_status": job["status"] if job else None, "jobs": [{k: j[k] for k in ("id", "status", "error")}
                                                               for j in drive["jobs"]],
-        "gate": m.get("gate"), "adapt_seconds": round(float(sum(seconds.values())), 2) if seconds else None,
+        "gate": m.get("gate"), "adapt_seconds": round(float(sum(spent)), 2) if spent else None,
         "adapt_seconds_split": seconds,
         "labels": {"source": m.get("labels"), "frames": m.get("frames_labelled"), "boxes": m.get("boxes"),
                    "pseudo_quality": m.get("pseudo_quality")},
         "frames_buffered": facts["frames_buffered"], "candidates_hidden": facts["candidates_hidden"],
         "candidates_known": facts["candidates_known"], "candidates_opened": facts["candidates_opened"],
+        "candidates_reopened": facts["candidates_reopened"],
         "drive": facts,
         "forgetting": {"before": per_scene_before, "after": per_scene_after,
                        "ci95_before": base_eval["ci95_map50"]["adaptive"],

@@ -357,3 +357,32 @@ def test_unknown_frames_take_the_unknown_set_and_unsure_known_frames_the_fallbac
     assert {r.set_name for r in res if r.state == "unknown"} == {"x-adapter"}
     assert {r.set_name for r in res if r.state == "known"} == {"agnostic"}  # the classifier is never sure
     assert any(r.state == "unknown" for r in res) and any(r.state == "known" for r in res)
+
+
+def test_unknown_frames_of_an_adapted_scene_refine_it_instead_of_opening_a_candidate(agent_world, drive_frames,
+                                                                                     tmp_path, monkeypatch):
+    """After the first job made new-1 mid-fog, the rest of the fog is flagged again (forced here):
+    the classifier calls it new-1, so new-1's candidate reopens and its refinement trains new-1@2."""
+    from adapt.novelty import NoveltyMonitor
+
+    cfg = agent_config()
+    cfg.trigger_frames, cfg.min_frames = 12, 8
+    ag = Agent(agent_world.models, tmp_path / "agent", cfg, adapt="inline", device="cpu")
+    try:
+        fog = iter(drive_frames[25:FOG[-1] + 1])
+        for s in fog:
+            if ag.step(s).jobs:
+                break
+        assert [j.status for j in ag.store.jobs()] == ["done"] and "new-1" in ag.model.scenes
+        real = NoveltyMonitor.score
+        monkeypatch.setattr(NoveltyMonitor, "score", lambda self, **kw: real(self, **kw) + 1e9)
+        rest = [ag.step(s) for s in fog]
+        assert sum(r.scene == "new-1" for r in rest[:4]) >= 3, [r.scene for r in rest]
+        (cand,) = ag.store.candidates()  # reopened, not a second one
+        jobs = ag.store.jobs()
+        assert [j.status for j in jobs] == ["done", "done"], [j.error for j in jobs]
+        assert jobs[1].params["refine"] == "new-1" and jobs[1].candidate_id == cand.id
+        assert [e.ref for e in ag.store.active_sets()] == ["new-1@2"]
+        assert list(ag.model.scenes) == ["day", "night", "new-1"] and cand.status == "adapted"
+    finally:
+        ag.close()

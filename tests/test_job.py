@@ -99,6 +99,93 @@ def test_gate_rejects_and_logs_its_figures(agent_copy):
         assert st.candidate(job.candidate_id).status == "queued"
 
 
+def test_gate_keeps_a_copy_of_the_unknown_set_when_it_wins(agent_copy, queued_agent, monkeypatch):
+    """The trained set loses to the unknown-scene set, which beats the fallback: the scene keeps a
+    copy of that set. A crash between the gate's verdict and the copy resumes into the same copy."""
+    from safetensors.torch import load_file
+
+    from detector.checkpoint import load_set
+
+    jid = requeue_with(agent_copy, gate_margin=0.0)
+    held = {"new-2": 0.20, "agnostic": 0.30, "x-adapter": 0.50}
+    monkeypatch.setattr(adapt.job, "evaluate_set_on_cache", lambda model, name, cache: held[name])
+    real_save = adapt.job.save_set
+
+    def crash_on_copy(model, name, path, meta=None):
+        if meta and "copied_from" in meta:
+            monkeypatch.setattr(adapt.job, "save_set", real_save)  # once
+            raise RuntimeError("injected during the copy")
+        return real_save(model, name, path, meta)
+
+    monkeypatch.setattr(adapt.job, "save_set", crash_on_copy)
+    assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "failed"}]
+    folder = agent_copy / "jobs" / str(jid)
+    g = json.loads((folder / "gate.json").read_text())
+    assert g["accepted"] and g["adopted"] == "x-adapter" and g["map50_adopted"] == 0.50 and g["reasons"] == []
+    with Store.open(agent_copy, create=False) as st:
+        assert st.bank() == []
+        st.retry(jid)
+    assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "done"}]
+    with Store.open(agent_copy, create=False) as st:
+        (entry,) = st.active_sets()
+        assert entry.parent == "x-adapter" and entry.metrics["adopted"] == "x-adapter"
+        assert entry.metrics["map50_held"] == 0.50
+        fs, info = load_set(Store.verify(entry))
+    assert fs.zero_rgb and info["meta"]["copied_from"] == "x-adapter"
+    ours = load_file(str(Store.verify(entry)))
+    control = load_file(str(queued_agent.models / "sets" / "x-adapter.safetensors"))
+    assert ours.keys() == control.keys() and all((ours[k] == control[k]).all() for k in ours)
+
+
+def test_a_trained_set_that_ties_the_fallback_is_not_saved_by_the_unknown_set(agent_copy, monkeypatch):
+    """Adopting needs the unknown-scene set to beat the fallback too, or the scene gains nothing."""
+    jid = requeue_with(agent_copy, gate_margin=0.0)  # the fixture's agent accepts anything
+    held = {"new-2": 0.20, "agnostic": 0.50, "x-adapter": 0.50}
+    monkeypatch.setattr(adapt.job, "evaluate_set_on_cache", lambda model, name, cache: held[name])
+    assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "rejected"}]
+    g = json.loads((agent_copy / "jobs" / str(jid) / "gate.json").read_text())
+    assert not g["accepted"] and g["adopted"] == "trained" and len(g["reasons"]) == 2
+
+
+def refine_job(agent_dir: Path, **job) -> tuple[int, int]:
+    """After job 1 made new-1: its candidate reopened and queued again as a refinement of new-1."""
+    with Store.open(agent_dir, create=False) as st:
+        old = st.job(1)
+        cand = old.candidate_id
+        st.candidate_reopen(cand, {"refine": "new-1"})
+        st.candidate_close(cand, "queued")
+        cfg = JobConfig(**{**old.params["job"], **job})
+        return st.enqueue(JOB_KIND, cand, {**old.params, "job": asdict(cfg), "refine": "new-1"}), cand
+
+
+def test_a_refinement_gives_the_scene_its_next_version(agent_copy):
+    assert work(agent_copy, once=True, device="cpu") == [{"id": 1, "status": "done"}]
+    with Store.open(agent_copy, create=False) as st:
+        scenes = st.active_sets()[0].metrics["classifier_scenes"]
+    jid, cand = refine_job(agent_copy)
+    assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "done"}]
+    with Store.open(agent_copy, create=False) as st:
+        (entry,) = st.active_sets()  # version 1 retired
+        assert (entry.name, entry.version, entry.job_id, entry.parent) == ("new-1", 2, jid, "new-1")
+        assert entry.metrics["classifier_scenes"] == scenes  # the classifier did not grow
+        g = st.job(jid).metrics["gate"]
+        assert 0.0 <= g["map50_current"] <= 1.0  # the current version was a rival
+        assert st.candidate(cand).status == "adapted"
+    train = json.loads((agent_copy / "jobs" / str(jid) / "train.json").read_text())
+    assert train["init_from"] == "new-1"
+
+
+def test_a_rejected_refinement_keeps_the_current_version(agent_copy):
+    assert work(agent_copy, once=True, device="cpu") == [{"id": 1, "status": "done"}]
+    jid, cand = refine_job(agent_copy, gate_margin=1.0)
+    assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "rejected"}]
+    with Store.open(agent_copy, create=False) as st:
+        assert [e.ref for e in st.active_sets()] == ["new-1@1"]
+        reasons = st.job(jid).metrics["gate"]["reasons"]
+        assert any("does not beat the current new-1" in r for r in reasons), reasons
+        assert st.candidate(cand).status == "adapted"  # it still backs new-1@1 and may reopen
+
+
 @pytest.mark.parametrize("bad", [{"epochs": 0}, {"labels": "maybe"}, {"holdout_fraction": 1.0},
                                  {"pseudo_threshold": 1.5}, {"init_from": ""}])
 def test_job_config_refuses_bad_values(bad):

@@ -122,12 +122,11 @@ def test_no_candidate_in_known_segments_and_hidden_frames_flagged_far_more(study
 @pytest.mark.parametrize("h", HIDDEN)
 def test_a_job_adapts_a_new_set_into_the_bank(study, h):
     r = _run(study, h)["arms"]["gt"]
-    # at least one accepted job, each from a candidate of the hidden segment (a later candidate
-    # there, see test_one_candidate_for_the_hidden_segment, may be accepted or rejected by its gate),
-    # and one new set in the bank per accepted job
+    # at least one accepted job; one new scene in the bank per candidate of the hidden segment at
+    # most (a refinement of a reopened candidate gives its scene a new version, not a new scene)
     done = [j["status"] for j in r["jobs"]].count("done")
-    assert 1 <= done <= r["candidates_hidden"], (r["jobs"], r["gate"], r["drive"]["segments"])
-    assert len(r["new_sets"]) == done and all(s in r["bank"] for s in r["new_sets"]), r["new_sets"]
+    assert 1 <= len(r["new_sets"]) <= min(done, r["candidates_hidden"]), (r["jobs"], r["gate"], r["drive"]["segments"])
+    assert all(s in r["bank"] for s in r["new_sets"]), r["new_sets"]
     assert r["frames_buffered"] >= get_plan(PLAN).min_frames
     assert r["labels"]["source"] == "gt" and r["labels"]["frames"] > 0 and r["labels"]["boxes"] > 0
     assert r["adapt_seconds"] > 0
