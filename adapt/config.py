@@ -30,6 +30,7 @@ class JobConfig:
     gate_max_cls_drop: float = 0.02  # old-scene classifier top-1 may drop at most this much
     # When the unknown-scene set beats the trained set and the fallback on the held-out tail, the
     # scene keeps it: a copy becomes the new set (the scene turns known, with the better detector).
+    # Never with pseudo-labels (the unknown-scene set made them).
     adopt_unknown_set: bool = True
     epochs: int | None = None  # None: the preset's fusion_train.max_epochs
     # the new set starts as a copy of: "nearest" (the known set the classifier picked most often

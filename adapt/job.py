@@ -324,9 +324,11 @@ class AdaptationJob:
                 cur = evaluate_set_on_cache(self.model, self.refine, held)
                 rivals[f"the current {self.refine}"] = cur
             # a trained set that loses to the unknown-scene set need not cost the scene its entry:
-            # if that set also beats the other rivals, a copy of it is the better set for this scene
-            adopt = (self.cfg.adopt_unknown_set and unk is not None and unk > new
-                     and all(unk > v + self.cfg.gate_margin for v in (fb, cur) if v is not None))
+            # if that set also beats the other rivals, a copy of it is the better set for this scene.
+            # Not on pseudo-labels: they are the unknown-scene set's own detections, so it wins by
+            # construction.
+            adopt = (self.cfg.adopt_unknown_set and self.cfg.labels != "pseudo" and unk is not None
+                     and unk > new and all(unk > v + self.cfg.gate_margin for v in (fb, cur) if v is not None))
             cls = _load(self.dir / "classifier.json")
             drop = cls["old_before"] - cls["old_after"]
             reasons = [] if adopt else [f"held-out mAP@0.5 {new:.3f} does not beat {who}'s {v:.3f}"

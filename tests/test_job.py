@@ -147,6 +147,18 @@ def test_a_trained_set_that_ties_the_fallback_is_not_saved_by_the_unknown_set(ag
     assert not g["accepted"] and g["adopted"] == "trained" and len(g["reasons"]) == 2
 
 
+def test_pseudo_labels_never_adopt_the_unknown_set_that_made_them(agent_copy, monkeypatch):
+    from adapt.labels import ground_truth
+
+    jid = requeue_with(agent_copy, gate_margin=0.0, labels="pseudo")
+    monkeypatch.setattr(adapt.job, "pseudo_labels", lambda frames, *a: [ground_truth(f) for f in frames])
+    held = {f"new-{jid}": 0.20, "agnostic": 0.30, "x-adapter": 0.50}
+    monkeypatch.setattr(adapt.job, "evaluate_set_on_cache", lambda model, name, cache: held[name])
+    assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "rejected"}]
+    g = json.loads((agent_copy / "jobs" / str(jid) / "gate.json").read_text())
+    assert g["adopted"] == "trained" and not g["accepted"]
+
+
 def refine_job(agent_dir: Path, **job) -> tuple[int, int]:
     """After job 1 made new-1: its candidate reopened and queued again as a refinement of new-1."""
     with Store.open(agent_dir, create=False) as st:

@@ -98,11 +98,10 @@ def test_hidden_scene_is_novel(study, h):
     assert nov["auroc"] >= 0.95 and nov["fpr95"] <= 0.10, nov  # 1.000 / 0.000 measured with style statistics
 
 
-@pytest.mark.parametrize("h", night_and_day_xfail(
-    "tiny detectors (val mAP@0.5 below 0.1): after the first day job is accepted (80 frames buffered from "
-    "frame 67), the refitted monitor (threshold 120) scores the rest of the day segment at 115-181 (5-95 %) "
-    "and a second candidate opens at frame 147; its job is accepted too (classifier drop 0.018, under the "
-    "0.02 gate); night opens one"))
+# Before a stretch that the classifier calls a job-made scene reopened that scene's candidate,
+# tiny day opened a second one here: the monitor refitted after the first job (80 frames from
+# frame 67) scored the rest of the day segment at 115-181 against its threshold of 120.
+@pytest.mark.parametrize("h", HIDDEN)
 def test_one_candidate_for_the_hidden_segment(study, h):
     r = _run(study, h)["arms"]["gt"]
     assert r["candidates_hidden"] == 1, r["drive"]["segments"]
@@ -134,15 +133,16 @@ def test_a_job_adapts_a_new_set_into_the_bank(study, h):
 
 @pytest.mark.parametrize("h", night_and_day_xfail(
     "borderline at tiny size: tiny backbones confuse day with snow; with the last map alone 9 of 18 day test "
-    "stills went to new-1, with style statistics 11 of 18, with style and image statistics 10 of 18 to the new sets"))
+    "stills went to new-1, with style statistics 11 of 18, with style and image statistics 10 of 18 to the new sets; "
+    "16 of 18 since new-1 is refined on its whole segment (reopened candidate)"))
 def test_hidden_test_frames_are_routed_to_the_new_set(study, h):
     r = _run(study, h)["arms"]["gt"]
     assert r["routing_hidden_to_new"] > 0.5, r["routing_hidden"]
 
 
 @pytest.mark.parametrize("h", night_and_day_xfail(
-    "a tie at tiny size: day after adaptation (two new sets) 0.052 vs fallback 0.064, paired -0.012 "
-    "[-0.032, +0.009] (mAP@0.5 below 0.1 on 18 test stills); measured with style and image statistics"))
+    "a tie at tiny size: day after adaptation 0.056 (new-1 refined once) vs fallback 0.064, paired -0.009 "
+    "[-0.053, +0.030] (mAP@0.5 below 0.1 on 18 test stills); before refinement, two new sets: 0.052"))
 def test_hidden_scene_map_rises_above_the_fallback(study, h):
     m = _run(study, h)["map50_hidden"]
     assert m["after"] > m["agnostic"], m
