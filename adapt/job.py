@@ -80,6 +80,7 @@ class AdaptationJob:
         self._log = log or (lambda line: None)
         self._beat = 0.0
         self.seconds: dict[str, float] = {}
+        self.metrics: dict = {}  # filled step by step: a rejected job reports what its steps found
 
     # ---- plumbing ---------------------------------------------------------------------------
     def log(self, line: str) -> None:
@@ -93,7 +94,7 @@ class AdaptationJob:
             self._beat = now
 
     def run(self) -> dict:
-        metrics: dict = {"scene": self.name}
+        self.metrics = metrics = {"scene": self.name}
         for step in STEPS:
             if BEFORE_STEP is not None:
                 BEFORE_STEP(step)
@@ -421,7 +422,7 @@ def run_claimed(store: Store, job: Job, owner: str, model: RGBXDetector, models_
         runner.log(f"classifier conflict -> {status}: {e}")
         return status
     except JobRejected as r:
-        metrics = {"scene": runner.name, "seconds": runner.seconds, **r.args[0]}
+        metrics = {**runner.metrics, "scene": runner.name, "seconds": runner.seconds, **r.args[0]}
         store.finish(job.id, "rejected", metrics, owner=owner)
         if runner.refine and job.candidate_id is not None:  # the buffer still backs the current version
             store.candidate_close(job.candidate_id, "adapted", {"set": runner.name, "refine_rejected": job.id})
