@@ -145,7 +145,7 @@ class Agent:
         score = float(self.monitor.score(logits=logits.float().cpu().numpy(), features=pooled.float().cpu().numpy())[0])
         status = self.tracker.step(score)
         if status.state == "unknown":
-            set_name = self.config.unknown_set or self.config.fallback
+            set_name = self.config.unknown_route
         else:
             set_name = m.route(probs, "adaptive", self.config.min_confidence)[0]
         feats = Features(m.bifpn("rgb", rb), m.bifpn("x", m.backbone("x", t)), pooled)

@@ -73,6 +73,11 @@ class AgentConfig:
     refine: bool = True
     job: JobConfig = field(default_factory=JobConfig)
 
+    @property
+    def unknown_route(self) -> str:
+        """The set an unknown frame actually takes."""
+        return self.unknown_set or self.fallback
+
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 

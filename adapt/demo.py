@@ -68,5 +68,5 @@ def run_demo(work: Path, plan_name: str = "demo", hidden: str = "night", labels:
         "candidates": summary["candidates"], "seconds": st.seconds, "work": str(work),
         # what the car detected while driving (the hidden segment includes the job's training frames)
         "on_road_map50": {k: v for k, v in on_road.items() if k in (hidden, "all")},
-        "unknown_set": cfg.unknown_set or cfg.fallback,
+        "unknown_set": cfg.unknown_route,
     }

@@ -144,6 +144,26 @@ def test_rerun_resumes_from_cached_stages(base, synth):
         train_base(PairedDataset(synth), out, preset="tiny", max_epochs=3, device="cpu")
 
 
+def test_a_cached_classifier_of_another_frame_vector_is_retrained(base, synth, tmp_path):
+    """A stage folder from before the frame vector grew (e.g. image statistics added): the
+    classifier stage is retrained instead of failing to load, and every other stage is reused."""
+    from safetensors.torch import load_file, save_file
+
+    out = Path(shutil.copytree(base[0], tmp_path / "m"))
+    weights = out / "stages" / "classifier.safetensors"
+    state = load_file(str(weights))
+    state["linear.weight"] = state["linear.weight"][:, :-3].contiguous()  # an older, narrower vector
+    save_file(state, str(weights))
+    stages: list[tuple[str, str]] = []
+    train_base(PairedDataset(synth), out, preset="tiny", max_epochs=2, device="cpu",
+               stage=lambda n, w: stages.append((n, w)))
+    notes = dict(stages)
+    assert notes["classifier"] == "done" and ("classifier", "stale (other frame vector), retraining") in stages
+    assert {w for n, w in stages if n.startswith("set ")} == {"cached"}
+    model = load_models(out)
+    assert model.classifier.linear.weight.shape[1] == model.pooled_dim
+
+
 def test_excluded_scene_is_absent_from_everything(synth, tmp_path):
     out = tmp_path / "loso"
     summary = train_base(PairedDataset(synth), out, preset="tiny", exclude_scene="fog", max_epochs=1, device="cpu")
