@@ -36,6 +36,8 @@ from memory.store import BankEntry, Job, Store
 from scenarios.sample import Sample
 
 STEPS = ("labels", "cache", "train", "classifier", "monitor", "gate", "register")
+SET_FILE = "set.safetensors"  # the trained set, in the job folder and in its bank entry
+ADOPTED_FILE = "adopted.safetensors"  # a copy of the unknown-scene set, when the gate keeps that
 
 # Test hook: called with the step name before each step runs (tests inject crashes here).
 BEFORE_STEP: Callable[[str], None] | None = None
@@ -198,7 +200,7 @@ class AdaptationJob:
         return votes.most_common(1)[0][0] if votes else self.fallback
 
     def step_train(self) -> dict:
-        path = self.dir / "set.safetensors"
+        path = self.dir / SET_FILE
         result = self.dir / "train.json"
         if not result.exists():
             train, held = self.splits()
@@ -359,31 +361,33 @@ class AdaptationJob:
         return out
 
     def _adopt(self, source: str) -> None:
-        """Replace the trained weights in the job folder by a copy of bank set ``source`` (once:
-        a resumed job finds the copy already there)."""
-        path = self.dir / "set.safetensors"
+        """Write a copy of bank set ``source`` beside the trained set (once: a resumed job finds
+        it there). The trained weights stay, so a job that must regrow its classifier after a
+        conflict gates the same two sets again."""
+        path = self.dir / ADOPTED_FILE
         meta = path.with_suffix(".json")
-        if meta.is_file() and _load(meta).get("meta", {}).get("copied_from") == source:
+        if path.is_file() and meta.is_file() and _load(meta).get("meta", {}).get("copied_from") == source:
             return
-        self.model.remove_set(self.set_name)
-        self.model.add_set(self.set_name, init_from=source)
-        save_set(self.model, self.set_name, path, {"scene": self.name, "parent": source, "job": self.job.id,
-                                                    "copied_from": source})
+        save_set(self.model, source, path, {"scene": self.name, "parent": source, "job": self.job.id,
+                                            "copied_from": source}, as_name=self.name)
 
     # ---- 7. register --------------------------------------------------------------------------
     def step_register(self) -> dict:
         dest = self.store.bank_dir / f"{self.name}-job{self.job.id}"
         dest.mkdir(parents=True, exist_ok=True)
         mon = _load(self.dir / "monitor.json")
-        files = ["set.safetensors", "set.json", "classifier.safetensors", "monitor.json"]
-        files.append(mon["arrays"]["file"])  # the monitor JSON names its content-hashed arrays file
-        for name in files:
+        g = _load(self.dir / "gate.json")
+        adopted = g.get("adopted", "trained")  # gate.json of jobs gated before adoption existed
+        kept = Path(SET_FILE if adopted == "trained" else ADOPTED_FILE)
+        files = {SET_FILE: kept.name, "set.json": kept.with_suffix(".json").name,  # bank name: job file
+                 "classifier.safetensors": "classifier.safetensors", "monitor.json": "monitor.json"}
+        files[mon["arrays"]["file"]] = mon["arrays"]["file"]  # the monitor JSON names its arrays file
+        for name, src in files.items():
             tmp = dest / f".{name}.tmp"
-            shutil.copyfile(self.dir / name, tmp)
+            shutil.copyfile(self.dir / src, tmp)
             tmp.replace(dest / name)
         rel = lambda p: str(p.relative_to(self.store.root))  # noqa: E731
         train = _load(self.dir / "train.json")
-        g = _load(self.dir / "gate.json")
         cls = _load(self.dir / "classifier.json")
 
         def grown_from_current(active: list[BankEntry]) -> None:
@@ -394,9 +398,8 @@ class AdaptationJob:
                     f"the bank's classifier changed while this job ran (now {now}, grown from "
                     f"{cls['parent_scenes']}): registering would drop a scene; regrow from the new one")
 
-        adopted = g.get("adopted", "trained")  # gate.json of jobs gated before adoption existed
         entry = self.store.register_set(
-            self.name, dest / "set.safetensors", parent=train["init_from"] if adopted == "trained" else adopted,
+            self.name, dest / SET_FILE, parent=train["init_from"] if adopted == "trained" else adopted,
             kind=SET_KIND, scene=self.name, job_id=self.job.id, owner=self.owner, precondition=grown_from_current,
             metrics={"trained_as": self.name, "classifier_scenes": cls["scenes"], "adopted": adopted,
                      "map50_held": g.get("map50_adopted", g["map50_new"]), "map50_fallback_held": g["map50_fallback"],

@@ -115,10 +115,12 @@ def _set_json(path: Path) -> Path:
     return path.with_suffix(".json")
 
 
-def save_set(model: RGBXDetector, name: str, path: str | Path, meta: dict | None = None) -> str:
+def save_set(model: RGBXDetector, name: str, path: str | Path, meta: dict | None = None,
+             as_name: str | None = None) -> str:
     """Write bank set ``name`` to ``path`` (NAME.safetensors, NAME.json beside); returns the
     safetensors file's sha256. ``meta`` (scene, version, parent, metrics, ...) is merged over the
-    set's bank metadata; ``created`` is added when absent."""
+    set's bank metadata; ``created`` is added when absent. ``as_name``: the name the file gives
+    the set (a copy saved for another scene)."""
     path = Path(path)
     if path.suffix != ".safetensors":
         raise ModelError(f"{path}: a fusion-set file must end in .safetensors")
@@ -128,7 +130,7 @@ def save_set(model: RGBXDetector, name: str, path: str | Path, meta: dict | None
     _save_state(fs, path)
     sha = file_sha256(path)
     _write_json(_set_json(path), {
-        "kind": "fusion_set", "format": FORMAT_VERSION, "name": name, "channels": fs.channels,
+        "kind": "fusion_set", "format": FORMAT_VERSION, "name": as_name or name, "channels": fs.channels,
         "num_levels": fs.num_levels, "fusion": to_dict(fs.cfg), "zero_rgb": fs.zero_rgb,
         "sha256": sha, "meta": info,
     })

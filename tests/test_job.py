@@ -112,15 +112,17 @@ def test_gate_keeps_a_copy_of_the_unknown_set_when_it_wins(agent_copy, queued_ag
     monkeypatch.setattr(adapt.job, "evaluate_set_on_cache", lambda model, name, cache: held[name])
     real_save = adapt.job.save_set
 
-    def crash_on_copy(model, name, path, meta=None):
+    def crash_on_copy(model, name, path, meta=None, **kw):
         if meta and "copied_from" in meta:
             monkeypatch.setattr(adapt.job, "save_set", real_save)  # once
             raise RuntimeError("injected during the copy")
-        return real_save(model, name, path, meta)
+        return real_save(model, name, path, meta, **kw)
 
     monkeypatch.setattr(adapt.job, "save_set", crash_on_copy)
     assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "failed"}]
     folder = agent_copy / "jobs" / str(jid)
+    with Store.open(agent_copy, create=False) as st:
+        assert "injected during the copy" in st.job(jid).error
     g = json.loads((folder / "gate.json").read_text())
     assert g["accepted"] and g["adopted"] == "x-adapter" and g["map50_adopted"] == 0.50 and g["reasons"] == []
     with Store.open(agent_copy, create=False) as st:
@@ -132,7 +134,9 @@ def test_gate_keeps_a_copy_of_the_unknown_set_when_it_wins(agent_copy, queued_ag
         assert entry.parent == "x-adapter" and entry.metrics["adopted"] == "x-adapter"
         assert entry.metrics["map50_held"] == 0.50
         fs, info = load_set(Store.verify(entry))
-    assert fs.zero_rgb and info["meta"]["copied_from"] == "x-adapter"
+    assert fs.zero_rgb and info["meta"]["copied_from"] == "x-adapter" and info["name"] == f"new-{jid}"
+    trained, _ = load_set(folder / "set.safetensors")  # kept: a regrown classifier re-gates both sets
+    assert not trained.zero_rgb
     ours = load_file(str(Store.verify(entry)))
     control = load_file(str(queued_agent.models / "sets" / "x-adapter.safetensors"))
     assert ours.keys() == control.keys() and all((ours[k] == control[k]).all() for k in ours)
