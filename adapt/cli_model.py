@@ -293,8 +293,10 @@ def bench_cmd(
     threads: Optional[int] = typer.Option(None, "--threads"),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
-    """Latency per mode, adaptive/agnostic and agnostic/single vs the sequential bound, fusion
-    training per epoch from cache vs full forward, peak memory: one run, same frames."""
+    """Speed in one run on the same frames: latency per mode, ratios vs the sequential bound.
+
+    Also: fusion training per epoch from cache vs full forward, and peak memory.
+    """
     import torch
 
     from detector.bench import bench, format_bench
