@@ -338,7 +338,7 @@ class AdaptationJob:
                                         for who, v in rivals.items() if not new > v + self.cfg.gate_margin]
             if drop > self.cfg.gate_max_cls_drop:
                 reasons.append(f"old-scene classifier top-1 drops {drop:.3f} (> {self.cfg.gate_max_cls_drop})")
-            # written before the copy replaces the trained weights, so a resumed job copies again
+            # written before the copy is made (its own file, ADOPTED_FILE), so a resumed job copies again
             _dump(result, {"map50_new": new, "map50_fallback": fb, "map50_unknown_set": unk, "map50_current": cur,
                            "unknown_set": self.unknown_set if unk is not None else None, "cls_drop": drop,
                            "adopted": self.unknown_set if adopt else "trained",
