@@ -24,9 +24,26 @@ class JobConfig:
     pseudo_threshold: float = 0.3
     pseudo_stable: bool = True  # keep a pseudo box only if a same-class box overlaps in a neighbour frame
     pseudo_iou: float = 0.5
-    holdout_fraction: float = 0.25  # last part of the candidate in time: early stopping + gate
+    holdout_fraction: float = 0.25  # last part of the candidate in time: the gate's frames
+    # Early stopping on a block of its own before the gate's, with holdout_gap frames dropped between
+    # train, that block and the gate's: a drive's neighbouring frames are near copies, and a set
+    # chosen on the gate's own frames enters the gate with a head start (deploy-snow LOSO: chosen on
+    # the tail it led x-adapter there by +0.065 and lost 0.074 to it on the test stills; with this
+    # split +0.009 and -0.035, docs/results/gate.md). A buffer too short to keep a third of its
+    # frames for training after the blocks and gaps uses the tail for both (logged; val_fraction 0:
+    # always).
+    val_fraction: float = 0.15
+    holdout_gap: int = 8
     # the new set must beat the held-out mAP@0.5 of the fallback and of the unknown-scene set by more than:
     gate_margin: float = 0.0
+    # A win must hold over the held-out frames, not only on their sum: the lower end of the paired
+    # bootstrap interval (this level, ``gate_draws`` resamples of the held-out frames, seeded) of
+    # new - rival must exceed gate_margin; a gap inside the interval is a tie and a tie keeps what
+    # the agent has (the same rule as every report's "tie"). None compares point values, the rule of
+    # every job before 2026-12-14: on the deploy-snow LOSO it landed a set that won the tail by
+    # +0.065 [-0.003, +0.13] over x-adapter and lost 0.065 on the test stills (docs/results/gate.md).
+    gate_level: float | None = 0.95
+    gate_draws: int = 200
     gate_max_cls_drop: float = 0.02  # old-scene classifier top-1 may drop at most this much
     # When the unknown-scene set beats the trained set and the fallback on the held-out tail, the
     # scene keeps it: a copy becomes the new set (the scene turns known, with the better detector).
@@ -45,8 +62,16 @@ class JobConfig:
             raise ValueError(f"job epochs must be >= 1 (or None for the preset's), got {self.epochs}")
         if not 0.0 < self.holdout_fraction < 1.0:
             raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
+        if not 0.0 <= self.val_fraction < 1.0 - self.holdout_fraction:
+            raise ValueError(f"val_fraction must be in [0, 1 - holdout_fraction), got {self.val_fraction}")
+        if self.holdout_gap < 0:
+            raise ValueError(f"holdout_gap must be >= 0 frames, got {self.holdout_gap}")
         if not isinstance(self.init_from, str) or not self.init_from:
             raise ValueError(f"init_from must be 'nearest', 'fallback' or a set name, got {self.init_from!r}")
+        if self.gate_level is not None and not 0.0 < self.gate_level < 1.0:
+            raise ValueError(f"gate_level must be in (0, 1) or None (point values), got {self.gate_level}")
+        if self.gate_draws < 1:
+            raise ValueError(f"gate_draws must be >= 1, got {self.gate_draws}")
         if not 0.0 <= self.pseudo_threshold <= 1.0:
             raise ValueError(f"pseudo_threshold must be in [0, 1], got {self.pseudo_threshold}")
 

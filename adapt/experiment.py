@@ -53,10 +53,12 @@ def ensure_world(root: Path, scenes, per_scene: int, size: int, modality: str, s
 
 
 def agent_config(plan, labels: str) -> AgentConfig:
-    """The agent of a LOSO plan: its trigger sizes, the job's label source, seed and epochs."""
+    """The agent of a LOSO plan: its trigger sizes, the job's label source, seed, epochs and the
+    plan's other job fields."""
     return AgentConfig(trigger_frames=plan.trigger_frames, min_frames=min(plan.min_frames, plan.trigger_frames),
                        min_span_s=plan.min_span_s, unknown_set=plan.unknown_set,
-                       job=JobConfig(labels=labels, seed=plan.seed, epochs=plan.job_epochs, init_from=plan.job_init_from))
+                       job=JobConfig(labels=labels, seed=plan.seed, epochs=plan.job_epochs, init_from=plan.job_init_from,
+                                      **plan.job))
 
 
 def plan_world(plan, root: Path, progress: Progress | None = None) -> PairedDataset:

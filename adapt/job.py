@@ -31,7 +31,8 @@ from detector.data import prepare_samples
 from detector.errors import ModelError
 from detector.model import RGBXDetector
 from detector.train_classifier import classifier_top1, train_classifier
-from detector.train_fusion import evaluate_set_on_cache, train_fusion_set
+from detector.coco import paired_interval
+from detector.train_fusion import score_set_on_cache, train_fusion_set
 from memory.store import BankEntry, Job, Store
 from scenarios.sample import Sample
 
@@ -173,16 +174,29 @@ class AdaptationJob:
         return {"cache_mb": round(cache.nbytes() / 1e6, 2)}
 
     @functools.cached_property
-    def _splits(self) -> tuple[FeatureCache, FeatureCache]:
+    def _splits(self) -> tuple[FeatureCache, FeatureCache, FeatureCache, dict]:
         cache = FeatureCache.load(self.dir / "cache")
         n = len(cache)
         k = min(n - 1, max(1, round(n * self.cfg.holdout_fraction)))
-        return cache.subset(range(n - k)), cache.subset(range(n - k, n))
+        v, g = round(n * self.cfg.val_fraction), self.cfg.holdout_gap
+        held = cache.subset(range(n - k, n))
+        end = n - k - 2 * g - v  # train | gap | val | gap | held
+        if v and end >= n / 3:
+            val, split = cache.subset(range(end + g, end + g + v)), {"val_frames": v, "gap_frames": g}
+        else:  # too short for blocks and gaps (or val_fraction 0): early stopping on the gate's tail
+            end, val, split = n - k, held, {"val_frames": 0, "gap_frames": 0}
+        return cache.subset(range(end)), val, held, split
 
     def splits(self) -> tuple[FeatureCache, FeatureCache]:
-        """Train on the earlier part of the buffer, hold out the latest (split by time); read
-        once per run (train, classifier, monitor and gate steps share it)."""
-        return self._splits
+        """(train, held): train on the earlier part of the buffer, gate on the latest (split by
+        time); read once per run (train, classifier, monitor and gate steps share it)."""
+        train, _, held, _ = self._splits
+        return train, held
+
+    def early_stopping(self) -> tuple[FeatureCache, dict]:
+        """The block the set's best epoch is chosen on (the held-out tail for short buffers)."""
+        _, val, _, split = self._splits
+        return val, split
 
     # ---- 3. train -----------------------------------------------------------------------------
     def init_from(self) -> str:
@@ -204,17 +218,21 @@ class AdaptationJob:
         result = self.dir / "train.json"
         if not result.exists():
             train, held = self.splits()
+            val, split = self.early_stopping()
             init = self.init_from()
             cfg = get_preset(self.model.config.preset).fusion_train
             if self.cfg.epochs is not None:
                 cfg.max_epochs = self.cfg.epochs
             cfg.seed = self.cfg.seed
-            self.log(f"train: set {self.set_name} from {init} on {len(train)} frames, {len(held)} held out")
-            m = train_fusion_set(self.model, self.set_name, train, held, init_from=init, cfg=cfg,
+            stop = (f"early stopping on {len(val)} frames between, {split['gap_frames']} frames apart" if split["val_frames"]
+                    else "early stopping on the held-out frames" + (" (buffer too short for its own block)"
+                                                                   if self.cfg.val_fraction else ""))
+            self.log(f"train: set {self.set_name} from {init} on {len(train)} frames, {len(held)} held out, {stop}")
+            m = train_fusion_set(self.model, self.set_name, train, val, init_from=init, cfg=cfg,
                                  progress=self.heartbeat)
             save_set(self.model, self.set_name, path, {"scene": self.name, "parent": init, "job": self.job.id})
             _dump(result, {"init_from": init, "best_map50": m.get("best_map50"), "epochs": m.get("epochs"),
-                           "train_frames": len(train), "held_frames": len(held)})
+                           "train_frames": len(train), "held_frames": len(held), **split})
         elif self.set_name not in self.model.sets:
             add_set_file(self.model, path, name=self.set_name)
         r = _load(result)
@@ -313,34 +331,59 @@ class AdaptationJob:
         result = self.dir / "gate.json"
         if not result.exists():
             _, held = self.splits()
-            new = evaluate_set_on_cache(self.model, self.set_name, held)
-            fb = evaluate_set_on_cache(self.model, self.fallback, held)
+            level, margin = self.cfg.gate_level, self.cfg.gate_margin
+            draws = 0 if level is None else self.cfg.gate_draws
+            scored = {}
+
+            def score(name: str) -> float:
+                scored[name] = score_set_on_cache(self.model, name, held, draws, self.cfg.seed)
+                return scored[name][0]
+
+            def beats(a: str, b: str) -> tuple[bool, list | None]:
+                """a wins over b: by the lower end of their paired interval (None: point values)."""
+                (va, da), (vb, db) = scored[a], scored[b]
+                if level is None:
+                    return va > vb + margin, None
+                ci = paired_interval(da, db, level)
+                return ci is not None and ci[0] > margin, None if ci is None else [round(c, 4) for c in ci]
+
+            new, fb = score(self.set_name), score(self.fallback)
             # the new set must beat what the agent does for this scene without it: the fallback,
             # the unknown-scene set its frames were detected with while unknown, and for a
             # refinement the scene's current version
-            rivals = {"the fallback": fb}
+            rivals = {"fallback": (f"the fallback {self.fallback}", self.fallback)}
             unk = cur = None
             if self.unknown_set not in (None, self.fallback) and self.unknown_set in self.model.sets:
-                unk = evaluate_set_on_cache(self.model, self.unknown_set, held)
-                rivals[f"the unknown-scene set {self.unknown_set}"] = unk
+                unk = score(self.unknown_set)
+                rivals["unknown_set"] = (f"the unknown-scene set {self.unknown_set}", self.unknown_set)
             if self.refine:
-                cur = evaluate_set_on_cache(self.model, self.refine, held)
-                rivals[f"the current {self.refine}"] = cur
-            # a trained set that loses to the unknown-scene set need not cost the scene its entry:
-            # if that set also beats the other rivals, a copy of it is the better set for this scene.
-            # Not on pseudo-labels: they are the unknown-scene set's own detections, so it wins by
-            # construction.
+                cur = score(self.refine)
+                rivals["current"] = (f"the current {self.refine}", self.refine)
+            wins = {k: beats(self.set_name, name) for k, (_, name) in rivals.items()}
+            # a trained set that does not win need not cost the scene its entry: if the unknown-scene
+            # set beats the other rivals, a copy of it is the better set for this scene (a tie between
+            # the two keeps the set the agent already used for these frames). Not on pseudo-labels:
+            # they are the unknown-scene set's own detections, so it wins by construction.
+            adopt_wins = {k: beats(self.unknown_set, name) for k, (_, name) in rivals.items()
+                          if k != "unknown_set"} if unk is not None else {}
             adopt = (self.cfg.adopt_unknown_set and self.cfg.labels != "pseudo" and unk is not None
-                     and unk > new and all(unk > v + self.cfg.gate_margin for v in (fb, cur) if v is not None))
+                     and (not all(w for w, _ in wins.values()) if level is not None else unk > new)
+                     and all(w for w, _ in adopt_wins.values()))
             cls = _load(self.dir / "classifier.json")
             drop = cls["old_before"] - cls["old_after"]
-            reasons = [] if adopt else [f"held-out mAP@0.5 {new:.3f} does not beat {who}'s {v:.3f}"
-                                        for who, v in rivals.items() if not new > v + self.cfg.gate_margin]
+            at = "" if level is None else f" at {level:.0%}"
+            reasons = [] if adopt else [
+                f"held-out mAP@0.5 {new:.3f} does not beat {who}'s {scored[name][0]:.3f}{at}"
+                + ("" if wins[k][1] is None else f" (new - it: {wins[k][1][0]:+.3f} .. {wins[k][1][1]:+.3f})")
+                for k, (who, name) in rivals.items() if not wins[k][0]]
             if drop > self.cfg.gate_max_cls_drop:
                 reasons.append(f"old-scene classifier top-1 drops {drop:.3f} (> {self.cfg.gate_max_cls_drop})")
             # written before the copy is made (its own file, ADOPTED_FILE), so a resumed job copies again
             _dump(result, {"map50_new": new, "map50_fallback": fb, "map50_unknown_set": unk, "map50_current": cur,
                            "unknown_set": self.unknown_set if unk is not None else None, "cls_drop": drop,
+                           "level": level, "draws": draws,
+                           "ci_new": {k: ci for k, (_, ci) in wins.items()},
+                           "ci_unknown_set": {k: ci for k, (_, ci) in adopt_wins.items()},
                            "adopted": self.unknown_set if adopt else "trained",
                            "map50_adopted": unk if adopt else new,
                            "accepted": not reasons, "reasons": reasons})

@@ -85,8 +85,16 @@ def cache_scorer(cache: FeatureCache, dets) -> CocoScorer:
 
 def evaluate_set_on_cache(model: RGBXDetector, name: str, cache: FeatureCache) -> float:
     """COCO mAP@0.5 of set ``name`` on a cache (0.0 when the cache has no ground truth boxes)."""
-    v = cache_scorer(cache, cache_detections(model, name, cache)).stats()["map50"]
-    return 0.0 if v is None else float(v)
+    return score_set_on_cache(model, name, cache)[0]
+
+
+def score_set_on_cache(model: RGBXDetector, name: str, cache: FeatureCache, draws: int = 0,
+                       seed: int = 0) -> tuple[float, list[float | None]]:
+    """(mAP@0.5, its value on ``draws`` bootstrap resamples of the cache's items). The resamples
+    depend only on the cache and the seed, so two sets scored alike give paired draws."""
+    s = cache_scorer(cache, cache_detections(model, name, cache))
+    v = s.stats()["map50"]
+    return (0.0 if v is None else float(v)), s.bootstrap_values(n=draws, seed=seed)
 
 
 def set_init_seed(seed: int, name: str) -> int:

@@ -44,6 +44,7 @@ class LosoPlan:
     min_span_s: float = 3.0
     job_epochs: int | None = None
     job_init_from: str = "nearest"  # where the new set starts (adapt.config.JobConfig.init_from)
+    job: dict = field(default_factory=dict)  # overrides of the job's other fields (adapt.config.JobConfig)
     unknown_set: str | None = "x-adapter"  # the set for frames the monitor calls unknown (AgentConfig.unknown_set)
     # novelty score of the agent's monitor (adapt.novelty.SCORES); the ranking of scores flips with
     # the backbone's quality (DESIGN.md section 8), so a plan names the one its evidence supports
@@ -91,10 +92,15 @@ PLANS: dict[str, LosoPlan] = {
     # points) cannot resolve; 90 can. Its detectors are weak (validation mAP@0.5 below
     # 0.1), and with a weak RGB backbone the feature score beats max-softmax (DESIGN.md section 8);
     # its frame scores are noisy, so leaving the unknown state takes 12 known frames in a row.
+    # Its jobs keep the job rules before 2026-12-14 (point values, early stopping on the gate's
+    # tail): on 20 held-out frames at mAP@0.5 below 0.1 the interval gate rejects night's job (new -
+    # x-adapter +0.006, interval -0.033 .. +0.093; day's passes; docs/results/gate/regate.py), and
+    # the tests of what a landed set does would test nothing. tests/test_job.py tests those rules.
     "tiny": LosoPlan("tiny", "tiny", scenes=("day", "night", "fog", "snow"), per_scene=120, known_frames=30,
                      splits={"train": 0.6, "val": 0.25, "test": 0.15},
                      hidden_frames=120, protocol="paper", max_epochs=8, trigger_frames=80, min_frames=40,
-                     novelty_score="mahalanobis", hysteresis={"k": 6, "n": 10, "m": 12}),
+                     novelty_score="mahalanobis", hysteresis={"k": 6, "n": 10, "m": 12},
+                     job={"gate_level": None, "val_fraction": 0.0, "holdout_gap": 0}),
     # The committed full run (docs/results/loso.md).
     # Novelty score from evidence on its own models (`rgbx monitor eval`, README): Mahalanobis on
     # the frame vector's style statistics separates every held-out scene on validation stills

@@ -29,6 +29,15 @@ def requeue_with(agent_dir: Path, **job) -> int:
         return st.enqueue(JOB_KIND, old.candidate_id, {**old.params, "job": asdict(cfg)})
 
 
+def fixed_scores(monkeypatch, held: dict, spread: dict | None = None) -> None:
+    """Held-out mAP@0.5 per set name, the same on every bootstrap draw unless ``spread`` gives a
+    set draws that alternate value +- spread (so its paired interval with a rival widens)."""
+    def score(model, name, cache, draws=0, seed=0):
+        d = (spread or {}).get(name, 0.0)
+        return held[name], [held[name] + (d if k % 2 else -d) for k in range(draws)]
+    monkeypatch.setattr(adapt.job, "score_set_on_cache", score)
+
+
 def crash_at(step: str):
     def hook(name: str) -> None:
         if name == step:
@@ -109,7 +118,7 @@ def test_gate_keeps_a_copy_of_the_unknown_set_when_it_wins(agent_copy, queued_ag
 
     jid = requeue_with(agent_copy, gate_margin=0.0)
     held = {"new-2": 0.20, "agnostic": 0.30, "x-adapter": 0.50}
-    monkeypatch.setattr(adapt.job, "evaluate_set_on_cache", lambda model, name, cache: held[name])
+    fixed_scores(monkeypatch, held)
     real_save = adapt.job.save_set
 
     def crash_on_copy(model, name, path, meta=None, **kw):
@@ -146,7 +155,7 @@ def test_a_trained_set_that_ties_the_fallback_is_not_saved_by_the_unknown_set(ag
     """Adopting needs the unknown-scene set to beat the fallback too, or the scene gains nothing."""
     jid = requeue_with(agent_copy, gate_margin=0.0)  # the fixture's agent accepts anything
     held = {"new-2": 0.20, "agnostic": 0.50, "x-adapter": 0.50}
-    monkeypatch.setattr(adapt.job, "evaluate_set_on_cache", lambda model, name, cache: held[name])
+    fixed_scores(monkeypatch, held)
     assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "rejected"}]
     g = json.loads((agent_copy / "jobs" / str(jid) / "gate.json").read_text())
     assert not g["accepted"] and g["adopted"] == "trained" and len(g["reasons"]) == 2
@@ -158,10 +167,38 @@ def test_pseudo_labels_never_adopt_the_unknown_set_that_made_them(agent_copy, mo
     jid = requeue_with(agent_copy, gate_margin=0.0, labels="pseudo")
     monkeypatch.setattr(adapt.job, "pseudo_labels", lambda frames, *a: [ground_truth(f) for f in frames])
     held = {f"new-{jid}": 0.20, "agnostic": 0.30, "x-adapter": 0.50}
-    monkeypatch.setattr(adapt.job, "evaluate_set_on_cache", lambda model, name, cache: held[name])
+    fixed_scores(monkeypatch, held)
     assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "rejected"}]
     g = json.loads((agent_copy / "jobs" / str(jid) / "gate.json").read_text())
     assert g["adopted"] == "trained" and not g["accepted"]
+
+
+@pytest.mark.parametrize("x_spread, level, status, adopted", [
+    (0.20, 0.95, "rejected", "trained"),  # every win is inside its interval: the fallback stays
+    (0.0, 0.95, "done", "x-adapter"),  # the unknown-scene set beats the fallback on every draw
+    (0.20, None, "done", "trained"),  # point values: the trained set leads, so it lands
+])
+def test_a_win_inside_its_interval_is_a_tie_and_keeps_what_the_agent_has(agent_copy, monkeypatch, x_spread, level,
+                                                                         status, adopted):
+    """The trained set leads on the held-out frames' sum but its paired interval with the
+    unknown-scene set reaches below 0 (a tie): the scene keeps a copy of that set if it beats
+    the fallback over its interval, else the job is rejected; on point values the lead wins."""
+    jid = requeue_with(agent_copy, gate_margin=0.0, gate_level=level)
+    held = {f"new-{jid}": 0.40, "agnostic": 0.20, "x-adapter": 0.35}
+    fixed_scores(monkeypatch, held, spread={f"new-{jid}": 0.10, "x-adapter": x_spread})
+    assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": status}]
+    g = json.loads((agent_copy / "jobs" / str(jid) / "gate.json").read_text())
+    assert g["level"] == level and g["draws"] == (0 if level is None else 200) and g["adopted"] == adopted
+    if level is None:
+        assert g["ci_new"] == {"fallback": None, "unknown_set": None} and g["reasons"] == []
+        return
+    assert g["ci_new"]["fallback"][0] > 0 > g["ci_new"]["unknown_set"][0]
+    if status == "rejected":
+        assert g["ci_unknown_set"]["fallback"] == [-0.05, 0.35]
+        (reason,) = g["reasons"]
+        assert "x-adapter" in reason and "at 95%" in reason and "-0.050 .." in reason, reason
+    else:
+        assert g["ci_unknown_set"]["fallback"] == [0.15, 0.15] and g["reasons"] == []
 
 
 def refine_job(agent_dir: Path, **job) -> tuple[int, int]:
@@ -204,7 +241,9 @@ def test_a_rejected_refinement_keeps_the_current_version(agent_copy):
 
 
 @pytest.mark.parametrize("bad", [{"epochs": 0}, {"labels": "maybe"}, {"holdout_fraction": 1.0},
-                                 {"pseudo_threshold": 1.5}, {"init_from": ""}])
+                                 {"pseudo_threshold": 1.5}, {"init_from": ""},
+                                 {"gate_level": 1.0}, {"gate_level": 0.0}, {"gate_draws": 0},
+                                 {"val_fraction": 0.8}, {"val_fraction": -0.1}, {"holdout_gap": -1}])
 def test_job_config_refuses_bad_values(bad):
     with pytest.raises(ValueError):
         JobConfig(**bad)
@@ -235,6 +274,41 @@ def test_init_from_the_fallback_or_a_named_set(agent_copy):
     assert work(agent_copy, once=True, device="cpu") == [{"id": jid2, "status": "failed"}]
     with Store.open(agent_copy, create=False) as st:
         assert "init_from 'mars' is not a set" in st.job(jid2).error
+
+
+@pytest.mark.parametrize("gap", [2, 50])
+def test_early_stopping_has_its_own_block_apart_from_the_gate_frames(agent_copy, monkeypatch, gap):
+    """train | gap | early-stopping block | gap | gate's tail, in time order; a buffer too short for
+    that (gap 50) stops early on the tail, as jobs did before the split, and says so."""
+    seen = {}
+    real_train, real_score = adapt.job.train_fusion_set, adapt.job.score_set_on_cache
+
+    def train(model, name, train_cache, val_cache, **kw):
+        seen["train"], seen["val"] = (c.data["image_id"].tolist() for c in (train_cache, val_cache))
+        return real_train(model, name, train_cache, val_cache, **kw)
+
+    def score(model, name, cache, *a, **kw):
+        seen["held"] = cache.data["image_id"].tolist()
+        return real_score(model, name, cache, *a, **kw)
+
+    monkeypatch.setattr(adapt.job, "train_fusion_set", train)
+    monkeypatch.setattr(adapt.job, "score_set_on_cache", score)
+    jid = requeue_with(agent_copy, val_fraction=0.2, holdout_gap=gap)
+    work(agent_copy, once=True, device="cpu")
+    folder = agent_copy / "jobs" / str(jid)
+    order = [r["frame"] for r in json.loads((folder / "labels.json").read_text())["rows"]]  # by time
+    n, t = len(order), json.loads((folder / "train.json").read_text())
+    k, v = round(n * 0.25), round(n * 0.2)
+    assert seen["held"] == order[n - k:] and t["held_frames"] == k
+    with Store.open(agent_copy, create=False) as st:
+        log = "\n".join(line for _, line in st.job_logs(jid))
+    if gap == 2:
+        assert n >= 20 and seen["val"] == order[n - k - gap - v:n - k - gap]
+        assert seen["train"] == order[:n - k - 2 * gap - v] and t["train_frames"] == n - k - 2 * gap - v
+        assert (t["val_frames"], t["gap_frames"]) == (v, gap) and f"early stopping on {v} frames between" in log
+    else:
+        assert seen["val"] == seen["held"] and seen["train"] == order[:n - k]
+        assert (t["val_frames"], t["gap_frames"]) == (0, 0) and "buffer too short for its own block" in log
 
 
 def test_worker_on_a_missing_agent_dir(tmp_path):

@@ -1,0 +1,44 @@
+"""Run a finished job's gate again on its own held-out frames under another gate rule, with the
+job's own code (adapt.job.AdaptationJob.step_gate) on a copy of its folder; the agent's folder is
+only read. Prints the verdict and the paired intervals of gate.json. For a job that ran first on
+its models (no earlier bank entries), as in every LOSO arm's job 1.
+
+    python docs/results/gate/regate.py MODELS AGENT JOB [LEVEL|none ...]
+"""
+import json
+import shutil
+import sys
+import tempfile
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+
+from adapt.config import JobConfig
+from adapt.job import AdaptationJob, JobRejected
+from detector.checkpoint import load_models
+from memory.store import Store
+
+torch.set_num_threads(1)
+models_dir, agent, job_id = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
+levels = [None if a == "none" else float(a) for a in sys.argv[4:]] or [None, 0.95]
+with Store.open(agent, create=False, readonly=True) as store, tempfile.TemporaryDirectory() as tmp:
+    job = store.job(job_id)
+    if any(e.job_id is not None and e.job_id < job_id for e in store.bank()):
+        sys.exit(f"job {job_id}: earlier jobs changed the bank; this script re-gates first jobs only")
+    for level in levels:
+        runner = AdaptationJob(store, job, "regate", load_models(models_dir, "cpu"), models_dir)
+        runner.dir = Path(tmp) / f"job{job_id}-{level}"
+        shutil.copytree(agent / "jobs" / str(job_id), runner.dir, ignore=shutil.ignore_patterns("gate.json"))
+        runner.log = print
+        runner.cfg = JobConfig(**{**asdict(runner.cfg), "gate_level": level})
+        runner.step_train()  # finds train.json: loads the trained set into the model
+        try:
+            runner.step_gate()
+        except JobRejected:
+            pass
+        g = json.loads((runner.dir / "gate.json").read_text())
+        print(json.dumps({"job": job_id, "level": level, "accepted": g["accepted"], "adopted": g["adopted"],
+                          "map50": {k: g[k] for k in ("map50_new", "map50_fallback", "map50_unknown_set",
+                                                      "map50_current")},
+                          "ci_new": g.get("ci_new"), "ci_unknown_set": g.get("ci_unknown_set")}), flush=True)
