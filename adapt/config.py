@@ -41,7 +41,7 @@ class JobConfig:
     # new - rival must exceed gate_margin; a gap inside the interval is a tie and a tie keeps what
     # the agent has (the same rule as every report's "tie"). None compares point values, the rule of
     # every job before 2026-12-14: on the deploy-snow LOSO it landed a set that won the tail by
-    # +0.065 [-0.003, +0.13] over x-adapter and lost 0.065 on the test stills (docs/results/gate.md).
+    # +0.065 [-0.001, +0.13] over x-adapter and lost 0.065 on the test stills (docs/results/gate.md).
     gate_level: float | None = 0.95
     gate_draws: int = 200
     gate_max_cls_drop: float = 0.02  # old-scene classifier top-1 may drop at most this much
