@@ -376,6 +376,11 @@ class AdaptationJob:
                 f"held-out mAP@0.5 {new:.3f} does not beat {who}'s {scored[name][0]:.3f}{at}"
                 + ("" if wins[k][1] is None else f" (new - it: {wins[k][1][0]:+.3f} .. {wins[k][1][1]:+.3f})")
                 for k, (who, name) in rivals.items() if not wins[k][0]]
+            if reasons and adopt_wins and level is not None and self.cfg.adopt_unknown_set and self.cfg.labels != "pseudo":
+                reasons += [f"no copy of {self.unknown_set}: it does not beat {who}'s {scored[name][0]:.3f}{at}"
+                            + ("" if adopt_wins[k][1] is None else
+                               f" (it - that: {adopt_wins[k][1][0]:+.3f} .. {adopt_wins[k][1][1]:+.3f})")
+                            for k, (who, name) in rivals.items() if k in adopt_wins and not adopt_wins[k][0]]
             if drop > self.cfg.gate_max_cls_drop:
                 reasons.append(f"old-scene classifier top-1 drops {drop:.3f} (> {self.cfg.gate_max_cls_drop})")
             # written before the copy is made (its own file, ADOPTED_FILE), so a resumed job copies again

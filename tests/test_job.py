@@ -96,10 +96,11 @@ def test_gate_rejects_and_logs_its_figures(agent_copy):
         assert job.status == "rejected" and job.error is None
         g = job.metrics["gate"]
         # the new set must beat both ways the agent detected this scene without it
-        assert not g["accepted"] and len(g["reasons"]) == 3, g["reasons"]
+        assert not g["accepted"] and len(g["reasons"]) == 4, g["reasons"]  # 2 rivals, no copy, classifier
         assert "does not beat the fallback" in g["reasons"][0]
         assert "does not beat the unknown-scene set x-adapter" in g["reasons"][1]
-        assert "classifier top-1 drops" in g["reasons"][2]
+        assert g["reasons"][2].startswith("no copy of x-adapter: it does not beat the fallback")
+        assert "classifier top-1 drops" in g["reasons"][3]
         assert 0.0 <= g["map50_new"] <= 1.0 and 0.0 <= g["map50_fallback"] <= 1.0
         assert g["unknown_set"] == "x-adapter" and 0.0 <= g["map50_unknown_set"] <= 1.0
         assert set(job.metrics["seconds"]) == set(STEPS[:-1])  # never reached register
@@ -158,7 +159,7 @@ def test_a_trained_set_that_ties_the_fallback_is_not_saved_by_the_unknown_set(ag
     fixed_scores(monkeypatch, held)
     assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "rejected"}]
     g = json.loads((agent_copy / "jobs" / str(jid) / "gate.json").read_text())
-    assert not g["accepted"] and g["adopted"] == "trained" and len(g["reasons"]) == 2
+    assert not g["accepted"] and g["adopted"] == "trained" and len(g["reasons"]) == 3  # 2 rivals, no copy
 
 
 def test_pseudo_labels_never_adopt_the_unknown_set_that_made_them(agent_copy, monkeypatch):
@@ -195,8 +196,9 @@ def test_a_win_inside_its_interval_is_a_tie_and_keeps_what_the_agent_has(agent_c
     assert g["ci_new"]["fallback"][0] > 0 > g["ci_new"]["unknown_set"][0]
     if status == "rejected":
         assert g["ci_unknown_set"]["fallback"] == [-0.05, 0.35]
-        (reason,) = g["reasons"]
+        reason, no_copy = g["reasons"]
         assert "x-adapter" in reason and "at 95%" in reason and "-0.050 .." in reason, reason
+        assert no_copy.startswith("no copy of x-adapter: it does not beat the fallback agnostic's 0.200 at 95%")
     else:
         assert g["ci_unknown_set"]["fallback"] == [0.15, 0.15] and g["reasons"] == []
 
