@@ -366,21 +366,21 @@ class AdaptationJob:
             # they are the unknown-scene set's own detections, so it wins by construction.
             adopt_wins = {k: beats(self.unknown_set, name) for k, (_, name) in rivals.items()
                           if k != "unknown_set"} if unk is not None else {}
-            adopt = (self.cfg.adopt_unknown_set and self.cfg.labels != "pseudo" and unk is not None
-                     and (not all(w for w, _ in wins.values()) if level is not None else unk > new)
+            may_adopt = self.cfg.adopt_unknown_set and self.cfg.labels != "pseudo" and unk is not None
+            adopt = (may_adopt and (not all(w for w, _ in wins.values()) if level is not None else unk > new)
                      and all(w for w, _ in adopt_wins.values()))
             cls = _load(self.dir / "classifier.json")
             drop = cls["old_before"] - cls["old_after"]
             at = "" if level is None else f" at {level:.0%}"
-            reasons = [] if adopt else [
-                f"held-out mAP@0.5 {new:.3f} does not beat {who}'s {scored[name][0]:.3f}{at}"
-                + ("" if wins[k][1] is None else f" (new - it: {wins[k][1][0]:+.3f} .. {wins[k][1][1]:+.3f})")
-                for k, (who, name) in rivals.items() if not wins[k][0]]
-            if reasons and adopt_wins and level is not None and self.cfg.adopt_unknown_set and self.cfg.labels != "pseudo":
-                reasons += [f"no copy of {self.unknown_set}: it does not beat {who}'s {scored[name][0]:.3f}{at}"
-                            + ("" if adopt_wins[k][1] is None else
-                               f" (it - that: {adopt_wins[k][1][0]:+.3f} .. {adopt_wins[k][1][1]:+.3f})")
-                            for k, (who, name) in rivals.items() if k in adopt_wins and not adopt_wins[k][0]]
+
+            def lost(results: dict, head: str, diff: str) -> list[str]:
+                return [f"{head} does not beat {who}'s {scored[name][0]:.3f}{at}"
+                        + ("" if results[k][1] is None else f" ({diff}: {results[k][1][0]:+.3f} .. {results[k][1][1]:+.3f})")
+                        for k, (who, name) in rivals.items() if k in results and not results[k][0]]
+
+            reasons = [] if adopt else lost(wins, f"held-out mAP@0.5 {new:.3f}", "new - it")
+            if reasons and may_adopt and level is not None:
+                reasons += lost(adopt_wins, f"no copy of {self.unknown_set}: it", "it - that")
             if drop > self.cfg.gate_max_cls_drop:
                 reasons.append(f"old-scene classifier top-1 drops {drop:.3f} (> {self.cfg.gate_max_cls_drop})")
             # written before the copy is made (its own file, ADOPTED_FILE), so a resumed job copies again

@@ -26,8 +26,9 @@ with Store.open(agent, create=False, readonly=True) as store, tempfile.Temporary
     job = store.job(job_id)
     if any(e.job_id is not None and e.job_id < job_id for e in store.bank()):
         sys.exit(f"job {job_id}: earlier jobs changed the bank; this script re-gates first jobs only")
+    model = load_models(models_dir, "cpu")  # the gate only reads it; the first step_train adds the set
     for level in levels:
-        runner = AdaptationJob(store, job, "regate", load_models(models_dir, "cpu"), models_dir)
+        runner = AdaptationJob(store, job, "regate", model, models_dir)
         runner.dir = Path(tmp) / f"job{job_id}-{level}"
         shutil.copytree(agent / "jobs" / str(job_id), runner.dir, ignore=shutil.ignore_patterns("gate.json"))
         runner.log = print

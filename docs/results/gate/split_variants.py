@@ -19,7 +19,7 @@ torch.set_num_threads(1)
 from detector.checkpoint import load_models, add_set_file
 from detector.cache import FeatureCache
 from detector.data import prepare
-from detector.train_fusion import train_fusion_set, cache_detections, cache_scorer
+from detector.train_fusion import score_set_on_cache, train_fusion_set
 from detector.config import get_preset
 from detector.coco import paired_interval
 from scenarios.paired import PairedDataset
@@ -38,15 +38,11 @@ test = FeatureCache.load(tc)
 print("buffer", n, "test stills", len(test), "sets", list(model.sets), flush=True)
 B = 500
 
-def score(name, c):
-    s = cache_scorer(c, cache_detections(model, name, c))
-    return s.stats()["map50"] or 0.0, s.bootstrap_values(n=B, seed=0)
-
 def compare(name, c, rivals=("agnostic", "x-adapter")):
-    v, d = score(name, c)
+    v, d = score_set_on_cache(model, name, c, B, 0)
     out = {"new": round(v, 4)}
     for r in rivals:
-        rv, rd = score(r, c)
+        rv, rd = score_set_on_cache(model, r, c, B, 0)
         lo, hi = paired_interval(d, rd)
         out[r] = [round(rv, 4), round(v - rv, 4), round(lo, 4), round(hi, 4)]
     return out
