@@ -229,8 +229,9 @@ class Agent:
         """A stretch ended with too few frames: a new candidate is discarded, a reopened one goes
         back to backing its scene (its new frames stay, for the next refinement)."""
         if c.info.get("refine"):
-            info = {k: v for k, v in c.info.items() if k not in ("refine", "seen_at_reopen")}
-            self.store.candidate_close(c.id, "adapted", info)
+            from adapt.job import back_to_adapted
+
+            back_to_adapted(self.store, c.id)
             self.log(f"{when}; candidate {c.id} back to adapted ({_fresh(c)} new frames, too few to refine)")
         else:
             self.store.candidate_close(c.id, "discarded", {"reason": f"only {c.count} frames"})

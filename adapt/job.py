@@ -44,6 +44,18 @@ ADOPTED_FILE = "adopted.safetensors"  # a copy of the unknown-scene set, when th
 BEFORE_STEP: Callable[[str], None] | None = None
 
 
+# what a reopened candidate carries while it buffers for a refinement (Agent.step, Store.candidate_reopen)
+REOPEN_KEYS = ("refine", "seen_at_reopen")
+
+
+def back_to_adapted(store: Store, cand_id: int, **info) -> None:
+    """The candidate's buffer backs a bank entry again. Every way back (a job done, a refinement
+    rejected, a stretch too short to refine) leaves the same info: the reopening marks dropped,
+    ``info`` merged into the rest."""
+    kept = {k: v for k, v in store.candidate(cand_id).info.items() if k not in REOPEN_KEYS}
+    store.candidate_close(cand_id, "adapted", kept | info)
+
+
 class ClassifierConflict(Exception):
     """Another job registered a grown classifier after this one grew its own from the old one."""
 
@@ -476,7 +488,7 @@ def run_claimed(store: Store, job: Job, owner: str, model: RGBXDetector, models_
         metrics = {**runner.metrics, "scene": runner.name, "seconds": runner.seconds, **r.args[0]}
         store.finish(job.id, "rejected", metrics, owner=owner)
         if runner.refine and job.candidate_id is not None:  # the buffer still backs the current version
-            store.candidate_close(job.candidate_id, "adapted", {"set": runner.name, "refine_rejected": job.id})
+            back_to_adapted(store, job.candidate_id, refine_rejected=job.id)
         runner.log("rejected" + (f": {runner.refine} keeps its current version" if runner.refine else ""))
         return "rejected"
     except Exception as e:  # noqa: BLE001 - any failure must end the job, visibly, and leave the bank alone
@@ -491,5 +503,5 @@ def run_claimed(store: Store, job: Job, owner: str, model: RGBXDetector, models_
         return "failed"
     store.finish(job.id, "done", metrics, owner=owner)
     if job.candidate_id is not None:  # the buffer has become a bank entry: say so in `memory stats`
-        store.candidate_close(job.candidate_id, "adapted", {"job": job.id, "set": runner.name})
+        back_to_adapted(store, job.candidate_id, job=job.id, set=runner.name)
     return "done"

@@ -227,6 +227,7 @@ def test_a_refinement_gives_the_scene_its_next_version(agent_copy):
         g = st.job(jid).metrics["gate"]
         assert 0.0 <= g["map50_current"] <= 1.0  # the current version was a rival
         assert st.candidate(cand).status == "adapted"
+        assert st.candidate(cand).info == {"job": jid, "set": "new-1"}  # the reopening marks are gone
     train = json.loads((agent_copy / "jobs" / str(jid) / "train.json").read_text())
     assert train["init_from"] == "new-1"
 
@@ -240,6 +241,8 @@ def test_a_rejected_refinement_keeps_the_current_version(agent_copy):
         reasons = st.job(jid).metrics["gate"]["reasons"]
         assert any("does not beat the current new-1" in r for r in reasons), reasons
         assert st.candidate(cand).status == "adapted"  # it still backs new-1@1 and may reopen
+        # the same shape as after a done job (it may reopen again), plus which refinement lost
+        assert st.candidate(cand).info == {"job": 1, "set": "new-1", "refine_rejected": jid}
 
 
 @pytest.mark.parametrize("bad", [{"epochs": 0}, {"labels": "maybe"}, {"holdout_fraction": 1.0},
