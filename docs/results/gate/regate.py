@@ -6,6 +6,7 @@ its models (no earlier bank entries), as in every LOSO arm's job 1.
     python docs/results/gate/regate.py MODELS AGENT JOB [LEVEL|none ...]
 """
 import json
+import re
 import shutil
 import sys
 import tempfile
@@ -20,8 +21,14 @@ from detector.checkpoint import load_models
 from memory.store import Store
 
 torch.set_num_threads(1)
+LEVEL = re.compile(r"^(none|0?\.\d+)$")
+if len(sys.argv) < 4 or not sys.argv[3].isdigit() or not all(LEVEL.match(a) for a in sys.argv[4:]):
+    sys.exit("usage: python docs/results/gate/regate.py MODELS AGENT JOB [LEVEL|none ...]  (LEVEL in (0, 1))")
 models_dir, agent, job_id = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
 levels = [None if a == "none" else float(a) for a in sys.argv[4:]] or [None, 0.95]
+for need in (models_dir / "model.json", agent / "store.db"):
+    if not need.exists():
+        sys.exit(f"{need}: missing (MODELS: a models directory; AGENT: an agent folder)")
 with Store.open(agent, create=False, readonly=True) as store, tempfile.TemporaryDirectory() as tmp:
     job = store.job(job_id)
     if any(e.job_id is not None and e.job_id < job_id for e in store.bank()):

@@ -11,6 +11,7 @@ it (val:0 is the job's split before 720ff03); purged:G: train | G | 22 frames fo
 job uses since 720ff03, G = 8); fixed:E:G: E epochs, no early stopping, G frames before the tail.
 """
 import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -24,7 +25,13 @@ from detector.config import get_preset
 from detector.coco import paired_interval
 from scenarios.paired import PairedDataset
 
+VARIANT = re.compile(r"^(job|val:\d+|purged:\d+|fixed:[1-9]\d*:\d+)$")
+if len(sys.argv) < 3 or not all(VARIANT.match(a) for a in sys.argv[2:]):
+    sys.exit(__doc__.strip().split("\n\n")[1].strip())
 R, args = Path(sys.argv[1]), sys.argv[2:]
+for need in (R / "world", R / "snow/baseline", R / "snow/arm-gt/agent/jobs/1/cache/cache.json"):
+    if not need.exists():
+        sys.exit(f"{need}: missing (REPORT3 must be a finished deploy-snow LOSO folder)")
 model = load_models(R / "snow/baseline", "cpu"); model.eval()
 job = R / "snow/arm-gt/agent/jobs/1"
 cache = FeatureCache.load(job / "cache")
