@@ -30,6 +30,10 @@ def loso(
     out: Path = typer.Option(..., "--out", help="report folder (reused: finished stages are skipped)"),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
     as_json: bool = typer.Option(False, "--json", help="print results.json's object on stdout"),
+    only: str = typer.Option(None, "--only", show_default=False,
+                             help="world | oracle | baselines: run that part and stop; the whole command "
+                                  "then finds it cached. On 2 cores: --only world, then --only oracle and "
+                                  "--only baselines (deploy protocol) in two processes at once"),
 ) -> None:
     """Leave-one-scene-out: train without a scene, drive into it, adapt, and report before/after/oracle."""
     from adapt.loso import resolve_hidden, resolve_labels, resolve_protocol, run_loso
@@ -50,7 +54,12 @@ def loso(
         def progress(done: int, total: int, info: str) -> None:
             bar.update(task, completed=done, total=total, info=info)
 
-        res = run_loso(p, hidden, arms, out, device=device, log=_log, progress=progress)
+        res = run_loso(p, hidden, arms, out, device=device, log=_log, progress=progress, only=only)
+    if only is not None:
+        done = ", ".join(f"{k} {v:.0f} s" for k, v in res["seconds"].items())
+        typer.echo(json.dumps(res) if as_json else f"--only {only} done in {out} ({done}); "
+                   "the same command without --only finishes the study")
+        return
     if as_json:
         from adapt.loso import public
 

@@ -184,14 +184,14 @@ def drive_facts(plan: LosoPlan, hidden: str, drive: dict) -> dict:
             "fps": drive["summary"]["fps"]}
 
 
-def run_hidden(plan: LosoPlan, ds, hidden: str, arms: list[str], out: Path, oracle: Path, oracle_eval: dict,
-               st: Stages, device: str, log: Log, progress: Progress | None) -> dict:
-    """Every stage for one hidden scene; returns its results.json entry."""
+def baseline_stages(plan: LosoPlan, ds, hidden: str, out: Path, oracle: Path | None, st: Stages, device: str,
+                    log: Log, progress: Progress | None) -> tuple[Path, dict, dict]:
+    """The stages of one hidden scene that come before any drive: its baseline stack (``oracle``:
+    where a paper-protocol baseline takes its detectors from), that stack's evaluation and the
+    novelty evidence. Returns (models dir, evaluation, novelty)."""
     hdir = out / hidden
-    known = plan.known(hidden)
     test = ds.indices(split="test")
-    test_h = ds.indices({hidden}, "test")
-    cfg = agent_config(plan, arms[0])
+    cfg = agent_config(plan, "gt")  # for min_confidence: the same in every label arm
     with st.stage(f"{hidden}: baseline base stack without {hidden} ({plan.protocol} protocol)"):
         models = ensure_base(ds, hdir / "baseline", plan.preset, exclude=hidden, score=plan.novelty_score,
                              hysteresis=plan.hysteresis, device=device, progress=progress,
@@ -204,6 +204,18 @@ def run_hidden(plan: LosoPlan, ds, hidden: str, arms: list[str], out: Path, orac
     with st.stage(f"{hidden}: novelty evidence ({hidden} vs known, test split)"):
         nov = cached_json(hdir / "novelty.json", lambda: monitor_evidence(
             load_models(models, resolve_device(device)), ds, novel=[hidden], split="test", seed=plan.seed))
+    return models, base_eval, nov
+
+
+def run_hidden(plan: LosoPlan, ds, hidden: str, arms: list[str], out: Path, oracle: Path, oracle_eval: dict,
+               st: Stages, device: str, log: Log, progress: Progress | None) -> dict:
+    """Every stage for one hidden scene; returns its results.json entry."""
+    hdir = out / hidden
+    known = plan.known(hidden)
+    test = ds.indices(split="test")
+    test_h = ds.indices({hidden}, "test")
+    cfg = agent_config(plan, arms[0])
+    models, base_eval, nov = baseline_stages(plan, ds, hidden, out, oracle, st, device, log, progress)
     scores = nov["per_scene"][hidden]
     entry: dict = {
         "hidden": hidden, "known": known, "protocol": plan.protocol, "test_frames": {"hidden": len(test_h),
@@ -314,12 +326,27 @@ def arm_entry(hidden: str, known: list[str], base_eval: dict, after: dict, oracl
 
 
 # -------------------------------------------------------------------------------------- study
+# parts of a study that can run on their own: in two processes at once, `oracle` and `baselines`
+# use both cores where a plain run trains the stacks one after the other (render the world first)
+ONLY = {"world": "render the stills",
+        "oracle": "the world, the oracle stack and its evaluation",
+        "baselines": "the world and each hidden scene's baseline stack, its evaluation and novelty evidence "
+                     "(deploy protocol: a paper-protocol baseline takes the oracle's detectors)"}
+
+
 def run_loso(plan: LosoPlan, hidden: list[str], labels: list[str], out: Path, protocol: str | None = None,
-             device: str = "auto", log: Log | None = None, progress: Progress | None = None) -> dict:
+             device: str = "auto", log: Log | None = None, progress: Progress | None = None,
+             only: str | None = None) -> dict:
     """The whole study; writes ``out/results.json``, ``out/report.md`` and figures; returns the
-    results object. Inputs are validated before anything is written."""
+    results object. Inputs are validated before anything is written. ``only`` (a key of ONLY)
+    runs that part and returns {"only", "seconds"}; a later whole run finds it cached."""
     log = log or (lambda line: None)
     plan = resolve_protocol(plan, protocol)
+    if only is not None and only not in ONLY:
+        raise DataError(f"--only {only!r} unknown (choose from {', '.join(ONLY)})")
+    if only == "baselines" and plan.protocol == "paper":
+        raise DataError("--only baselines needs --protocol deploy: a paper-protocol baseline takes its "
+                        "detectors from the oracle (run --only oracle, then the whole study)")
     hidden = [plan.check_hidden(h) for h in hidden]
     if plan.novelty_score not in SCORES:
         raise DataError(f"LOSO plan {plan.name!r}: novelty score {plan.novelty_score!r} unknown "
@@ -331,6 +358,10 @@ def run_loso(plan: LosoPlan, hidden: list[str], labels: list[str], out: Path, pr
     st = Stages(log)
     with st.stage("render world (all scenes, train/val/test)"):
         ds = plan_world(plan, out / "world", progress)
+    if only in ("world", "baselines"):
+        for h in hidden if only == "baselines" else []:
+            baseline_stages(plan, ds, h, out, None, st, device, log, progress)
+        return {"only": only, "seconds": st.seconds}
     with st.stage("oracle base stack (every scene)"):
         oracle = ensure_base(ds, out / "oracle", plan.preset, score=plan.novelty_score, device=device,
                              hysteresis=plan.hysteresis, progress=progress,
@@ -340,6 +371,8 @@ def run_loso(plan: LosoPlan, hidden: list[str], labels: list[str], out: Path, pr
         oracle_eval = cached_json(out / "eval_oracle.json", lambda: _slim(evaluate(
             load_models(oracle, resolve_device(device)), ds, BASE_MODES, indices=ds.indices(split="test"),
             min_confidence=cfg.min_confidence, seed=plan.seed, progress=progress)))
+    if only == "oracle":
+        return {"only": only, "seconds": st.seconds}
     runs = {h: run_hidden(plan, ds, h, arms, out, oracle, oracle_eval, st, device, log, progress) for h in hidden}
     results = {
         "plan": plan.to_dict(), "protocol": plan.protocol, "protocol_means": PROTOCOLS[plan.protocol],

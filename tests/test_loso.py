@@ -76,7 +76,8 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys):
         resolve_hidden(get_plan(PLAN), "rain")
     out = tmp_path / "report"
     for args, what in ((["--hide", "rain"], "rain"), (["--plan", "huge"], "huge"), (["--protocol", "lab"], "lab"),
-                       (["--labels", "weak"], "weak"), (["--device", "tpu"], "tpu")):
+                       (["--labels", "weak"], "weak"), (["--device", "tpu"], "tpu"), (["--only", "half"], "half"),
+                       (["--only", "baselines", "--protocol", "paper"], "--only baselines")):
         with pytest.raises(SystemExit) as e:
             main(["loso", "--out", str(out), *args])
         assert e.value.code == 2
@@ -208,3 +209,17 @@ def test_cli_json_rerun_resumes_from_the_cached_stages(study):
         assert got["runs"][h]["map50_hidden"] == res["runs"][h]["map50_hidden"]
         assert got["runs"][h]["novelty"] == res["runs"][h]["novelty"]
     assert took < 90, f"a rerun retrained something: {took:.0f} s"
+
+
+def test_only_the_oracle_part_runs_its_stages_and_leaves_the_report_alone(study, capsys):
+    from adapt.cli import main
+
+    out, _ = study
+    report = (out / "report.md").read_text()
+    main(["loso", "--plan", PLAN, "--hide", ",".join(HIDDEN), "--protocol", "paper", "--device", "cpu",
+          "--out", str(out), "--only", "oracle", "--json"])
+    got = json.loads(capsys.readouterr().out)
+    assert got["only"] == "oracle"
+    assert list(got["seconds"]) == ["render world (all scenes, train/val/test)", "oracle base stack (every scene)",
+                                    "evaluate oracle"]
+    assert (out / "report.md").read_text() == report
