@@ -326,19 +326,18 @@ def arm_entry(hidden: str, known: list[str], base_eval: dict, after: dict, oracl
 
 
 # -------------------------------------------------------------------------------------- study
-# parts of a study that can run on their own: in two processes at once, `oracle` and `baselines`
-# use both cores where a plain run trains the stacks one after the other (render the world first)
-ONLY = {"world": "render the stills",
-        "oracle": "the world, the oracle stack and its evaluation",
-        "baselines": "the world and each hidden scene's baseline stack, its evaluation and novelty evidence "
-                     "(deploy protocol: a paper-protocol baseline takes the oracle's detectors)"}
+# parts of a study that can run on their own: "world" renders the stills; "oracle" adds the oracle
+# stack and its evaluation; "baselines" adds each hidden scene's baseline stack, its evaluation and
+# novelty evidence (deploy protocol only: a paper-protocol baseline takes the oracle's detectors).
+# In two processes at once, "oracle" and "baselines" use both cores (render the world first).
+ONLY = ("world", "oracle", "baselines")
 
 
 def run_loso(plan: LosoPlan, hidden: list[str], labels: list[str], out: Path, protocol: str | None = None,
              device: str = "auto", log: Log | None = None, progress: Progress | None = None,
              only: str | None = None) -> dict:
     """The whole study; writes ``out/results.json``, ``out/report.md`` and figures; returns the
-    results object. Inputs are validated before anything is written. ``only`` (a key of ONLY)
+    results object. Inputs are validated before anything is written. ``only`` (one of ONLY)
     runs that part and returns {"only", "seconds"}; a later whole run finds it cached."""
     log = log or (lambda line: None)
     plan = resolve_protocol(plan, protocol)
@@ -358,9 +357,10 @@ def run_loso(plan: LosoPlan, hidden: list[str], labels: list[str], out: Path, pr
     st = Stages(log)
     with st.stage("render world (all scenes, train/val/test)"):
         ds = plan_world(plan, out / "world", progress)
-    if only in ("world", "baselines"):
-        for h in hidden if only == "baselines" else []:
+    if only == "baselines":
+        for h in hidden:
             baseline_stages(plan, ds, h, out, None, st, device, log, progress)
+    if only in ("world", "baselines"):
         return {"only": only, "seconds": st.seconds}
     with st.stage("oracle base stack (every scene)"):
         oracle = ensure_base(ds, out / "oracle", plan.preset, score=plan.novelty_score, device=device,
