@@ -124,11 +124,17 @@ def train_set(model, name: str, head: bool = False) -> None:
                      init_from=fallback, cfg=cfg, train_head=head)
 
 
+_x_tuned: dict = {}  # the three x-ft variants share one seeded fine-tune: trained once, then copied
+
+
 def x_finetune(model) -> None:
-    cfg = copy.deepcopy(get_preset(model.config.preset).train)
-    cfg.max_epochs, cfg.patience, cfg.warmup_steps, cfg.lr = 30, 4, 10, cfg.lr / 2
-    r = train_detector(model, "x", train_ps, val_ps, cfg, device="cpu")
-    print(f"  x fine-tune: val mAP@0.5 {r['best_map50']:.3f} at epoch {r['best_epoch']} of {r['epochs']}", flush=True)
+    if not _x_tuned:
+        cfg = copy.deepcopy(get_preset(model.config.preset).train)
+        cfg.max_epochs, cfg.patience, cfg.warmup_steps, cfg.lr = 30, 4, 10, cfg.lr / 2
+        r = train_detector(model, "x", train_ps, val_ps, cfg, device="cpu")
+        print(f"  x fine-tune: val mAP@0.5 {r['best_map50']:.3f} at epoch {r['best_epoch']} of {r['epochs']}", flush=True)
+        _x_tuned.update(copy.deepcopy(model.x.state_dict()))
+    model.x.load_state_dict(_x_tuned)
 
 
 def variant(name: str):
@@ -159,14 +165,14 @@ ref = evaluate(base, world, modes=["x", "x-adapter", fallback], indices=test)
 print(f"baseline on {scene} test: x {ref['map50']['x'][scene]:.3f}, x-adapter {ref['map50']['x-adapter'][scene]:.3f}, "
       f"{fallback} {ref['map50'][fallback][scene]:.3f}; LOSO: agnostic {agn:.3f}, oracle {orc:.3f}", flush=True)
 names = ["kept", "adabn-rgb", "adabn-rgb-x", "set", "set+head", "x-ft", "x-ft+sync", "x-ft+sync+set"]
-kept_eval = None
 print(f"| variant | scored mode | {scene} test mAP@0.5 | minus what the job kept, paired | recovery | x alone | {fallback} |")
 print("|---|---|---|---|---|---|---|")
 for name in names:
     t = time.perf_counter()
     m, mode = variant(name)
     res = evaluate(m, world, modes=sorted({mode, "x", fallback}), indices=test)
-    kept_eval = kept_eval or res
+    if name == "kept":  # first: every later variant is paired with it
+        kept_eval = res
     v = res["map50"][mode][scene]
     rec = (v - agn) / (orc - agn)
     gain = paired_gain(res, mode, kept_eval, "fixed:kept", scene)
