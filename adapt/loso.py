@@ -37,7 +37,8 @@ Progress = Callable[[int, int, str], None]
 LABEL_ARMS = ("gt", "pseudo")
 BASE_MODES = ("rgb", "x", "x-adapter", "agnostic", "adaptive")  # the method rows of the paper's table
 RECOVERY_NULL = ("recovery is null when the oracle does not beat the baseline's agnostic set on the hidden scene "
-                 "(denominator <= 0, or its paired 95 % interval includes 0): there is nothing to recover")
+                 "(denominator <= 0, or its paired 95 % interval includes 0): there is nothing to recover; "
+                 "and when no set joined the bank: the model is the baseline's, so any gain is its own routing")
 
 
 # ----------------------------------------------------------------------------------- inputs
@@ -88,6 +89,18 @@ def recovery(after: float | None, baseline: float | None, oracle: float | None) 
     if after is None or baseline is None or oracle is None or oracle - baseline <= 0:
         return None
     return round((after - baseline) / (oracle - baseline), 4)
+
+
+def arm_recovery(after: float | None, baseline: float | None, oracle: float | None, oracle_gap: dict | None,
+                 new_sets: list[str]) -> tuple[float | None, str | None]:
+    """An arm's recovery and why it is null (RECOVERY_NULL). A rejected job leaves the baseline's
+    model, whose classifier routing of the hidden scene must not be reported as recovery."""
+    if paired_verdict(oracle_gap) in ("tie", "lower"):
+        return None, "no_oracle_gap"
+    if not new_sets:
+        return None, "nothing_adapted"
+    r = recovery(after, baseline, oracle)
+    return r, None if r is not None else "no_oracle_gap"
 
 
 @torch.no_grad()
@@ -265,7 +278,7 @@ def run_hidden(plan: LosoPlan, ds, hidden: str, arms: list[str], out: Path, orac
         entry[key] = {"rgb": b["rgb"][key], "x": b["x"][key], "x-adapter": b.get("x-adapter", {}).get(key),
                       "agnostic": b["agnostic"][key], "adaptive": b["adaptive"][key], "after": first[key],
                       "oracle": o["adaptive"][key]}
-    for k in ("recovery", "old_scene_cls_acc", "adapt_seconds", "frames_buffered", "labels", "routing_hidden_to_new",
+    for k in ("recovery", "recovery_null", "old_scene_cls_acc", "adapt_seconds", "frames_buffered", "labels", "routing_hidden_to_new",
               "job_status", "candidates_hidden", "backward_transfer"):
         entry[k] = first[k]
     entry["recovery_null_means"] = RECOVERY_NULL
@@ -291,15 +304,15 @@ def arm_entry(hidden: str, known: list[str], base_eval: dict, after: dict, oracl
     # every job's time (a refinement's too, and a rejected one's: it was spent adapting)
     spent = [v for j in drive["jobs"] for v in ((j.get("metrics") or {}).get("seconds") or {}).values()]
     oracle_gap = paired_gain(oracle_eval, "adaptive", base_eval, "agnostic", hidden)
-    nothing_to_recover = paired_verdict(oracle_gap) in ("tie", "lower")  # RECOVERY_NULL
+    rec, null = arm_recovery(aft.get(hidden), base_eval["map50"]["agnostic"].get(hidden),
+                             oracle_eval["map50"]["adaptive"].get(hidden), oracle_gap, new_sets)
     return {
         "map50_hidden": aft.get(hidden), "ci95_hidden": after["ci95_map50"]["adaptive"].get(hidden),
         "map50_all": aft["all"], "ci95_all": after["ci95_map50"]["adaptive"]["all"],
         "paired": {"hidden_vs_baseline_agnostic": paired_gain(after, "adaptive", base_eval, "agnostic", hidden),
                    "all_vs_baseline_adaptive": paired_gain(after, "adaptive", base_eval, "adaptive", "all"),
                    "all_vs_oracle_adaptive": paired_gain(after, "adaptive", oracle_eval, "adaptive", "all")},
-        "recovery": None if nothing_to_recover else recovery(aft.get(hidden), base_eval["map50"]["agnostic"].get(hidden),
-                                                             oracle_eval["map50"]["adaptive"].get(hidden)),
+        "recovery": rec, "recovery_null": null,
         "oracle_gap_hidden": oracle_gap,
         "old_scene_cls_acc": {"before": _weighted_top1(base_eval, known), "after": _weighted_top1(after, known),
                               "job_replay_before": (m.get("old_scene_cls_acc") or {}).get("before"),

@@ -12,6 +12,10 @@ import numpy as np
 
 from detector.evaluate import format_gain, paired_verdict
 
+# the goals table's note for a null recovery, by the arm's recovery_null (adapt/loso.py RECOVERY_NULL)
+NULL_REASONS = {"no_oracle_gap": "recovery undefined (the oracle does not beat the baseline agnostic beyond its paired interval)",
+                "nothing_adapted": "nothing adapted (no set joined the bank): the model is the baseline's"}
+
 MODEL_ROWS = ("rgb", "x", "x-adapter", "agnostic", "adaptive")
 
 
@@ -155,7 +159,7 @@ def goals(results: dict) -> list[dict]:
             r = e["recovery"]
             out.append({"hidden": h, "arm": arm, "goal": f"recovery >= {target}", "value": r,
                         "met": None if r is None else r >= target, "by": None if r is None else round(r - target, 4),
-                        "note": None if r is not None else "recovery undefined (the oracle does not beat the baseline agnostic beyond its paired interval)"})
+                        "note": None if r is not None else NULL_REASONS.get(e.get("recovery_null") or "no_oracle_gap")})
             paired = e.get("paired") or {}
             for ref, goal, pkey in ((run["baseline"]["adaptive"], "all-scene mAP after >= baseline adaptive",
                                      "all_vs_baseline_adaptive"),
@@ -303,7 +307,8 @@ def write_report(results: dict, out: Path) -> list[Path]:
     lines += [""] + [f"![novelty {h} {a}](novelty_{h}_{a}.png)" for h in results["hidden"] for a in results["label_arms"]]
     lines += ["", "## Adaptation", ""] + adaptation_table(results)
     lines += ["", "Recovery = (after - baseline agnostic) / (oracle adaptive - baseline agnostic) on the hidden scene; "
-              "null when the denominator is <= 0 or the oracle's gap is inside its paired interval (nothing to recover).", ""]
+              "null when the denominator is <= 0 or the oracle's gap is inside its paired interval (nothing to recover), "
+              "or when no set joined the bank (the model is the baseline's; its own routing is not recovery).", ""]
     rows = [[h, a, fmt(results["runs"][h]["arms"][a]["recovery"])] for h in results["hidden"] for a in results["label_arms"]]
     lines += _table(["hidden", "labels", "recovery"], rows)
     road = on_road_table(results)

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from adapt.loso import recovery, resolve_hidden, run_loso
+from adapt.loso import arm_recovery, recovery, resolve_hidden, run_loso
 from adapt.loso_report import compare
 from scenarios.errors import DataError
 from scenarios.loso import get_plan
@@ -61,6 +61,15 @@ def test_recovery_is_null_without_anything_to_recover():
     assert recovery(0.5, 0.4, 0.4) is None  # oracle == baseline: undefined, not 0 or inf
     assert recovery(0.5, 0.4, 0.3) is None
     assert recovery(None, 0.4, 0.6) is None
+
+
+def test_an_arm_that_added_no_set_recovers_nothing():
+    lead, none_ = {"delta": 0.2, "ci95": [0.1, 0.3]}, {"delta": 0.01, "ci95": [-0.02, 0.04]}
+    assert arm_recovery(0.5, 0.4, 0.6, lead, ["new-1"]) == (0.5, None)
+    # a rejected job: the baseline's own classifier routing beat its fallback, which is no recovery
+    assert arm_recovery(0.5, 0.4, 0.6, lead, []) == (None, "nothing_adapted")
+    assert arm_recovery(0.5, 0.4, 0.41, none_, ["new-1"]) == (None, "no_oracle_gap")
+    assert arm_recovery(0.5, 0.4, 0.4, None, ["new-1"]) == (None, "no_oracle_gap")
 
 
 def test_gaps_inside_an_interval_are_ties():
@@ -174,7 +183,7 @@ def test_results_json_has_the_issue_keys(study):
         for key in ("map50_hidden", "map50_all"):
             assert {"agnostic", "adaptive", "after", "oracle", "rgb", "x", "x-adapter"} <= set(r[key])
         assert {"before", "after"} <= set(r["old_scene_cls_acc"])
-        for k in ("recovery", "adapt_seconds", "frames_buffered", "labels"):
+        for k in ("recovery", "recovery_null", "adapt_seconds", "frames_buffered", "labels"):
             assert k in r
         assert r["arms"]["gt"]["labels"] == r["labels"]
         assert "trace" not in r["arms"]["gt"]  # bulky arrays stay in the arm's own files
