@@ -37,6 +37,7 @@ def loso(
 ) -> None:
     """Leave-one-scene-out: train without a scene, drive into it, adapt, and report before/after/oracle."""
     from adapt.loso import resolve_hidden, resolve_labels, resolve_protocol, run_loso
+    from adapt.loso_report import recovery_null_of
     from scenarios.errors import DataError
     from scenarios.loso import get_plan
 
@@ -68,8 +69,7 @@ def loso(
     lines = [f"LOSO plan {p.name}, {p.protocol} protocol; report: {out / 'report.md'}"]
     for h, r in res["runs"].items():
         m, a = r["map50_hidden"], r["map50_all"]
-        rec = f"n/a: {(r.get('recovery_null') or 'no_oracle_gap').replace('_', ' ')}" if r["recovery"] is None \
-            else f"{r['recovery']:.2f}"
+        rec = f"n/a: {recovery_null_of(r).replace('_', ' ')}" if r["recovery"] is None else f"{r['recovery']:.2f}"
         lines.append(f"{h}: novelty AUROC {r['novelty']['auroc']:.3f} FPR95 {r['novelty']['fpr95']:.3f}; "
                      f"mAP@0.5 on {h} agnostic {m['agnostic']:.3f} adaptive {m['adaptive']:.3f} -> after "
                      f"{_f(m['after'])} (oracle {m['oracle']:.3f}, recovery {rec}); all scenes {a['adaptive']:.3f} -> "

@@ -16,6 +16,12 @@ from detector.evaluate import format_gain, paired_verdict
 NULL_REASONS = {"no_oracle_gap": "recovery undefined (the oracle does not beat the baseline agnostic beyond its paired interval)",
                 "nothing_adapted": "nothing adapted (no set joined the bank): the model is the baseline's"}
 
+
+def recovery_null_of(entry: dict) -> str:
+    """Why an arm's (or run's) recovery is null; results written before ``recovery_null`` existed
+    had only the oracle-gap reason."""
+    return entry.get("recovery_null") or "no_oracle_gap"
+
 MODEL_ROWS = ("rgb", "x", "x-adapter", "agnostic", "adaptive")
 
 
@@ -159,7 +165,7 @@ def goals(results: dict) -> list[dict]:
             r = e["recovery"]
             out.append({"hidden": h, "arm": arm, "goal": f"recovery >= {target}", "value": r,
                         "met": None if r is None else r >= target, "by": None if r is None else round(r - target, 4),
-                        "note": None if r is not None else NULL_REASONS.get(e.get("recovery_null") or "no_oracle_gap")})
+                        "note": None if r is not None else NULL_REASONS.get(recovery_null_of(e))})
             paired = e.get("paired") or {}
             for ref, goal, pkey in ((run["baseline"]["adaptive"], "all-scene mAP after >= baseline adaptive",
                                      "all_vs_baseline_adaptive"),

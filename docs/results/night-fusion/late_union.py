@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torchvision.ops import batched_nms
+from torchvision.ops import batched_nms, box_iou
 
 from detector.checkpoint import load_models
 from detector.coco import ImageDetections, score_prepared
@@ -47,12 +47,8 @@ def found(dets: ImageDetections, box: np.ndarray, cls: int, thr: float) -> bool:
     m = (dets.classes == cls) & (dets.scores >= thr)
     if not m.any():
         return False
-    b = dets.boxes[m]
-    iw = np.clip(np.minimum(b[:, 2], box[2]) - np.maximum(b[:, 0], box[0]), 0, None)
-    ih = np.clip(np.minimum(b[:, 3], box[3]) - np.maximum(b[:, 1], box[1]), 0, None)
-    inter = iw * ih
-    area = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) + (box[2] - box[0]) * (box[3] - box[1]) - inter
-    return bool((inter / np.maximum(area, 1e-9) >= 0.5).any())
+    iou = box_iou(torch.from_numpy(dets.boxes[m].astype(np.float32)), torch.from_numpy(box[None].astype(np.float32)))
+    return bool((iou >= 0.5).any())
 
 
 THR = 0.3

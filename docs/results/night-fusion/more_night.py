@@ -23,12 +23,14 @@ from pathlib import Path
 
 import torch
 
+from adapt.loso_report import fmt
 from detector.bank import AGNOSTIC, X_ADAPTER
 from detector.cache import FeatureCache
 from detector.checkpoint import load_models
 from detector.coco import paired_interval, percentile_interval
 from detector.config import get_preset
 from detector.data import prepare
+from detector.evaluate import format_gain
 from detector.train_fusion import score_set_on_cache, train_fusion_set
 from scenarios.readers import open_dataset
 
@@ -73,14 +75,12 @@ scores = {(s, k): score_set_on_cache(model, s, c, draws=DRAWS) for s in sets for
 
 def ci(s: str, k: str) -> str:
     v, d = scores[(s, k)]
-    lo, hi = percentile_interval(d)
-    return f"{v:.3f} [{lo:.2f}, {hi:.2f}]"
+    return fmt(v, percentile_interval(d))
 
 
 def gain(a: str, b: str, k: str) -> str:
     (va_, da), (vb, db) = scores[(a, k)], scores[(b, k)]
-    lo, hi = paired_interval(da, db)
-    return f"{va_ - vb:+.3f} [{lo:+.2f}, {hi:+.2f}]"
+    return format_gain({"delta": va_ - vb, "ci95": paired_interval(da, db)})
 
 
 print(f"\n| set | night test, {len(te)} new stills | night test, {len(te_world)} stills of the stack's world |")

@@ -33,12 +33,14 @@ from pathlib import Path
 
 import torch
 
+from adapt.loso_report import fmt
 from detector.bank import AGNOSTIC, X_ADAPTER
 from detector.cache import FeatureCache
 from detector.checkpoint import load_models
 from detector.config import get_preset
 from detector.coco import paired_interval, percentile_interval
 from detector.data import prepare
+from detector.evaluate import format_gain
 from detector.train_fusion import score_set_on_cache, train_fusion_set
 from scenarios.readers import open_dataset
 
@@ -80,14 +82,12 @@ def scores(model, name: str) -> dict:
 
 def gain(a: dict, b: dict, part: str) -> str:
     (va, da), (vb, db) = a["test"][part], b["test"][part]
-    lo, hi = paired_interval(da, db)
-    return f"{va - vb:+.3f} [{lo:+.2f}, {hi:+.2f}]"
+    return format_gain({"delta": va - vb, "ci95": paired_interval(da, db)})
 
 
 def ci(s: dict, part: str) -> str:
     v, d = s["test"][part]
-    lo, hi = percentile_interval(d)
-    return f"{v:.3f} [{lo:.2f}, {hi:.2f}]"
+    return fmt(v, percentile_interval(d))
 
 
 control = scores(base, X_ADAPTER)
