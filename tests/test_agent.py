@@ -386,3 +386,43 @@ def test_unknown_frames_of_an_adapted_scene_refine_it_instead_of_opening_a_candi
         assert list(ag.model.scenes) == ["day", "night", "new-1"] and cand.status == "adapted"
     finally:
         ag.close()
+
+
+def test_a_reopened_stretch_too_short_to_refine_goes_back_to_backing_its_scene(agent_world, drive_frames,
+                                                                              tmp_path, monkeypatch):
+    """A refinement needs min_frames new frames: when the stream ends sooner, new-1 stays as it
+    is and its candidate backs it again, the reopening marks dropped and the new frames kept for
+    the next refinement (the same way back as a done or rejected refinement)."""
+    from adapt.job import REOPEN_KEYS
+    from adapt.novelty import NoveltyMonitor
+
+    cfg = agent_config()
+    cfg.trigger_frames, cfg.min_frames = 12, 8
+    lines: list[str] = []
+    ag = Agent(agent_world.models, tmp_path / "agent", cfg, adapt="inline", device="cpu", log=lines.append)
+    try:
+        fog = iter(drive_frames[25:FOG[-1] + 1])
+        for s in fog:
+            if ag.step(s).jobs:
+                break
+        (cand,) = ag.store.candidates()
+        sets_before = [e.ref for e in ag.store.active_sets()]
+        real = NoveltyMonitor.score
+        monkeypatch.setattr(NoveltyMonitor, "score", lambda self, **kw: real(self, **kw) + 1e9)
+        for s in fog:
+            ag.step(s)
+            if ag.store.candidate(cand.id).info.get("refine"):
+                break
+        else:
+            pytest.fail("the flagged stretch never reopened new-1's candidate")
+        reopened = ag.store.candidate(cand.id)
+        assert reopened.seen - cand.seen < cfg.min_frames, "the stretch is already long enough to refine"
+        assert ag.end_stream() == []
+        back = ag.store.candidate(cand.id)
+        assert back.status == "adapted" and not set(REOPEN_KEYS) & set(back.info), back.info
+        assert back.seen == reopened.seen > cand.seen  # the new frames stay in the buffer
+        assert [j.status for j in ag.store.jobs()] == ["done"]  # no refinement job
+        assert [e.ref for e in ag.store.active_sets()] == sets_before
+        assert any(f"candidate {cand.id} back to adapted" in line for line in lines), lines
+    finally:
+        ag.close()
