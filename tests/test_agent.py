@@ -359,23 +359,30 @@ def test_unknown_frames_take_the_unknown_set_and_unsure_known_frames_the_fallbac
     assert any(r.state == "unknown" for r in res) and any(r.state == "known" for r in res)
 
 
+def _adapted_in_fog_then_flagged(ag: Agent, drive_frames, monkeypatch):
+    """Drive ``ag`` into the fog until its first inline job made new-1; returns the rest of the fog
+    as an iterator, every frame of it forced unknown from now on."""
+    from adapt.novelty import NoveltyMonitor
+
+    fog = iter(drive_frames[25:FOG[-1] + 1])
+    for s in fog:
+        if ag.step(s).jobs:
+            break
+    assert [j.status for j in ag.store.jobs()] == ["done"] and "new-1" in ag.model.scenes
+    real = NoveltyMonitor.score
+    monkeypatch.setattr(NoveltyMonitor, "score", lambda self, **kw: real(self, **kw) + 1e9)
+    return fog
+
+
 def test_unknown_frames_of_an_adapted_scene_refine_it_instead_of_opening_a_candidate(agent_world, drive_frames,
                                                                                      tmp_path, monkeypatch):
     """After the first job made new-1 mid-fog, the rest of the fog is flagged again (forced here):
     the classifier calls it new-1, so new-1's candidate reopens and its refinement trains new-1@2."""
-    from adapt.novelty import NoveltyMonitor
-
     cfg = agent_config()
     cfg.trigger_frames, cfg.min_frames = 12, 8
     ag = Agent(agent_world.models, tmp_path / "agent", cfg, adapt="inline", device="cpu")
     try:
-        fog = iter(drive_frames[25:FOG[-1] + 1])
-        for s in fog:
-            if ag.step(s).jobs:
-                break
-        assert [j.status for j in ag.store.jobs()] == ["done"] and "new-1" in ag.model.scenes
-        real = NoveltyMonitor.score
-        monkeypatch.setattr(NoveltyMonitor, "score", lambda self, **kw: real(self, **kw) + 1e9)
+        fog = _adapted_in_fog_then_flagged(ag, drive_frames, monkeypatch)
         rest = [ag.step(s) for s in fog]
         assert sum(r.scene == "new-1" for r in rest[:4]) >= 3, [r.scene for r in rest]
         (cand,) = ag.store.candidates()  # reopened, not a second one
@@ -394,21 +401,15 @@ def test_a_reopened_stretch_too_short_to_refine_goes_back_to_backing_its_scene(a
     is and its candidate backs it again, the reopening marks dropped and the new frames kept for
     the next refinement (the same way back as a done or rejected refinement)."""
     from adapt.job import REOPEN_KEYS
-    from adapt.novelty import NoveltyMonitor
 
     cfg = agent_config()
     cfg.trigger_frames, cfg.min_frames = 12, 8
     lines: list[str] = []
     ag = Agent(agent_world.models, tmp_path / "agent", cfg, adapt="inline", device="cpu", log=lines.append)
     try:
-        fog = iter(drive_frames[25:FOG[-1] + 1])
-        for s in fog:
-            if ag.step(s).jobs:
-                break
+        fog = _adapted_in_fog_then_flagged(ag, drive_frames, monkeypatch)
         (cand,) = ag.store.candidates()
         sets_before = [e.ref for e in ag.store.active_sets()]
-        real = NoveltyMonitor.score
-        monkeypatch.setattr(NoveltyMonitor, "score", lambda self, **kw: real(self, **kw) + 1e9)
         for s in fog:
             ag.step(s)
             if ag.store.candidate(cand.id).info.get("refine"):
