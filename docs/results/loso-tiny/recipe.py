@@ -21,7 +21,7 @@ from scenarios.loso import get_plan
 
 torch.set_num_threads(1)
 if len(sys.argv) not in (6, 7, 8):
-    sys.exit(__doc__)
+    sys.exit("usage: python docs/results/loso-tiny/recipe.py LR DET_EPOCHS CAP CONV_INIT OUT [PROTOCOL [HIDE]]")
 lr, det_epochs, cap, conv_init, out = sys.argv[1:6]
 protocol = sys.argv[6] if len(sys.argv) > 6 else "paper"
 hide = sys.argv[7].split(",") if len(sys.argv) > 7 else ["night", "day"]
