@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import enum
-import json
 from pathlib import Path
 
 import typer
@@ -10,6 +9,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
+from adapt.cli_common import emit
 from scenarios.check import check_dataset
 from scenarios.readers import FORMATS
 
@@ -60,7 +60,7 @@ def check(
         summary = check_dataset(path, format=format.value, skip_bad=skip_bad,
                                 progress=progress, **options)
     if as_json:
-        typer.echo(json.dumps(summary))
+        emit(summary, True)
     else:
         _print_table(summary, Console())
 

@@ -5,12 +5,12 @@ and stage lines go to stderr, ``--json`` prints results.json's object on stdout.
 """
 from __future__ import annotations
 
-import json
-import sys
 from pathlib import Path
 
 import typer
 from rich.console import Console
+
+from adapt.cli_common import emit
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -58,13 +58,12 @@ def loso(
         res = run_loso(p, hidden, arms, out, device=device, log=_log, progress=progress, only=only)
     if only is not None:
         done = ", ".join(f"{k} {v:.0f} s" for k, v in res["seconds"].items())
-        typer.echo(json.dumps(res) if as_json else f"--only {only} done in {out} ({done}); "
-                   "the same command without --only finishes the study")
+        emit(res, as_json, f"--only {only} done in {out} ({done}); the same command without --only finishes the study")
         return
     if as_json:
         from adapt.loso import public
 
-        sys.stdout.write(json.dumps(public(res), default=str) + "\n")
+        emit(public(res), True)
         return
     lines = [f"LOSO plan {p.name}, {p.protocol} protocol; report: {out / 'report.md'}"]
     for h, r in res["runs"].items():

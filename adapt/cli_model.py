@@ -7,7 +7,6 @@ one parseable object.
 from __future__ import annotations
 
 import json
-import sys
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Optional
@@ -16,6 +15,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from adapt.cli_common import emit as _emit
 from adapt.config import DEFAULT_SCORE
 from detector.errors import ModelError
 
@@ -44,12 +44,6 @@ def _open(data: Path, class_names=None):
     kw = {} if class_names is None else {"classes": list(class_names)}
     return open_dataset(data, **kw)
 
-
-def _emit(obj: dict, as_json: bool, text: str) -> None:
-    if as_json:
-        sys.stdout.write(json.dumps(obj, default=str) + "\n")
-    else:
-        typer.echo(text)
 
 
 def _threads(threads: Optional[int]) -> None:

@@ -9,6 +9,7 @@ from typing import Optional
 
 import typer
 
+from adapt.cli_common import emit
 from scenarios.errors import DataError
 
 SPLIT_NAMES = ("train", "val", "test")
@@ -73,7 +74,7 @@ def _summary(out: Path, seconds: float, as_json: bool) -> None:
     res = {"out": str(out), "pairs": n, "boxes": boxes, "seconds": round(seconds, 3),
            "pairs_per_s": round(rate, 1), "contact_sheet": str(out / "contact_sheet.png")}
     if as_json:
-        print(json.dumps(res))
+        emit(res, True)
     else:
         print(f"wrote {n} pairs, {boxes} boxes to {out} in {seconds:.1f} s ({rate:.1f} pairs/s); "
               f"contact sheet {out / 'contact_sheet.png'}")
@@ -116,8 +117,7 @@ def render(
             raise DataError(f"--per-scene must be >= 1, got {per_scene}")
         table = contrast_table(names, per_scene, size, modality, seed, density, class_list)
         if as_json:
-            print(json.dumps({"modality": modality, "size": size, "per_scene": per_scene,
-                              "seed": seed, "scenes": table}))
+            emit({"modality": modality, "size": size, "per_scene": per_scene, "seed": seed, "scenes": table}, True)
         else:
             print(format_table(table, modality))
         return

@@ -19,6 +19,7 @@ import torch
 from adapt.agent import Agent
 from adapt.basefit import monitor_evidence
 from adapt.drive_eval import drive_map50
+from adapt.envinfo import environment
 from adapt.experiment import (Stages, adapted_model, agent_config, cached_json, ensure_base,
                               plan_world, write_json)
 from adapt.novelty import SCORES
@@ -395,6 +396,7 @@ def run_loso(plan: LosoPlan, hidden: list[str], labels: list[str], out: Path, pr
         "test_split": "test", "min_confidence": cfg.min_confidence, "novelty_score": plan.novelty_score,
         "oracle": {"map50": oracle_eval["map50"], "ci95_map50": oracle_eval["ci95_map50"]},
         "runs": runs, "seconds": st.seconds,
+        "env": environment(),  # this invocation's host: figures move with CPU kernels and threads
     }
     from adapt.loso_report import write_report
 
