@@ -43,9 +43,9 @@ def _root() -> None:
 
 
 def _register() -> None:
-    from adapt import cli_agent, cli_data, cli_loso, cli_memory, cli_model, cli_render, cli_viz
+    from adapt import cli_agent, cli_data, cli_env, cli_loso, cli_memory, cli_model, cli_render, cli_viz, cli_zoo
 
-    for mod in (cli_render, cli_data, cli_model, cli_memory, cli_agent, cli_loso, cli_viz):
+    for mod in (cli_render, cli_data, cli_model, cli_memory, cli_agent, cli_loso, cli_viz, cli_env, cli_zoo):
         mod.register(app)
 
 

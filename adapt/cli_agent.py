@@ -6,8 +6,6 @@ source folder) is opened first, so a bad input changes nothing on disk. Progress
 """
 from __future__ import annotations
 
-import json
-import sys
 from pathlib import Path
 from typing import Optional
 
@@ -16,18 +14,13 @@ from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from adapt.cli_common import emit as _emit
 from adapt.config import ADAPT_MODES, DEFAULT_SCORE, LABEL_SOURCES, AgentConfig, JobConfig
 
 err = Console(stderr=True)
 monitor_app = typer.Typer(help="Fit the novelty monitor of a models directory, or compare scores.",
                           no_args_is_help=True)
 
-
-def _emit(obj: dict, as_json: bool, text: str) -> None:
-    if as_json:
-        sys.stdout.write(json.dumps(obj, default=str) + "\n")
-    else:
-        typer.echo(text)
 
 
 def _choice(value: str, allowed, what: str) -> str:
@@ -196,17 +189,24 @@ def demo(
     hidden: str = typer.Option("night", "--hidden", help="the scene held out of training and driven into"),
     labels: str = typer.Option("gt", "--labels", help="gt | pseudo: labels of the adaptation job"),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+    retrain: bool = typer.Option(False, "--retrain", help="train the base stack in --work even when the zoo "
+                                 "ships it (about 32 min at demo size on 2 cores)"),
     as_json: bool = typer.Option(False, "--json", help="end with one JSON object on stdout"),
 ) -> None:
-    """The whole loop on the embedded synthetic world: train, drive into an unseen scene, adapt."""
+    """The whole loop on the embedded synthetic world: drive into an unseen scene, adapt.
+
+    The base stack comes from the zoo when it ships one (`rgbx zoo list`), else it is trained in --work.
+    """
     from adapt.demo import run_demo
 
     _choice(labels, ("gt", "pseudo"), "--labels")
-    res = run_demo(work, plan, hidden, labels, device, log=_log, progress=_epoch_log)
+    res = run_demo(work, plan, hidden, labels, device, log=_log, progress=_epoch_log, retrain=retrain)
     m = res["map50_hidden"]
     job = res["job"] or {}
     text = "\n".join([
         f"held-out scene: {res['hidden']} ({res['test_frames']} test frames, plan {res['plan']}, labels {res['labels']})",
+        f"base stack: {'shipped zoo stack ' + res['stack'] if res['stack'] != 'retrained' else 'trained here'} "
+        f"({res['models']})",
         f"mAP@0.5 on {res['hidden']}: before {m['before']:.3f} (fallback set 'agnostic'; classifier-routed "
         f"{m['before_adaptive']:.3f}) -> after {m['after']:.3f}" + _gain_text(m.get("gain_paired")),
         f"adaptation job: {job.get('status', 'none')}   bank: {', '.join(res['bank'])}",

@@ -1,7 +1,7 @@
 """`rgbx demo`: the whole loop on the synthetic world, from nothing.
 
-Render a world, train the base stack with one scene held out (kept in the work folder, so a
-second run skips training), drive into the held-out scene, flag it, buffer it, adapt a new
+Render a world, take the base stack with one scene held out from the zoo (or train it in the
+work folder with --retrain, or when the zoo has none; a second run skips training), drive into the held-out scene, flag it, buffer it, adapt a new
 fusion set into the bank, and score the held-out scene's test frames before and after.
 """
 from __future__ import annotations
@@ -14,6 +14,7 @@ from adapt.agent import Agent
 from adapt.drive_eval import drive_map50
 from adapt.experiment import Stages, adapted_model, agent_config, ensure_base, plan_world
 from adapt.sources import spec_source
+from adapt.zoo import check, materialize, shipped, stack_name
 from detector.checkpoint import load_models
 from detector.evaluate import evaluate, paired_gain
 from detector.model import resolve_device
@@ -23,19 +24,29 @@ Log = Callable[[str], None]
 
 
 def run_demo(work: Path, plan_name: str = "demo", hidden: str = "night", labels: str = "gt", device: str = "auto",
-             log: Log | None = None, progress=None, on_frame=None) -> dict:
+             log: Log | None = None, progress=None, on_frame=None, retrain: bool = False) -> dict:
+    """``retrain``: train the base stack in ``work`` even when the zoo ships it (adapt/zoo.py)."""
     log = log or (lambda line: None)
     plan = get_plan(plan_name)
     plan.check_hidden(hidden)
     work = Path(work)
+    name = stack_name(plan.name, hidden)
+    from_zoo = not retrain and name in shipped()
+    if from_zoo:
+        check(name)  # a stale stack is refused before anything is written
     st = Stages(log)
     with st.stage("render world"):
         ds = plan_world(plan, work / "world", progress)
-    with st.stage("train base stack (cached after the first run)"):
-        models = ensure_base(ds, work / f"models-without-{hidden}", plan.preset, exclude=hidden,
-                             score=plan.novelty_score, hysteresis=plan.hysteresis, device=device,
-                             progress=progress, max_epochs=plan.max_epochs,
-                             stage=lambda name, what: log(f"  {name}: {what}"))
+    if from_zoo:
+        with st.stage(f"base stack: shipped zoo stack {name}"):
+            models = materialize(name, work / "zoo" / name)
+        log(f"  using the shipped stack {name} (`rgbx zoo show {name}`; --retrain trains it here instead)")
+    else:
+        with st.stage("train base stack (cached after the first run)"):
+            models = ensure_base(ds, work / f"models-without-{hidden}", plan.preset, exclude=hidden,
+                                 score=plan.novelty_score, hysteresis=plan.hysteresis, device=device,
+                                 progress=progress, max_epochs=plan.max_epochs,
+                                 stage=lambda part, what: log(f"  {part}: {what}"))
     agent_dir = work / f"agent-{labels}"
     if agent_dir.exists():
         shutil.rmtree(agent_dir)  # every demo drives a fresh agent over the same base
@@ -56,6 +67,7 @@ def run_demo(work: Path, plan_name: str = "demo", hidden: str = "night", labels:
     job = summary["jobs"][-1] if summary["jobs"] else None
     return {
         "hidden": hidden, "plan": plan.name, "preset": plan.preset, "labels": labels,
+        "stack": name if from_zoo else "retrained", "models": str(models),
         "map50_hidden": {"before": before["map50"]["agnostic"]["all"],
                          "before_adaptive": before["map50"]["adaptive"]["all"],
                          "after": after["map50"]["adaptive"]["all"],

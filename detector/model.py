@@ -169,6 +169,20 @@ def to_batch(rgb: np.ndarray | list, x: np.ndarray | list, device: str | torch.d
     return r, t
 
 
+def preset_config(preset: str | Preset, class_names: list[str], fusion: FusionConfig | None = None,
+                  image_size: int | None = None, x_in_chans: int = 3) -> ModelConfig:
+    """The ModelConfig a named preset builds (without building the model: a stale check compares it)."""
+    p = get_preset(preset) if isinstance(preset, str) else copy.deepcopy(preset)
+    rgb = copy.deepcopy(p.branch)
+    rgb.num_classes = len(class_names)
+    if image_size is not None:
+        rgb.image_size = image_size
+    x = copy.deepcopy(rgb)
+    x.in_chans = x_in_chans
+    return ModelConfig(p.name, rgb, x, fusion or p.fusion, list(class_names), style_maps=p.style_maps,
+                       image_stats=p.image_stats)
+
+
 class RGBXDetector(nn.Module):
     """Scene-adaptive RGB-X detector (see module docstring for the data flow).
 
@@ -232,15 +246,7 @@ class RGBXDetector(nn.Module):
         x_in_chans: int = 3,
     ) -> "RGBXDetector":
         """A fresh (random-init) model of a named preset; class count from ``class_names``."""
-        p = get_preset(preset) if isinstance(preset, str) else copy.deepcopy(preset)
-        rgb = copy.deepcopy(p.branch)
-        rgb.num_classes = len(class_names)
-        if image_size is not None:
-            rgb.image_size = image_size
-        x = copy.deepcopy(rgb)
-        x.in_chans = x_in_chans
-        return cls(ModelConfig(p.name, rgb, x, fusion or p.fusion, list(class_names),
-                               style_maps=p.style_maps, image_stats=p.image_stats), scenes)
+        return cls(preset_config(preset, class_names, fusion, image_size, x_in_chans), scenes)
 
     # ---- properties -------------------------------------------------------------------------
     @property

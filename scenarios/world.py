@@ -23,6 +23,9 @@ from scenarios.errors import DataError
 from scenarios.sample import DEFAULT_CLASSES, Sample
 from scenarios.scenes import Scene, get_scene, scene_names
 
+# Bump whenever a change here or in scenarios/scenes.py changes rendered pixels: the shipped
+# stacks (adapt/stacks/) record it and are refused as stale when it moves.
+RENDER_VERSION = 1
 CAM_HEIGHT = 1.5  # metres
 FOCAL = 1.3  # focal length in image widths (about 42 degrees horizontal field of view)
 HORIZON = 0.42  # horizon row as a fraction of image height
