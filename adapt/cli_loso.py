@@ -34,6 +34,8 @@ def loso(
                              help="world | oracle | baselines: run that part and stop; the whole command "
                                   "then finds it cached. On 2 cores: --only world, then --only oracle and "
                                   "--only baselines (deploy protocol) in two processes at once"),
+    retrain: bool = typer.Option(False, "--retrain", help="train the oracle and deploy baselines even when the zoo "
+                                 "ships this plan's stacks (a fresh --out takes them from the zoo)"),
 ) -> None:
     """Leave-one-scene-out: train without a scene, drive into it, adapt, and report before/after/oracle."""
     from adapt.loso import resolve_hidden, resolve_labels, resolve_protocol, run_loso
@@ -55,7 +57,8 @@ def loso(
         def progress(done: int, total: int, info: str) -> None:
             bar.update(task, completed=done, total=total, info=info)
 
-        res = run_loso(p, hidden, arms, out, device=device, log=_log, progress=progress, only=only)
+        res = run_loso(p, hidden, arms, out, device=device, log=_log, progress=progress, only=only,
+                       use_zoo=not retrain)
     if only is not None:
         done = ", ".join(f"{k} {v:.0f} s" for k, v in res["seconds"].items())
         emit(res, as_json, f"--only {only} done in {out} ({done}); the same command without --only finishes the study")

@@ -23,6 +23,7 @@ from adapt.envinfo import environment
 from adapt.experiment import (Stages, adapted_model, agent_config, cached_json, ensure_base,
                               plan_world, write_json)
 from adapt.novelty import SCORES
+from adapt import zoo
 from adapt.sources import spec_source
 from detector.checkpoint import file_sha256, load_models
 from detector.data import make_batch, prepare
@@ -198,8 +199,16 @@ def drive_facts(plan: LosoPlan, hidden: str, drive: dict) -> dict:
             "fps": drive["summary"]["fps"]}
 
 
+def from_zoo(plan: LosoPlan, hidden: str | None, dest: Path, use: bool, log: Log) -> None:
+    """Fill a stage folder that does not exist yet from the zoo's stack for ``plan`` (never over
+    a folder that holds a stack already: its cached evaluations belong to it)."""
+    if use and not dest.exists() and (name := zoo.matching(plan, hidden, log)) is not None:
+        zoo.materialize(name, dest)
+        log(f"  {'oracle' if hidden is None else hidden + ' baseline'}: the shipped zoo stack {name}")
+
+
 def baseline_stages(plan: LosoPlan, ds, hidden: str, out: Path, oracle: Path | None, st: Stages, device: str,
-                    log: Log, progress: Progress | None) -> tuple[Path, dict, dict]:
+                    log: Log, progress: Progress | None, use_zoo: bool = True) -> tuple[Path, dict, dict]:
     """The stages of one hidden scene that come before any drive: its baseline stack (``oracle``:
     where a paper-protocol baseline takes its detectors from), that stack's evaluation and the
     novelty evidence. Returns (models dir, evaluation, novelty)."""
@@ -207,6 +216,7 @@ def baseline_stages(plan: LosoPlan, ds, hidden: str, out: Path, oracle: Path | N
     test = ds.indices(split="test")
     cfg = agent_config(plan, "gt")  # for min_confidence: the same in every label arm
     with st.stage(f"{hidden}: baseline base stack without {hidden} ({plan.protocol} protocol)"):
+        from_zoo(plan, hidden, hdir / "baseline", use_zoo and plan.protocol == "deploy", log)
         models = ensure_base(ds, hdir / "baseline", plan.preset, exclude=hidden, score=plan.novelty_score,
                              hysteresis=plan.hysteresis, device=device, progress=progress,
                              branches_from=oracle if plan.protocol == "paper" else None,
@@ -222,14 +232,14 @@ def baseline_stages(plan: LosoPlan, ds, hidden: str, out: Path, oracle: Path | N
 
 
 def run_hidden(plan: LosoPlan, ds, hidden: str, arms: list[str], out: Path, oracle: Path, oracle_eval: dict,
-               st: Stages, device: str, log: Log, progress: Progress | None) -> dict:
+               st: Stages, device: str, log: Log, progress: Progress | None, use_zoo: bool = True) -> dict:
     """Every stage for one hidden scene; returns its results.json entry."""
     hdir = out / hidden
     known = plan.known(hidden)
     test = ds.indices(split="test")
     test_h = ds.indices({hidden}, "test")
     cfg = agent_config(plan, arms[0])
-    models, base_eval, nov = baseline_stages(plan, ds, hidden, out, oracle, st, device, log, progress)
+    models, base_eval, nov = baseline_stages(plan, ds, hidden, out, oracle, st, device, log, progress, use_zoo)
     scores = nov["per_scene"][hidden]
     entry: dict = {
         "hidden": hidden, "known": known, "protocol": plan.protocol, "test_frames": {"hidden": len(test_h),
@@ -349,10 +359,12 @@ ONLY = ("world", "oracle", "baselines")
 
 def run_loso(plan: LosoPlan, hidden: list[str], labels: list[str], out: Path, protocol: str | None = None,
              device: str = "auto", log: Log | None = None, progress: Progress | None = None,
-             only: str | None = None) -> dict:
+             only: str | None = None, use_zoo: bool = True) -> dict:
     """The whole study; writes ``out/results.json``, ``out/report.md`` and figures; returns the
     results object. Inputs are validated before anything is written. ``only`` (one of ONLY)
-    runs that part and returns {"only", "seconds"}; a later whole run finds it cached."""
+    runs that part and returns {"only", "seconds"}; a later whole run finds it cached.
+    ``use_zoo``: a fresh folder takes the oracle and deploy baselines from the zoo when it ships
+    this plan's (adapt/zoo.py); False trains them."""
     log = log or (lambda line: None)
     plan = resolve_protocol(plan, protocol)
     if only is not None and only not in ONLY:
@@ -373,10 +385,11 @@ def run_loso(plan: LosoPlan, hidden: list[str], labels: list[str], out: Path, pr
         ds = plan_world(plan, out / "world", progress)
     if only == "baselines":
         for h in hidden:
-            baseline_stages(plan, ds, h, out, None, st, device, log, progress)
+            baseline_stages(plan, ds, h, out, None, st, device, log, progress, use_zoo)
     if only in ("world", "baselines"):
         return {"only": only, "seconds": st.seconds}
     with st.stage("oracle base stack (every scene)"):
+        from_zoo(plan, None, out / "oracle", use_zoo, log)
         oracle = ensure_base(ds, out / "oracle", plan.preset, score=plan.novelty_score, device=device,
                              hysteresis=plan.hysteresis, progress=progress,
                              max_epochs=plan.max_epochs, stage=lambda name, what: log(f"  {name}: {what}"))
@@ -387,7 +400,8 @@ def run_loso(plan: LosoPlan, hidden: list[str], labels: list[str], out: Path, pr
             min_confidence=cfg.min_confidence, seed=plan.seed, progress=progress)))
     if only == "oracle":
         return {"only": only, "seconds": st.seconds}
-    runs = {h: run_hidden(plan, ds, h, arms, out, oracle, oracle_eval, st, device, log, progress) for h in hidden}
+    runs = {h: run_hidden(plan, ds, h, arms, out, oracle, oracle_eval, st, device, log, progress, use_zoo)
+            for h in hidden}
     results = {
         "plan": plan.to_dict(), "protocol": plan.protocol, "protocol_means": PROTOCOLS[plan.protocol],
         "hidden": hidden, "label_arms": arms,
@@ -396,6 +410,7 @@ def run_loso(plan: LosoPlan, hidden: list[str], labels: list[str], out: Path, pr
         "test_split": "test", "min_confidence": cfg.min_confidence, "novelty_score": plan.novelty_score,
         "oracle": {"map50": oracle_eval["map50"], "ci95_map50": oracle_eval["ci95_map50"]},
         "runs": runs, "seconds": st.seconds,
+        "stacks": {"oracle": zoo.source_of(oracle), **{h: zoo.source_of(out / h / "baseline") for h in hidden}},
         "env": environment(),  # this invocation's host: figures move with CPU kernels and threads
     }
     from adapt.loso_report import write_report

@@ -298,6 +298,8 @@ def write_report(results: dict, out: Path) -> list[Path]:
              f"Scenes {', '.join(plan['scenes'])}; hidden in turn: {', '.join(results['hidden'])}; "
              f"{plan['per_scene']} stills per scene (splits {plan['splits']}), {plan['size']} px, X = {plan['modality']}, "
              f"detector preset `{plan['preset']}`; label arms: {', '.join(results['label_arms'])}.",
+             "Base stacks: " + ", ".join(f"{k} {'trained here' if v == 'trained' else 'from the zoo (' + v + ')'}"
+                                         for k, v in results.get("stacks", {}).items()) + ".",
              f"Seeds: world {results['seeds']['world']}, drive {results['seeds']['drive']} (the drive's frames are "
              f"never test frames), adaptation {results['seeds']['adaptation']}, bootstrap {results['seeds']['bootstrap']}; "
              f"{results['seeds']['count']} seed(s) per figure. mAP@0.5 on the **test split** with a 95 % bootstrap "

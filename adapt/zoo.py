@@ -269,3 +269,24 @@ def train(name: str, work: Path, device: str = "auto", log: Log | None = None, p
         timing.write_text(json.dumps({"seconds": time.perf_counter() - t0, "threads": torch.get_num_threads()}))
     seconds = json.loads(timing.read_text())["seconds"]
     return package(out, name, ds, seconds, into=into, log=log, progress=progress)
+
+
+def matching(plan: LosoPlan, hidden: str | None, log: Log | None = None) -> str | None:
+    """The shipped stack trained with exactly ``plan``'s world and recipe for ``hidden`` (None:
+    the oracle), checked; None when the zoo has none (a modified plan trains its own)."""
+    name = stack_name(plan.name, hidden)
+    if name not in shipped():
+        return None
+    m = manifest(name)
+    if m.get("world") != world_fingerprint(plan) or m.get("recipe") != recipe(plan, hidden):
+        if log is not None:
+            log(f"  zoo stack {name} was trained on another world or recipe than this plan's: training instead")
+        return None
+    check(name)
+    return name
+
+
+def source_of(models: Path) -> str:
+    """Where a models directory came from: its zoo stack's name, or 'trained'."""
+    marker = Path(models) / MARKER
+    return json.loads(marker.read_text())["stack"] if marker.is_file() else "trained"

@@ -27,6 +27,7 @@ def test_demo_from_an_empty_folder_runs_one_job_and_repeats_itself(tmp_path, cap
     assert code == 0, err[-2000:]
     res = json.loads(out.strip().splitlines()[-1])
     assert res["hidden"] == "night" and res["plan"] == "tiny" and res["test_frames"] > 0
+    assert res["stack"] == "retrained"  # the zoo ships no tiny stack: trained in the work folder
     # one job ran to its gate; at tiny size (mAP below 0.1) whether its set beats the fallback
     # and x-adapter is noise, so either verdict is fine as long as the bank agrees with it
     assert res["job"]["status"] in ("done", "rejected")

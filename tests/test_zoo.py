@@ -154,3 +154,18 @@ def test_a_shipped_stack_reproduces_its_manifest(name, fresh_worlds, tmp_path):
 
 def test_the_zoo_ships_the_demo_stack():
     assert "demo-deploy-night" in zoo.shipped(), "rgbx demo would train for half an hour: ship its stack"
+
+
+def test_a_study_takes_a_matching_stack_into_a_fresh_folder_only(packaged, tmp_path):
+    from adapt.loso import from_zoo
+
+    plan, hidden = zoo.parse_name(NAME)
+    lines: list[str] = []
+    from_zoo(plan, hidden, tmp_path / "fresh", True, lines.append)
+    assert zoo.source_of(tmp_path / "fresh") == NAME and lines == [f"  fog baseline: the shipped zoo stack {NAME}"]
+    (tmp_path / "mine").mkdir()
+    from_zoo(plan, hidden, tmp_path / "mine", True, lines.append)  # a folder of the user's: left alone
+    from_zoo(plan, hidden, tmp_path / "off", False, lines.append)  # --retrain
+    assert zoo.source_of(tmp_path / "mine") == "trained" and not (tmp_path / "off").exists()
+    from_zoo(plan.with_(per_scene=plan.per_scene + 1), hidden, tmp_path / "other", True, lines.append)
+    assert not (tmp_path / "other").exists() and "another world or recipe" in lines[-1]
