@@ -178,8 +178,10 @@ def rename(conn: sqlite3.Connection, old: str, new: str) -> int:
                      "name = ? WHERE name = ?", [new, new, old]).rowcount
     if n == 0:
         raise StoreError(f"bank: no set {old!r}")
-    conn.execute("UPDATE bank SET parent = ? || substr(parent, ?) WHERE parent LIKE ?",
-                 [new, len(old) + 1, f"{old}@%"])
+    # an exact, case-sensitive prefix: LIKE would take '_' and '%' in a name as wildcards and ignore case
+    prefix = f"{old}@"
+    conn.execute("UPDATE bank SET parent = ? || substr(parent, ?) WHERE substr(parent, 1, ?) = ?",
+                 [new, len(old) + 1, len(prefix), prefix])
     _bump(conn)
     return n
 

@@ -189,6 +189,17 @@ def test_bank_registry(store, tmp_path):
     assert [e.name for e in store.active_sets()] == ["new-1"]
 
 
+def test_rename_touches_only_the_exact_parent_name(store, tmp_path):
+    f = tmp_path / "w.safetensors"
+    f.write_bytes(b"weights")
+    for name, parent in (("a_b", None), ("axb", None), ("Fog", None), ("fog", None), ("c1", "axb@1"),
+                         ("c2", "fog@1"), ("c3", "a_b@1")):
+        store.register_set(name, f, parent=parent)
+    store.rename("a_b", "ab")  # '_' is a LIKE wildcard: 'axb@1' matched it
+    store.rename("Fog", "Haze")  # LIKE ignores case: 'fog@1' matched it
+    assert {n: store.bank_entry(n).parent for n in ("c1", "c2", "c3")} == {"c1": "axb@1", "c2": "fog@1", "c3": "ab@1"}
+
+
 def test_annotation_round_trip(store, tmp_path):
     store.meta_set("class_names", ["person", "car"])
     cid = store.candidate_open(0.0)
