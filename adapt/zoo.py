@@ -204,6 +204,7 @@ def evaluate_stack(models: Path, plan: LosoPlan, ds, splits=EVAL_SPLITS, progres
     from adapt.loso import BASE_MODES
     from detector.checkpoint import load_models
     from detector.evaluate import evaluate
+    from detector.model import LATE
 
     model = load_models(models, "cpu")
     conf = agent_config(plan, "gt").min_confidence
@@ -211,7 +212,7 @@ def evaluate_stack(models: Path, plan: LosoPlan, ds, splits=EVAL_SPLITS, progres
     for split in splits:
         if not ds.indices(split=split):  # a dataset without this split (small test worlds)
             continue
-        ev = evaluate(model, ds, BASE_MODES, indices=ds.indices(split=split), min_confidence=conf, seed=plan.seed,
+        ev = evaluate(model, ds, (*BASE_MODES, LATE), indices=ds.indices(split=split), min_confidence=conf, seed=plan.seed,
                       progress=progress)
         out[split] = {mode: {s: round(v, 4) for s, v in per.items()} for mode, per in ev["map50"].items()}
     return out

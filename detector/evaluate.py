@@ -19,9 +19,10 @@ from detector.coco import CocoScorer, ground_truth_dict, paired_interval, percen
 from detector.data import PreparedSet, make_batch, prepare
 from detector.errors import ModelError
 from detector.loop import Progress
-from detector.model import Features, RGBXDetector
+from detector.late import late_fusion
+from detector.model import LATE, Features, RGBXDetector
 
-DEFAULT_MODES = ("rgb", "x", "agnostic", "adaptive", "x-adapter")
+DEFAULT_MODES = ("rgb", "x", "late", "agnostic", "adaptive", "x-adapter")
 ALL = "all"
 
 
@@ -58,13 +59,20 @@ def run_modes(model: RGBXDetector, ps: PreparedSet, modes: Sequence[str], batch_
             probs = model.classify(pooled)
             feats = Features(model.bifpn("rgb", rb), model.bifpn("x", model.backbone("x", t)), pooled)
             scale = b.target["img_scale"]
+            single = {}  # each branch decoded once per batch: "late" fuses the two
             for m in modes:
-                if m in ("rgb", "x"):
-                    outs, names = model.branch_outputs(m, getattr(feats, m)), [None] * len(b.index)
+                if m in ("rgb", "x", LATE):
+                    for branch in ("rgb", "x") if m == LATE else (m,):
+                        if branch not in single:
+                            outs = model.branch_outputs(branch, getattr(feats, branch))
+                            single[branch] = model.decode(*outs, img_scale=scale)
+                    names = [None] * len(b.index)
+                    dets[m] += single[m] if m != LATE else [
+                        late_fusion(r, x, max_det=model.x.config.max_det_per_image)
+                        for r, x in zip(single["rgb"], single["x"])]
                 else:
                     names = model.route(probs, m, min_confidence)
-                    outs = model.head_outputs(model.fuse(feats, names))
-                dets[m] += model.decode(*outs, img_scale=scale)
+                    dets[m] += model.decode(*model.head_outputs(model.fuse(feats, names)), img_scale=scale)
                 sets[m] += names
             probs_all.append(probs.float().cpu().numpy())
             if progress is not None:
@@ -107,8 +115,9 @@ def _round_ci(ci):
 
 
 # (fused, control) pairs whose paired difference is reported: fusion must beat each control on
-# the same images (the x-adapter control separates fusion from the gain of any trained adapter)
-DIFF_PAIRS = [(f, c) for f in ("agnostic", "adaptive") for c in ("rgb", "x", "x-adapter")]
+# the same images (the x-adapter control separates fusion from the gain of any trained adapter;
+# late fusion is what fusing the outputs gives without any training)
+DIFF_PAIRS = [(f, c) for f in ("agnostic", "adaptive") for c in ("rgb", "x", "x-adapter", "late")]
 
 
 def _r(v):

@@ -48,7 +48,8 @@ RGB_MEAN, RGB_STD = NORMALISATION["rgb"]
 HEAD_SOURCES = {"x": "x", "rgb": "rgb", "trained": "x"}  # FusionConfig.head -> branch copied
 FUSION_MODES = ("agnostic", "adaptive", "x-adapter")  # plus "fixed:NAME"
 SINGLE_MODES = ("rgb", "x")
-MODES = SINGLE_MODES + FUSION_MODES
+LATE = "late"  # both single-modal detectors, their boxes fused without training (detector/late.py)
+MODES = SINGLE_MODES + FUSION_MODES + (LATE,)
 
 
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
@@ -481,8 +482,8 @@ class RGBXDetector(nn.Module):
         """rgb (B, 3, H, W), x (B, 1, H, W) in [0, 1] -> one FrameOutput per frame.
 
         Modes: "rgb" / "x" (that branch alone with its own head; "x" still runs the RGB backbone,
-        not its BiFPN, for scene probabilities and pooled features), "agnostic", "adaptive",
-        "x-adapter", "fixed:NAME". Runs in eval mode and restores the parts that were training.
+        not its BiFPN, for scene probabilities and pooled features), "late" (both, their boxes
+        fused without training), "agnostic", "adaptive", "x-adapter", "fixed:NAME". Runs in eval mode and restores the parts that were training.
         ``amp``: float16 autocast when the model is on CUDA (ignored on CPU); decoding is float32.
         """
         if mode not in MODES and not mode.startswith("fixed:"):
@@ -500,7 +501,12 @@ class RGBXDetector(nn.Module):
                 pooled = self.pool(rb, r)
                 probs = self.classify(pooled.float())
                 names: list[str | None]
-                if mode == "rgb":
+                if mode == LATE:
+                    outs = None
+                    pair = (self.branch_outputs("rgb", self.bifpn("rgb", rb)),
+                            self.branch_outputs("x", self.bifpn("x", self.backbone("x", t))))
+                    names = [None] * len(pooled)
+                elif mode == "rgb":
                     outs = self.branch_outputs("rgb", self.bifpn("rgb", rb))
                     names = [None] * len(pooled)
                 elif mode == "x":
@@ -510,7 +516,13 @@ class RGBXDetector(nn.Module):
                     names = self.route(probs, mode, min_confidence)
                     feats = Features(self.bifpn("rgb", rb), self.bifpn("x", self.backbone("x", t)), pooled)
                     outs = self.head_outputs(self.fuse(feats, names))
-            dets = self.decode(*outs, img_scale=img_scale)
+            if outs is None:
+                from detector.late import late_fusion
+
+                per = [self.decode(*o, img_scale=img_scale) for o in pair]
+                dets = [late_fusion(a, b, max_det=self.x.config.max_det_per_image) for a, b in zip(*per)]
+            else:
+                dets = self.decode(*outs, img_scale=img_scale)
         finally:
             for mod in training:
                 mod.train()
