@@ -12,7 +12,8 @@ K > 1) the silhouette is at least `min_silhouette`; otherwise the next-best K by
 K = 1. BIC alone over-splits one heavy-tailed blob (synthetic 32-d data, seed 0: silhouette
 0.18-0.25 there vs 0.37 for two unit blobs 6 sigma apart), hence the silhouette guard at 0.3.
 The defaults are conservative: over 10 seeds of such data, two blobs 6 sigma apart split every
-time, 4-5 sigma apart never (pca_dims=4 splits those but also over-splits heavy-tailed blobs). Labels are numbered by first appearance in time (label 0 = the
+time, 4-5 sigma apart never (pca_dims=4 splits those but also over-splits heavy-tailed blobs).
+Labels are numbered by first appearance in time (label 0 = the
 condition seen first). Times are used for that order and the per-condition spans only, not as a
 clustering feature: the same fog met twice in a drive is one condition.
 """

@@ -1,7 +1,8 @@
 """`rgbx demo`: the whole loop on the synthetic world, from nothing.
 
 Render a world, take the base stack with one scene held out from the zoo (or train it in the
-work folder with --retrain, or when the zoo has none; a second run skips training), drive into the held-out scene, flag it, buffer it, adapt a new
+work folder with --retrain, or when the zoo has none; a second run skips training), drive into
+the held-out scene, flag it, buffer it, adapt a new
 fusion set into the bank, and score the held-out scene's test frames before and after.
 """
 from __future__ import annotations

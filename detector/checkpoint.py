@@ -195,7 +195,8 @@ def load_models(directory: str | Path, device: str | torch.device = "cpu") -> RG
     cls_info = _read_json(d / "classifier.json", "classifier")
     model = RGBXDetector(config, scenes=list(cls_info.get("scenes", [])))
     if model.classifier.in_features != cls_info.get("in_features"):
-        raise ModelError(f"{d / 'classifier.json'}: classifier input {cls_info.get('in_features')} does not fit the RGB backbone ({model.classifier.in_features})")
+        raise ModelError(f"{d / 'classifier.json'}: classifier input {cls_info.get('in_features')} does not fit "
+                         f"the RGB backbone ({model.classifier.in_features})")
     for part in PARTS:
         _load_state(getattr(model, part), d / f"{part}.safetensors")
     for name in info.get("sets", []):

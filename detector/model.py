@@ -444,7 +444,8 @@ class RGBXDetector(nn.Module):
     def decode(self, class_out, box_out, img_scale: torch.Tensor | None = None,
                max_detection_points: int | None = None) -> list[Detections]:
         """Head outputs -> per-frame Detections via effdet's top-k (``max_detection_points``,
-        default ModelConfig's) + NMS, at most max_det_per_image per frame, all scores kept. Boxes are xyxy in input pixels, clipped to the image; with
+        default ModelConfig's) + NMS, at most max_det_per_image per frame, all scores kept. Boxes are
+        xyxy in input pixels, clipped to the image; with
         ``img_scale`` (B,) they are multiplied by it (original pixels = input / resize factor)."""
         ec = self.x.config
         batch = class_out[0].shape[0]
@@ -483,7 +484,8 @@ class RGBXDetector(nn.Module):
 
         Modes: "rgb" / "x" (that branch alone with its own head; "x" still runs the RGB backbone,
         not its BiFPN, for scene probabilities and pooled features), "late" (both, their boxes
-        fused without training), "agnostic", "adaptive", "x-adapter", "fixed:NAME". Runs in eval mode and restores the parts that were training.
+        fused without training), "agnostic", "adaptive", "x-adapter", "fixed:NAME". Runs in eval
+        mode and restores the parts that were training.
         ``amp``: float16 autocast when the model is on CUDA (ignored on CPU); decoding is float32.
         """
         if mode not in MODES and not mode.startswith("fixed:"):

@@ -214,7 +214,8 @@ def _person(rng) -> list[Part]:
     torso = [("poly", [(-0.11 * h, hip), (0.11 * h, hip), (0.14 * h, sh), (-0.14 * h, sh)]),
              ("poly", [(-0.14 * h, sh), (-0.11 * h, sh), (-0.13 * h, 0.5 * h), (-0.17 * h, 0.52 * h)]),
              ("poly", [(0.11 * h, sh), (0.14 * h, sh), (0.17 * h, 0.52 * h), (0.13 * h, 0.5 * h)])]
-    head = [("circle", (0.0, 0.9 * h), 0.068 * h, 0.0), ("poly", [(-0.03 * h, sh), (0.03 * h, sh), (0.03 * h, 0.85 * h), (-0.03 * h, 0.85 * h)])]
+    head = [("circle", (0.0, 0.9 * h), 0.068 * h, 0.0),
+            ("poly", [(-0.03 * h, sh), (0.03 * h, sh), (0.03 * h, 0.85 * h), (-0.03 * h, 0.85 * h)])]
     return [Part("clothes", pants, legs), Part("clothes", shirt, torso), Part("skin", skin, head)]
 
 
@@ -228,7 +229,8 @@ def _car_end(rng, front: bool) -> list[Part]:
                                            ("poly", [(0.3 * w, 0), (0.47 * w, 0), (0.47 * w, 0.3 * h), (0.3 * w, 0.3 * h)])]),
         Part("car_body", body, [("poly", [(-0.5 * w, 0.14 * h), (0.5 * w, 0.14 * h), (0.5 * w, belt), (-0.5 * w, belt)]),
                                 ("poly", [(-0.46 * w, belt), (0.46 * w, belt), (0.36 * w, h), (-0.36 * w, h)])]),
-        Part("glass", (0.12, 0.14, 0.18), [("poly", [(-0.4 * w, belt + 0.05 * h), (0.4 * w, belt + 0.05 * h), (0.32 * w, 0.94 * h), (-0.32 * w, 0.94 * h)])]),
+        Part("glass", (0.12, 0.14, 0.18), [("poly", [(-0.4 * w, belt + 0.05 * h), (0.4 * w, belt + 0.05 * h),
+                                                     (0.32 * w, 0.94 * h), (-0.32 * w, 0.94 * h)])]),
     ]
     lamp_rgb = (1.0, 0.95, 0.8) if front else (0.95, 0.08, 0.05)
     lamps = [("poly", [(-0.47 * w, 0.38 * h), (-0.33 * w, 0.38 * h), (-0.33 * w, 0.47 * h), (-0.47 * w, 0.47 * h)]),
@@ -257,7 +259,8 @@ def _car_side(rng) -> list[Part]:
     return [
         Part("car_body", body, [("poly", lower), ("poly", cabin)]),
         Part("glass", (0.12, 0.14, 0.18), [("poly", win)]),
-        Part("engine", tuple(c * 0.9 for c in body), [("poly", [(X(0.55 * L), 0.3 * h), (X(0.95 * L), 0.3 * h), (X(0.92 * L), belt), (X(0.55 * L), belt)])]),
+        Part("engine", tuple(c * 0.9 for c in body),
+             [("poly", [(X(0.55 * L), 0.3 * h), (X(0.95 * L), 0.3 * h), (X(0.92 * L), belt), (X(0.55 * L), belt)])]),
         Part("tyre", (0.04, 0.04, 0.04), [("circle", (X(-0.62 * L), r), r, 0.0), ("circle", (X(0.62 * L), r), r, 0.0)]),
         Part("metal", (0.6, 0.6, 0.62), [("circle", (X(-0.62 * L), r), 0.45 * r, 0.0), ("circle", (X(0.62 * L), r), 0.45 * r, 0.0)]),
         Part("lamp", (0.95, 0.1, 0.05), [("poly", [(X(-L), 0.4 * h), (X(-0.94 * L), 0.4 * h), (X(-0.94 * L), 0.5 * h), (X(-L), 0.5 * h)])]),

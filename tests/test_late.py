@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from detector.late import bayes_fuse, late_fusion
 from detector.model import Detections
