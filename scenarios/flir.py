@@ -20,6 +20,7 @@ from pathlib import Path
 
 from scenarios.dataset import ItemInfo
 from scenarios.errors import DataError
+from scenarios.imageio import inside
 from scenarios.labels import (CocoFile, coco_objects, names_in, parse_each, parse_voc, read_coco,
                               read_json, read_name_list, take)
 from scenarios.pairfiles import FilePairDataset, PairFiles, missing_partner
@@ -129,7 +130,7 @@ class FlirDataset(FilePairDataset):
         return dirs
 
     def _find(self, rel: str, coco: CocoFile, rgb: bool) -> Path | None:
-        return next((d / rel for d in self._dirs(coco, rgb) if (d / rel).is_file()), None)
+        return next((p for d in self._dirs(coco, rgb) if (p := inside(d, rel, coco.path, self.root)).is_file()), None)
 
     def _names(self, im: dict, coco: CocoFile) -> tuple[str, str]:
         """(thermal, RGB) file names of one json image record."""

@@ -89,3 +89,18 @@ def list_images(folder: Path) -> dict[str, Path]:
         if p.is_file() and p.suffix.lower() in IMAGE_EXTS:
             out.setdefault(p.stem, p)
     return out
+
+
+def inside(base: Path, rel: str, source: Path, root: Path | None = None) -> Path:
+    """``base / rel``, refused unless it stays inside the dataset ``root`` (default ``base``): a
+    label file names images of its own dataset, never an absolute path, a ``..`` way out or a
+    symlink out of it."""
+    root = Path(root or base)
+    if not rel or Path(rel).is_absolute():
+        raise DataError(f"{source}: image file name {rel[:80]!r} must be a path relative to {base}")
+    full = Path(base) / rel
+    try:
+        full.resolve().relative_to(root.resolve())
+    except ValueError:
+        raise DataError(f"{source}: image file name {rel[:80]!r} leads outside {root}") from None
+    return full

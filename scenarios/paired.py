@@ -18,6 +18,7 @@ import numpy as np
 
 from scenarios.dataset import ItemInfo, PairDataset
 from scenarios.errors import DataError
+from scenarios.imageio import inside
 from scenarios.sample import Sample
 
 ANNOTATIONS = "annotations.json"
@@ -195,7 +196,7 @@ class PairedDataset(PairDataset):
         except (KeyError, TypeError, ValueError) as e:
             raise DataError(f"{ann_path}: image entry {img.get('id')!r} lacks {e}") from None
         for sub in ("rgb", "x"):
-            p = self.root / sub / file_name
+            p = inside(self.root / sub, file_name, ann_path, self.root)
             if not p.is_file():
                 raise DataError(f"{p}: missing partner image for {file_name}")
         boxes, labels, tracks = [], [], []

@@ -411,3 +411,28 @@ def test_paired_coco_row_reads_what_the_writer_wrote(tmp_path):
     assert s["classes"] == {"person": 0, "car": 1, "bicycle": 2}
     mapped = open_dataset(root, classes=["bicycle", "car", "person"])
     assert mapped[2].labels.tolist() == [0, 0]
+
+
+# ----------------------------------------------------------------------------- reads stay inside
+@pytest.mark.parametrize("name", ["../../outside.png", "/etc/hostname"])
+def test_paired_coco_refuses_a_file_name_outside_its_folder(tmp_path, name):
+    from scenarios.paired import PairedDataset
+    from scenarios.world import render_dataset
+
+    root = render_dataset(tmp_path / "w", ["day"], 1, size=64, seed=0)
+    coco = json.loads((root / "annotations.json").read_text())
+    coco["images"][0]["file_name"] = name
+    (root / "annotations.json").write_text(json.dumps(coco))
+    with pytest.raises(DataError, match="must be a path relative|leads outside"):
+        PairedDataset(root)
+
+
+@pytest.mark.parametrize("name", ["../../outside_PreviewData.jpeg", "/tmp/x_PreviewData.jpeg"])
+def test_flir_refuses_a_file_name_outside_its_folder(tmp_path, name):
+    root = make_flir(tmp_path / "flir")
+    ann = root / "annotations" / "train.json"
+    coco = json.loads(ann.read_text())
+    coco["images"][0]["file_name"] = name
+    ann.write_text(json.dumps(coco))
+    with pytest.raises(DataError, match="must be a path relative|leads outside"):
+        open_dataset(root)[0]
