@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -32,8 +33,10 @@ def parse_splits(text: str | None) -> dict[str, float] | None:
     parts = parse_list(text)
     try:
         vals = [float(p) for p in parts]
+        if not all(math.isfinite(v) for v in vals):  # float() takes 'nan' and 'inf'
+            raise ValueError
     except ValueError:
-        raise DataError(f"--splits must be numbers like 0.7,0.15,0.15, got {text!r}") from None
+        raise DataError(f"--splits must be numbers like 0.7,0.15,0.15, got {text[:80]!r}") from None
     if not 1 <= len(vals) <= len(SPLIT_NAMES):
         raise DataError(f"--splits takes 1 to {len(SPLIT_NAMES)} fractions, got {text!r}")
     return dict(zip(SPLIT_NAMES, vals))

@@ -36,6 +36,8 @@ class Objects:
 
 def _objects(names: list[str], boxes: list, source: Path, normalized: bool = False) -> Objects:
     arr = np.asarray(boxes, np.float32).reshape(-1, 4)
+    if not np.isfinite(arr).all():  # NaN passes every range check below
+        raise DataError(f"{source}: a box has a non-finite coordinate ({arr[~np.isfinite(arr).all(1)][0].tolist()})")
     return Objects(tuple(names), arr, Path(source), normalized)
 
 

@@ -7,6 +7,7 @@ it into place only when complete, so a crash never leaves a half dataset that lo
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -211,6 +212,8 @@ class PairedDataset(PairDataset):
                 raise DataError(f"{ann_path}: annotation {a.get('id')} of {file_name} has "
                                 f"a malformed bbox") from None
             tol = 0.5  # rounding of stored coordinates
+            if not all(math.isfinite(v) for v in (x, y, bw, bh)):  # NaN passes every comparison
+                raise DataError(f"{ann_path}: annotation {a.get('id')} of {file_name} has a non-finite bbox")
             if bw <= 0 or bh <= 0 or x < -tol or y < -tol or x + bw > w + tol or y + bh > h + tol:
                 raise DataError(f"{ann_path}: box {[x, y, bw, bh]} of {file_name} is outside "
                                 f"its {w}x{h} image")

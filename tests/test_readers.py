@@ -436,3 +436,31 @@ def test_flir_refuses_a_file_name_outside_its_folder(tmp_path, name):
     ann.write_text(json.dumps(coco))
     with pytest.raises(DataError, match="must be a path relative|leads outside"):
         open_dataset(root)[0]
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_a_non_finite_box_is_refused_in_paired_coco_and_flir(tmp_path, bad):
+    from scenarios.paired import PairedDataset
+    from scenarios.world import render_dataset
+
+    root = render_dataset(tmp_path / "w", ["day"], 2, size=64, seed=0)
+    coco = json.loads((root / "annotations.json").read_text())
+    coco["annotations"][0]["bbox"][2] = bad
+    (root / "annotations.json").write_text(json.dumps(coco))  # json writes NaN / Infinity
+    with pytest.raises(DataError, match="non-finite bbox"):
+        PairedDataset(root)
+    flir = make_flir(tmp_path / "flir")
+    ann = flir / "annotations" / "train.json"
+    coco = json.loads(ann.read_text())
+    coco["annotations"][0]["bbox"][0] = bad
+    ann.write_text(json.dumps(coco))
+    with pytest.raises(DataError, match="non-finite"):
+        open_dataset(flir)[0]
+
+
+def test_splits_must_be_finite():
+    from adapt.cli_render import parse_splits
+
+    for text in ("nan,0.5", "0.7,inf", "-inf"):
+        with pytest.raises(DataError, match="--splits must be numbers"):
+            parse_splits(text)
