@@ -49,6 +49,12 @@ def main(work: Path) -> int:
     env = results[THREADS[0]]["env"]
     print(f"thread check on {env['cpu']} ({env['torch'].get('cpu_capability')}), tiny LOSO night+day, paper protocol: "
           + ", ".join(f"{t} thread(s) {took[t]:.0f} s" for t in THREADS))
+    for t in THREADS:
+        for h, r in results[t]["runs"].items():
+            arm = r["arms"]["gt"]
+            print(f"  {t} thread(s), {h} hidden: routing to new sets {arm['routing_hidden']} "
+                  f"({r['routing_hidden_to_new']}), mAP@0.5 {r['map50_hidden']['agnostic']} -> {r['map50_hidden']['after']}, "
+                  f"job {r['job_status']}, new sets {arm['new_sets']}")
     print(f"{len(moved)} of {len(set(a) | set(b))} figures differ between {THREADS[0]} and {THREADS[1]} threads")
     for k, x, y in moved[:200]:
         print(f"  {k}: {x} | {y}")
