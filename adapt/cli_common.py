@@ -1,12 +1,21 @@
-"""Helpers every `rgbx` command group shares: one JSON object on stdout, with its environment."""
+"""Helpers every `rgbx` command group shares: one JSON object on stdout with its environment,
+and progress on stderr that a log file can read too (a bar only draws on a terminal)."""
 from __future__ import annotations
 
 import json
 import sys
+import time
+from contextlib import contextmanager
 
 import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from adapt.envinfo import with_environment
+
+err = Console(stderr=True)
+LINES_PER_STEP = 10  # off a terminal: one progress line per tenth of a step (and one per epoch)
 
 
 def emit(obj, as_json: bool, text: str = "") -> None:
@@ -15,3 +24,49 @@ def emit(obj, as_json: bool, text: str = "") -> None:
         sys.stdout.write(json.dumps(with_environment(obj), default=str) + "\n")
     else:
         typer.echo(text)
+
+
+def log_line(line: str) -> None:
+    err.print(f"[dim]{escape(line)}[/dim]", highlight=False)
+
+
+class _Lines:
+    """``progress(done, total, info)`` as plain stderr lines: every epoch (its info carries the
+    loss), else at the first item, each tenth of the total and the last."""
+
+    def __init__(self, label: str):
+        self.label, self.step, self.next, self.t0 = label, None, 0, time.perf_counter()
+
+    def __call__(self, done: int, total: int, info: str = "") -> None:
+        if " loss " in info:
+            log_line(f"  {self.label}: epoch {done}/{total or '?'}: {info}")
+            return
+        step = (self.label, info.split(" ")[0] if info else "", total)
+        if step != self.step:
+            self.step, self.next = step, 0
+        tenth = LINES_PER_STEP * done // total if total else 0  # integers: 30/100 is not 0.3000...04
+        if done == 1 or tenth >= self.next or (total and done >= total):
+            self.next = tenth + 1
+            of = f"/{total}" if total else ""
+            log_line(f"  {self.label}: {done}{of} {info} ({time.perf_counter() - self.t0:.0f} s)".rstrip())
+
+    def set_label(self, text: str) -> None:
+        self.label, self.step = text, None
+
+
+@contextmanager
+def progress_bar(label: str):
+    """Yields a ``progress(done, total, info)`` callback (with ``set_label``): a rich bar on a
+    terminal, plain lines when stderr is a file or a pipe (nohup, a scheduler, CI)."""
+    if not err.is_terminal:
+        yield _Lines(label)
+        return
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=err, transient=False) as bar:
+        task = bar.add_task(label, total=None, info="")
+
+        def progress(done: int, total: int, info: str = "") -> None:
+            bar.update(task, completed=done, total=total or None, info=info)
+
+        progress.set_label = lambda text: bar.update(task, description=text, completed=0, total=None)  # type: ignore[attr-defined]
+        yield progress

@@ -10,9 +10,8 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
-from adapt.cli_common import emit
+from adapt.cli_common import emit, progress_bar
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 err = Console(stderr=True)
 DEVICES = ("auto", "cpu", "cuda")
@@ -50,13 +49,7 @@ def loso(
     arms = resolve_labels(labels)
     if out.exists() and not out.is_dir():
         raise DataError(f"--out {out}: exists and is not a folder")
-    with Progress(TextColumn("[bold]{task.fields[info]}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=err, disable=not err.is_terminal) as bar:
-        task = bar.add_task("loso", total=None, info="")
-
-        def progress(done: int, total: int, info: str) -> None:
-            bar.update(task, completed=done, total=total, info=info)
-
+    with progress_bar("loso") as progress:
         res = run_loso(p, hidden, arms, out, device=device, log=_log, progress=progress, only=only,
                        use_zoo=not retrain)
     if only is not None:

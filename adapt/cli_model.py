@@ -7,15 +7,14 @@ one parseable object.
 from __future__ import annotations
 
 import json
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Optional
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from adapt.cli_common import emit as _emit
+from adapt.cli_common import progress_bar
 from adapt.config import DEFAULT_SCORE
 from detector.errors import ModelError
 
@@ -23,19 +22,9 @@ train_app = typer.Typer(help="Train the base stack or one part of it.", no_args_
 err = Console(stderr=True)
 
 
-@contextmanager
 def _bar(label: str):
-    """A rich progress bar on stderr; yields a ``progress(done, total, info)`` callback."""
-    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=err,
-                  transient=False, disable=not err.is_terminal) as bar:
-        task = bar.add_task(label, total=None, info="")
-
-        def progress(done: int, total: int, info: str) -> None:
-            bar.update(task, completed=done, total=total or None, info=info)
-
-        progress.set_label = lambda text: bar.update(task, description=text, completed=0, total=None)  # type: ignore[attr-defined]
-        yield progress
+    """Progress on stderr: a bar on a terminal, plain lines in a log (adapt.cli_common)."""
+    return progress_bar(label)
 
 
 def _open(data: Path, class_names=None):

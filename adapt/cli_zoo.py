@@ -82,13 +82,14 @@ def zoo_train(name: str = typer.Argument(..., help="Stack name: PLAN-oracle or P
     What `rgbx demo` and `rgbx loso` would train. Retrain only when the world or the model changed:
     every re-commit adds the stack's size to the history.
     """
-    from adapt.cli_agent import _epoch_log, _log
+    from adapt.cli_common import log_line, progress_bar
     from adapt.cli_model import _threads
     from adapt.zoo import manifest, parse_name, train
 
     parse_name(name)
     _threads(threads)
-    dest = train(name, work, device=device, log=_log, progress=_epoch_log, into=into)
+    with progress_bar(name) as progress:
+        dest = train(name, work, device=device, log=log_line, progress=progress, into=into)
     m = manifest(name) if into is None else json.loads((dest / "manifest.json").read_text())
     emit(m, as_json, f"wrote {dest}\n{_summary(m)}")
 
