@@ -44,7 +44,8 @@ def late_fusion(a: Detections, b: Detections, iou: float = IOU, prior: float = P
     for i in order:
         if not free[i]:
             continue
-        cluster = np.flatnonzero(free & (classes == classes[i]) & (overlap[i] >= iou))
+        # the box itself always belongs: a zero-area box has no IoU (0/0) even with itself
+        cluster = np.flatnonzero(free & (classes == classes[i]) & ((overlap[i] >= iou) | (np.arange(len(scores)) == i)))
         free[cluster] = False
         # one score per modality: its best box in the cluster (its own NMS already ran)
         best = [scores[cluster[source[cluster] == m]].max() for m in (0, 1) if (source[cluster] == m).any()]

@@ -32,6 +32,8 @@ def test_overlapping_boxes_of_one_class_become_one_object():
     assert sorted(out.scores.tolist()) == pytest.approx([0.4, 0.6, 0.7, 16 / 17])
     assert list(out.scores) == sorted(out.scores, reverse=True)
     assert len(late_fusion(_d([], [], []), _d([], [], []))) == 0
+    flat = late_fusion(_d([[5, 5, 5, 9]], [0.3], [0]), _d([], [], []))  # zero area: IoU 0/0 even with itself
+    assert flat.scores.tolist() == pytest.approx([0.3]) and flat.boxes.tolist() == [[5, 5, 5, 9]]
     assert late_fusion(rgb, _d([], [], [])).scores.tolist() == pytest.approx([0.8, 0.6])
 
 
