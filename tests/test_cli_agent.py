@@ -62,7 +62,9 @@ def test_drive_worker_mode_only_enqueues_then_worker_runs(agent_world, tmp_path,
 
     code, out, err = run_cli(capsys, "worker", agent, "--once", "--device", "cpu", "--json")
     assert code == 0, err
-    assert json.loads(out) == {"jobs": [{"id": job["id"], "status": "done"}]}
+    got = json.loads(out)
+    assert got.pop("env")["cpu"]  # every --json report says where it ran
+    assert got == {"jobs": [{"id": job["id"], "status": "done"}]}
 
     # a restarted agent starts with the adapted bank
     code, out, err = run_cli(capsys, "drive", "--models", agent_world.models, "--agent", agent, "--drive",

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 from importlib import metadata
 from pathlib import Path
@@ -62,7 +63,7 @@ def test_environment_names_the_host_and_the_thread_settings():
     assert env["packages"]["torch"].startswith(torch.__version__.split("+")[0])
     assert env["torch"]["threads"] == torch.get_num_threads()
     assert env["torch"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
-    assert env["vars"]["OMP_NUM_THREADS"] == "1"  # set by conftest for every test process
+    assert env["vars"].get("OMP_NUM_THREADS") == os.environ["OMP_NUM_THREADS"]  # conftest sets it when unset
     assert "all_packages" not in env and len(environment(full=True)["all_packages"]) >= len(env["packages"])
 
 
