@@ -11,10 +11,10 @@ from typing import Optional
 
 import typer
 from rich.console import Console
-from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from adapt.cli_common import emit as _emit
+from adapt.cli_common import log_line
 from adapt.config import ADAPT_MODES, DEFAULT_SCORE, LABEL_SOURCES, AgentConfig, JobConfig
 
 err = Console(stderr=True)
@@ -29,8 +29,7 @@ def _choice(value: str, allowed, what: str) -> str:
     return value
 
 
-def _log(line: str) -> None:
-    err.print(f"[dim]{escape(line)}[/dim]", highlight=False)
+_log = log_line
 
 
 def _epoch_log(done: int, total: int, info: str) -> None:

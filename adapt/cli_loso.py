@@ -10,15 +10,13 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
-from adapt.cli_common import emit, progress_bar
-from rich.markup import escape
+from adapt.cli_common import emit, log_line, progress_bar
 
 err = Console(stderr=True)
 DEVICES = ("auto", "cpu", "cuda")
 
 
-def _log(line: str) -> None:
-    err.print(f"[dim]{escape(line)}[/dim]", highlight=False)
+_log = log_line
 
 
 def loso(

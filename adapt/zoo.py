@@ -127,8 +127,9 @@ def problems(name: str) -> list[str]:
     extra = [f for f in _listed(d) if f not in files]
     if extra:
         found.append(f"file {extra[0]} is not in the manifest")
-    if m.get("world") != world_fingerprint(plan):
-        diff = sorted(k for k in world_fingerprint(plan) if (m.get("world") or {}).get(k) != world_fingerprint(plan)[k])
+    world = world_fingerprint(plan)
+    if m.get("world") != world:
+        diff = sorted(k for k in world if (m.get("world") or {}).get(k) != world[k])
         found.append(f"its world fingerprint differs from today's {plan.name} world ({', '.join(diff) or 'format'})")
     if m.get("recipe") != recipe(plan, hidden):
         found.append(f"the {plan.name} plan's training recipe changed since it was trained")
