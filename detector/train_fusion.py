@@ -130,10 +130,14 @@ def _trained_module(model: RGBXDetector, name: str, train_head: bool | None) -> 
 
 def train_fusion_set(model: RGBXDetector, name: str, train_cache: FeatureCache, val_cache: FeatureCache,
                      init_from: str | None = None, cfg: TrainConfig | None = None,
-                     progress: Progress | None = None, checkpoint=None, train_head: bool | None = None) -> dict:
+                     progress: Progress | None = None, checkpoint=None, train_head: bool | None = None,
+                     l2_to_init: float = 0.0) -> dict:
     """Train fusion set ``name`` (created fresh, or as a copy of ``init_from``, when missing) on
     cached features until mAP@0.5 on ``val_cache`` stops improving; the set is left at its best
-    epoch. Returns metrics: best_map50, best_epoch, epochs, stopped, history, seconds, ..."""
+    epoch. ``l2_to_init`` adds that weight times the squared distance of the trained parameters
+    from where they started (a set grown from ``init_from`` then learns a delta pulled toward
+    zero instead of drifting on a small buffer). Returns metrics: best_map50, best_epoch, epochs,
+    stopped, history, seconds, ..."""
     cfg = cfg or TrainConfig(lr=1e-3, max_epochs=30, patience=4)
     if len(train_cache) == 0 or len(val_cache) == 0:
         raise ModelError(f"fusion set {name!r}: empty training or validation cache")
@@ -142,19 +146,26 @@ def train_fusion_set(model: RGBXDetector, name: str, train_cache: FeatureCache, 
     model.set_trainable(f"fusion:{name}")
     loss_fn = detection_loss(model)
     module = _trained_module(model, name, train_head)
+    start = [(p, p.detach().clone()) for p in module.parameters()] if l2_to_init else []
 
     def batches(epoch: int):
         return epoch_order(len(train_cache), cfg.batch_size, cfg.seed, epoch)
 
+    def step_loss(idx):
+        loss = cached_loss(model, name, train_cache, idx, loss_fn)
+        if start:
+            loss = loss + l2_to_init * sum(((p - p0) ** 2).sum() for p, p0 in start)
+        return loss
+
     try:
-        result = fit(module=module, params=module.parameters(),
-                     step_loss=lambda idx: cached_loss(model, name, train_cache, idx, loss_fn),
+        result = fit(module=module, params=module.parameters(), step_loss=step_loss,
                      epoch_batches=batches, score=lambda: evaluate_set_on_cache(model, name, val_cache),
                      cfg=cfg, checkpoint=checkpoint, progress=progress, label=f"fusion:{name}")
     finally:
         model.set_trainable("none")
     return result.as_dict() | {"set": name, "init_from": init_from, "train_items": len(train_cache),
-                               "val_items": len(val_cache), "source": "cache", "trained_head": len(module) > 1}
+                               "val_items": len(val_cache), "source": "cache", "trained_head": len(module) > 1,
+                               "l2_to_init": l2_to_init}
 
 
 def train_fusion_set_full(model: RGBXDetector, name: str, train: PreparedSet, val_cache: FeatureCache,

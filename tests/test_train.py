@@ -230,6 +230,25 @@ def test_fresh_set_does_not_depend_on_what_ran_before(base, synth):
     assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
 
 
+def test_l2_to_init_pulls_a_grown_set_toward_its_start(base, synth):
+    """A set grown from the fallback with a strong pull toward it ends nearer its start than the
+    same training without the pull (same seed, same cache)."""
+    out, _, _ = base
+    ds = PairedDataset(synth)
+    cfg = TrainConfig(batch_size=8, lr=1e-2, max_epochs=2, patience=10, warmup_steps=0, seed=0)
+    dist = {}
+    for l2 in (0.0, 100.0):
+        model = load_models(out)
+        cache = FeatureCache.build(model, prepare(ds, ds.indices(split="train")[:16], model.image_size))
+        start = {k: v.clone() for k, v in model.bank["agnostic"].state_dict().items()}
+        r = train_fusion_set(model, "grown", cache, cache, init_from="agnostic", cfg=cfg, l2_to_init=l2)
+        assert r["l2_to_init"] == l2
+        now = model.bank["grown"].state_dict()
+        dist[l2] = sum(float(((now[k].float() - start[k].float()) ** 2).sum()) for k in start)
+    assert dist[0.0] > 0
+    assert dist[100.0] < 0.5 * dist[0.0], dist
+
+
 # ------------------------------------------------------------------------------ resume, DDP
 
 
