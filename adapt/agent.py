@@ -148,7 +148,7 @@ class Agent:
             set_name = self.config.unknown_route
         else:
             set_name = m.route(probs, "adaptive", self.config.min_confidence)[0]
-        feats = Features(m.bifpn("rgb", rb), m.bifpn("x", m.backbone("x", t)), pooled)
+        feats = Features(m.bifpn("rgb", rb), m.x_maps(t, [set_name]), pooled)
         scale = torch.as_tensor([1.0 / float(ps.scale[0])], device=self.device)
         det = m.decode(*m.head_outputs(m.fuse(feats, [set_name])), img_scale=scale)[0]
         return probs[0].cpu().numpy(), pooled[0].float().cpu().numpy(), status, set_name, det

@@ -9,6 +9,7 @@ LABEL_SOURCES = ("gt", "pseudo", "import", "none")
 # on the frame vector's style statistics beat msp/energy on every tiny and demo model measured.
 DEFAULT_SCORE = "mahalanobis"
 ADAPT_MODES = ("inline", "worker", "off")
+JOB_MODULES = ("set", "xnorm")
 
 
 @dataclass
@@ -54,8 +55,15 @@ class JobConfig:
     # for the buffered frames), "fallback" (the agent's fallback set), or a set name
     init_from: str = "nearest"
     seed: int = 0
+    # What the job trains for the scene: "set" (a fusion set in front of the frozen detectors) or
+    # "xnorm" (the X branch's BatchNorm affine trained on the buffer, carried by a copy of the
+    # best set for it on the early-stopping block): a scene the X detector never saw lacks
+    # features, not fusion (docs/results/exposure.md).
+    module: str = "set"
 
     def __post_init__(self) -> None:  # a bad value fails here, not as a cryptic error deep in a job
+        if self.module not in JOB_MODULES:
+            raise ValueError(f"job module must be one of {', '.join(JOB_MODULES)}, got {self.module!r}")
         if self.labels not in LABEL_SOURCES:
             raise ValueError(f"label source must be one of {', '.join(LABEL_SOURCES)}, got {self.labels!r}")
         if self.epochs is not None and self.epochs < 1:

@@ -32,6 +32,7 @@ from detector.errors import ModelError
 from detector.model import RGBXDetector
 from detector.train_classifier import classifier_top1, train_classifier
 from detector.coco import paired_interval
+from detector.train_detector import train_x_norm
 from detector.train_fusion import score_set_on_cache, train_fusion_set
 from memory.store import BankEntry, Job, Store
 from scenarios.sample import Sample
@@ -169,35 +170,65 @@ class AdaptationJob:
         path = self.dir / "cache"
         rows = _load(self.dir / "labels.json")["rows"]
         if not (path / "cache.json").exists():
-            by_id = {f.id: f for f in self.store.frames([r["frame"] for r in rows])}
-
-            def samples():
-                for r in rows:
-                    f = by_id[r["frame"]]
-                    yield Sample(f"frame{f.id}", self.store.get_image(f.rgb), self.store.get_image(f.x),
-                                 np.asarray(r["boxes"], np.float32).reshape(-1, 4),
-                                 np.asarray(r["labels"], np.int64), scene=self.name, image_id=f.id, time=f.time)
-
-            ps = prepare_samples(samples(), len(rows), self.model.image_size, self.model.class_names,
-                                 progress=self.heartbeat)
-            FeatureCache.build(self.model, ps, progress=self.heartbeat).save(path)
+            FeatureCache.build(self.model, self.prepared(rows), progress=self.heartbeat).save(path)
         cache = FeatureCache.load(path)
         self.log(f"cache: {len(cache)} frames, {cache.nbytes() / 1e6:.1f} MB")
         return {"cache_mb": round(cache.nbytes() / 1e6, 2)}
 
+    def prepared(self, rows: list[dict]):
+        """The labelled buffered frames of ``rows`` as a PreparedSet (images from the store)."""
+        by_id = {f.id: f for f in self.store.frames([r["frame"] for r in rows])}
+
+        def samples():
+            for r in rows:
+                f = by_id[r["frame"]]
+                yield Sample(f"frame{f.id}", self.store.get_image(f.rgb), self.store.get_image(f.x),
+                             np.asarray(r["boxes"], np.float32).reshape(-1, 4),
+                             np.asarray(r["labels"], np.int64), scene=self.name, image_id=f.id, time=f.time)
+
+        return prepare_samples(samples(), len(rows), self.model.image_size, self.model.class_names,
+                               progress=self.heartbeat)
+
+    def _ranges(self, n: int) -> tuple[range, range, range, dict]:
+        """(train, val, held) item ranges of a buffer of n frames in time order, and the split."""
+        k = min(n - 1, max(1, round(n * self.cfg.holdout_fraction)))
+        v, g = round(n * self.cfg.val_fraction), self.cfg.holdout_gap
+        held = range(n - k, n)
+        end = n - k - 2 * g - v  # train | gap | val | gap | held
+        if v and end >= n / 3:
+            return range(end), range(end + g, end + g + v), held, {"val_frames": v, "gap_frames": g}
+        # too short for blocks and gaps (or val_fraction 0): early stopping on the gate's tail
+        return range(n - k), held, held, {"val_frames": 0, "gap_frames": 0}
+
     @functools.cached_property
     def _splits(self) -> tuple[FeatureCache, FeatureCache, FeatureCache, dict]:
         cache = FeatureCache.load(self.dir / "cache")
-        n = len(cache)
-        k = min(n - 1, max(1, round(n * self.cfg.holdout_fraction)))
-        v, g = round(n * self.cfg.val_fraction), self.cfg.holdout_gap
-        held = cache.subset(range(n - k, n))
-        end = n - k - 2 * g - v  # train | gap | val | gap | held
-        if v and end >= n / 3:
-            val, split = cache.subset(range(end + g, end + g + v)), {"val_frames": v, "gap_frames": g}
-        else:  # too short for blocks and gaps (or val_fraction 0): early stopping on the gate's tail
-            end, val, split = n - k, held, {"val_frames": 0, "gap_frames": 0}
-        return cache.subset(range(end)), val, held, split
+        train, val, held, split = self._ranges(len(cache))
+        return cache.subset(train), cache.subset(val), cache.subset(held), split
+
+    def block_samples(self) -> tuple[object, object, object]:
+        """(train, val, held) blocks as PreparedSets (for what trains on images, not the cache)."""
+        rows = _load(self.dir / "labels.json")["rows"]
+        train, val, held, _ = self._ranges(len(rows))
+        return tuple(self.prepared([rows[i] for i in part]) for part in (train, val, held))
+
+    @functools.cached_property
+    def _own_caches(self) -> dict[str, FeatureCache]:
+        return {}
+
+    def cache_for(self, name: str, block: str) -> FeatureCache:
+        """The val or held block's cache as set ``name`` sees it: the shared cache, or for a set
+        with its own X normalisation one built with its X maps (once per run)."""
+        _, val, held, _ = self._splits
+        base = val if block == "val" else held
+        if name not in self.model.sets or not self.model.bank[name].has_xnorm:
+            return base
+        key = f"{name}/{block}"
+        if key not in self._own_caches:
+            _, vps, hps = self.block_samples()
+            self._own_caches[key] = FeatureCache.build(self.model, vps if block == "val" else hps,
+                                                       progress=self.heartbeat, x_set=name)
+        return self._own_caches[key]
 
     def splits(self) -> tuple[FeatureCache, FeatureCache]:
         """(train, held): train on the earlier part of the buffer, gate on the latest (split by
@@ -239,17 +270,65 @@ class AdaptationJob:
             stop = (f"early stopping on {len(val)} frames between, {split['gap_frames']} frames apart" if split["val_frames"]
                     else "early stopping on the held-out frames" + (" (buffer too short for its own block)"
                                                                    if self.cfg.val_fraction else ""))
-            self.log(f"train: set {self.set_name} from {init} on {len(train)} frames, {len(held)} held out, {stop}")
-            m = train_fusion_set(self.model, self.set_name, train, val, init_from=init, cfg=cfg,
-                                 progress=self.heartbeat)
-            save_set(self.model, self.set_name, path, {"scene": self.name, "parent": init, "job": self.job.id})
+            extra = {}
+            if self.cfg.module == "xnorm":
+                init, m, extra = self._train_xnorm(init, len(held), stop)
+            else:
+                self.log(f"train: set {self.set_name} from {init} on {len(train)} frames, {len(held)} held out, {stop}")
+                m = train_fusion_set(self.model, self.set_name, train, val, init_from=init, cfg=cfg,
+                                     progress=self.heartbeat)
+            save_set(self.model, self.set_name, path, {"scene": self.name, "parent": init, "job": self.job.id,
+                                                       "module": self.cfg.module})
             _dump(result, {"init_from": init, "best_map50": m.get("best_map50"), "epochs": m.get("epochs"),
-                           "train_frames": len(train), "held_frames": len(held), **split})
+                           "train_frames": len(train), "held_frames": len(held), "module": self.cfg.module,
+                           **extra, **split})
         elif self.set_name not in self.model.sets:
             add_set_file(self.model, path, name=self.set_name)
         r = _load(result)
         return {"init_from": r["init_from"], "train_frames": r["train_frames"], "held_frames": r["held_frames"],
-                "epochs": r["epochs"]}
+                "epochs": r["epochs"], "module": r.get("module", "set"),
+                **({"module_values": r["module_values"]} if "module_values" in r else {})}
+
+    def _train_xnorm(self, init: str, held: int, stop: str) -> tuple[str, dict, dict]:
+        """The X normalisation trained on the train block, then a set trained from ``init`` on
+        the X maps it gives; the early-stopping block chooses between that set and a plain copy
+        of the fallback, ``init`` or the unknown-scene set carrying the normalisation (the
+        held-out tail stays the gate's)."""
+        train_ps, val_ps, _ = self.block_samples()
+        cfg = get_preset(self.model.config.preset).train
+        cfg.max_epochs, cfg.patience, cfg.warmup_steps, cfg.seed = self.cfg.epochs or 20, 4, 10, self.cfg.seed
+        self.log(f"train: X normalisation for {self.set_name} on {len(train_ps)} frames, {held} held out, {stop}")
+        pairs, m = train_x_norm(self.model, train_ps, val_ps, cfg, progress=self.heartbeat)
+        states, scores = {}, {}
+
+        def candidate(parent: str) -> None:  # the normalisation carried by a copy of ``parent``
+            self.model.put_set(self.set_name, self.model.bank[parent].with_xnorm(pairs), {"parent": parent}, replace=True)
+            self._own_caches.clear()
+
+        for parent in dict.fromkeys(p for p in (init, self.fallback, self.unknown_set) if p in self.model.sets):
+            candidate(parent)
+            scores[parent] = score_set_on_cache(self.model, self.set_name, self.cache_for(self.set_name, "val"))[0]
+            states[parent] = (parent, self.model.bank[self.set_name])
+        candidate(init)  # then a set trained on the normalised X maps, from init
+        fcfg = get_preset(self.model.config.preset).fusion_train
+        if self.cfg.epochs is not None:
+            fcfg.max_epochs = self.cfg.epochs
+        fcfg.seed = self.cfg.seed
+        own_train = FeatureCache.build(self.model, train_ps, progress=self.heartbeat, x_set=self.set_name)
+        fm = train_fusion_set(self.model, self.set_name, own_train, self.cache_for(self.set_name, "val"), cfg=fcfg,
+                              progress=self.heartbeat)
+        scores["trained"] = fm["best_map50"]
+        states["trained"] = (init, self.model.bank[self.set_name])
+        best = max(scores, key=scores.get)  # first wins a tie: a copy before the trained set
+        parent, fs = states[best]
+        self.model.put_set(self.set_name, fs, {"parent": parent}, replace=True)
+        self._own_caches.clear()
+        self.log(f"train: X normalisation ({fs.xnorm_values()} values) val X mAP@0.5 {m['best_map50']:.3f}; kept "
+                 f"{'a set trained on it' if best == 'trained' else 'a copy of ' + best} (early-stopping block: "
+                 + ", ".join(f"{k} {v:.3f}" for k, v in scores.items()) + ")")
+        return parent, fm if best == "trained" else m, {
+            "module_values": fs.xnorm_values(), "module_val_map50": scores, "module_kept": best,
+            "xnorm_fit": {k: m[k] for k in ("best_map50", "best_epoch", "epochs", "seconds")}}
 
     # ---- 4. classifier ------------------------------------------------------------------------
     def replay(self) -> tuple[np.ndarray, list[str], np.ndarray, list[str]]:
@@ -348,7 +427,7 @@ class AdaptationJob:
             scored = {}
 
             def score(name: str) -> float:
-                scored[name] = score_set_on_cache(self.model, name, held, draws, self.cfg.seed)
+                scored[name] = score_set_on_cache(self.model, name, self.cache_for(name, "held"), draws, self.cfg.seed)
                 return scored[name][0]
 
             def beats(a: str, b: str) -> tuple[bool, list | None]:

@@ -61,8 +61,9 @@ class FeatureCache:
     @classmethod
     @torch.no_grad()
     def build(cls, model: RGBXDetector, ps: PreparedSet, batch_size: int = 16,
-              progress: Progress | None = None) -> "FeatureCache":
-        """Run the frozen backbones + BiFPNs once over ``ps`` (eval mode) and label anchors."""
+              progress: Progress | None = None, x_set: str | None = None) -> "FeatureCache":
+        """Run the frozen backbones + BiFPNs once over ``ps`` (eval mode) and label anchors.
+        ``x_set``: X maps as that set sees them (a set with its own X normalisation)."""
         if list(ps.class_names) != list(model.class_names):
             raise ModelError(f"dataset classes {ps.class_names} differ from the model's {model.class_names}")
         if ps.size != model.image_size:
@@ -75,7 +76,7 @@ class FeatureCache:
         try:
             for start in range(0, len(ps), batch_size):
                 b = make_batch(ps, range(start, min(len(ps), start + batch_size)))
-                f = model.frozen_features(b.rgb.to(model.device), b.x.to(model.device))
+                f = model.frozen_features(b.rgb.to(model.device), b.x.to(model.device), x_set=x_set)
                 lab = label_targets(labeler, b.target, model.num_levels)
                 for l in range(model.num_levels):
                     parts.setdefault(f"rgb_{l}", []).append(f.rgb[l].half().cpu().numpy())

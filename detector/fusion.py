@@ -181,14 +181,46 @@ class FusionSet(nn.ModuleList):
 
     ``zero_rgb`` marks the x-adapter control: the RGB input is replaced by zeros, so whatever the
     set learns is an adapter in front of the head, not fusion.
+
+    ``xnorm_channels``: a scene module may carry its own X-branch normalisation, the affine
+    weight and bias of every BatchNorm layer of the X backbone and BiFPN (one entry per layer,
+    its channel count), kept as buffers ``xnorm_w{i}`` / ``xnorm_b{i}``. Frames routed to such a
+    set get X features computed with them (``RGBXDetector.x_maps``): the deficit of a scene the
+    X detector never saw lives in its features, and its normalisation is a small part of it.
     """
 
-    def __init__(self, channels: int, num_levels: int, cfg: FusionConfig, zero_rgb: bool = False):
+    def __init__(self, channels: int, num_levels: int, cfg: FusionConfig, zero_rgb: bool = False,
+                 xnorm_channels: list[int] | None = None):
         super().__init__([build_block(channels, cfg) for _ in range(num_levels)])
         self.channels = channels
         self.num_levels = num_levels
         self.cfg = cfg
         self.zero_rgb = zero_rgb
+        self.xnorm_channels = [int(c) for c in (xnorm_channels or [])]
+        for i, c in enumerate(self.xnorm_channels):  # buffers, not modules: iterating the set yields its blocks only
+            self.register_buffer(f"xnorm_w{i}", torch.ones(c))
+            self.register_buffer(f"xnorm_b{i}", torch.zeros(c))
+
+    @property
+    def has_xnorm(self) -> bool:
+        return bool(self.xnorm_channels)
+
+    def xnorm(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """(weight, bias) per X BatchNorm layer ([] for a set without its own X normalisation)."""
+        return [(getattr(self, f"xnorm_w{i}"), getattr(self, f"xnorm_b{i}")) for i in range(len(self.xnorm_channels))]
+
+    def with_xnorm(self, pairs: list[tuple[torch.Tensor, torch.Tensor]]) -> "FusionSet":
+        """A copy of this set carrying ``pairs`` as its X normalisation."""
+        out = FusionSet(self.channels, self.num_levels, self.cfg, self.zero_rgb, [int(w.numel()) for w, _ in pairs])
+        state = {k: v for k, v in self.state_dict().items() if not k.startswith("xnorm_")}
+        state |= {f"xnorm_w{i}": w.detach().clone() for i, (w, _) in enumerate(pairs)}
+        state |= {f"xnorm_b{i}": b.detach().clone() for i, (_, b) in enumerate(pairs)}
+        out.load_state_dict(state, strict=True)
+        return out.to(next(self.parameters()).device)
+
+    def xnorm_values(self) -> int:
+        """Numbers the X normalisation adds to the set's size (its parameters are counted apart)."""
+        return 2 * sum(self.xnorm_channels)
 
     def forward(self, rgb: list[torch.Tensor], x: list[torch.Tensor]) -> list[torch.Tensor]:
         """rgb, x: lists of num_levels maps (B, C, H_l, W_l) -> list of fused maps, same shapes."""

@@ -24,6 +24,7 @@ detector; ``in_chans=1`` in the X BranchConfig feeds the single channel as is.
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 from dataclasses import dataclass
 
@@ -374,13 +375,75 @@ class RGBXDetector(nn.Module):
                 raise ModelError(f"normalised {what} input must be (B, {c}, {s}, {s}), got {tuple(t.shape)}")
         return rgb.to(self.device), x.to(self.device)
 
-    def frozen_features(self, rgb: torch.Tensor, x: torch.Tensor, normalized: bool = False) -> Features:
+    def frozen_features(self, rgb: torch.Tensor, x: torch.Tensor, normalized: bool = False,
+                        x_set: str | None = None) -> Features:
         """rgb (B, 3, H, W), x (B, 1, H, W) in [0, 1] (or normalised, see ``inputs``) -> Features
         (5 + 5 BiFPN maps (B, C, H_l, W_l), pooled (B, D)). One RGB backbone pass serves both
-        the classifier and the detector."""
+        the classifier and the detector. ``x_set``: the X maps as frames routed to that set see
+        them (its own X normalisation, when it has one)."""
         r, t = self.inputs(rgb, x, normalized)
         rb = self.backbone("rgb", r)
-        return Features(self.bifpn("rgb", rb), self.bifpn("x", self.backbone("x", t)), self.pool(rb, r))
+        names = None if x_set is None else [x_set] * r.shape[0]
+        return Features(self.bifpn("rgb", rb), self.x_maps(t, names), self.pool(rb, r))
+
+    # ---- per-set X normalisation ------------------------------------------------------------
+    def x_norm_layers(self) -> list[nn.modules.batchnorm._BatchNorm]:
+        """The BatchNorm layers of the X backbone and BiFPN, in module order: what a set's X
+        normalisation replaces (FusionSet.xnorm_channels)."""
+        return [m for part in (self.x.backbone, self.x.fpn) for m in part.modules()
+                if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+
+    def x_norm_pairs(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The X branch's current (weight, bias) per layer of ``x_norm_layers`` (copies)."""
+        return [(b.weight.detach().clone(), b.bias.detach().clone()) for b in self.x_norm_layers()]
+
+    @contextlib.contextmanager
+    def _x_norm_of(self, set_name: str | None):
+        """The X branch with set ``set_name``'s normalisation swapped in (nothing for None or a
+        set without one); restored on exit. It changes the branch in place: one caller at a time
+        (the agent and its inline job take turns; a worker holds its own model)."""
+        fs = None if set_name is None else self.bank[set_name]
+        if fs is None or not fs.has_xnorm:
+            yield
+            return
+        layers = self.x_norm_layers()
+        if [b.num_features for b in layers] != fs.xnorm_channels:
+            raise ModelError(f"set {set_name!r}: its X normalisation has {len(fs.xnorm_channels)} layers that do not "
+                             f"match this X branch's {len(layers)}")
+        saved = self.x_norm_pairs()
+        with torch.no_grad():
+            for b, (w, bias) in zip(layers, fs.xnorm()):
+                b.weight.copy_(w)
+                b.bias.copy_(bias)
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                for b, (w, bias) in zip(layers, saved):
+                    b.weight.copy_(w)
+                    b.bias.copy_(bias)
+
+    def x_maps(self, t: torch.Tensor, set_names: list[str | None] | None = None) -> list[torch.Tensor]:
+        """Normalised X input -> X BiFPN maps; frames routed to a set with its own X
+        normalisation (``set_names``, one per frame) get maps computed with it."""
+        owners = [n if n is not None and n in self.bank and self.bank[n].has_xnorm else None
+                  for n in (set_names or [None] * t.shape[0])]
+        groups: dict[str | None, list[int]] = {}
+        for i, o in enumerate(owners):
+            groups.setdefault(o, []).append(i)
+        if len(groups) == 1:
+            with self._x_norm_of(owners[0]):
+                return self.bifpn("x", self.backbone("x", t))
+        out: list[torch.Tensor] | None = None
+        for owner, idx in groups.items():
+            index = torch.tensor(idx, device=t.device)
+            with self._x_norm_of(owner):
+                maps = self.bifpn("x", self.backbone("x", t.index_select(0, index)))
+            if out is None:
+                out = [m.new_empty((t.shape[0], *m.shape[1:])) for m in maps]
+            for level, m in enumerate(maps):
+                out[level].index_copy_(0, index, m)
+        return out
 
     # ---- classifier and routing -------------------------------------------------------------
     def classify(self, pooled: torch.Tensor) -> torch.Tensor:
@@ -516,7 +579,7 @@ class RGBXDetector(nn.Module):
                     names = [None] * len(pooled)
                 else:
                     names = self.route(probs, mode, min_confidence)
-                    feats = Features(self.bifpn("rgb", rb), self.bifpn("x", self.backbone("x", t)), pooled)
+                    feats = Features(self.bifpn("rgb", rb), self.x_maps(t, names), pooled)
                     outs = self.head_outputs(self.fuse(feats, names))
             if outs is None:
                 from detector.late import late_fusion

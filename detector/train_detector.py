@@ -115,3 +115,56 @@ def train_detector(model: RGBXDetector, modality: str, train: PreparedSet, val: 
         model.set_trainable("none")
     return result.as_dict() | {"modality": modality, "train_images": len(train), "val_images": len(val),
                                "world_size": world, "device": str(dev)}
+
+
+class _FrozenStats(torch.nn.Module):
+    """A branch that trains with its BatchNorm layers in eval mode (running statistics frozen)."""
+
+    def __init__(self, branch: torch.nn.Module):
+        super().__init__()
+        self.branch = branch
+
+    def train(self, mode: bool = True) -> "_FrozenStats":
+        super().train(mode)
+        for m in self.branch.modules():
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                m.eval()
+        return self
+
+
+def train_x_norm(model: RGBXDetector, train: PreparedSet, val: PreparedSet, cfg: TrainConfig,
+                 progress: Progress | None = None) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], dict]:
+    """A scene's X normalisation: the affine weight and bias of every BatchNorm layer of the X
+    detector trained with its own loss on ``train`` (statistics frozen, everything else fixed),
+    early stopping on X's validation mAP@0.5. Trains a copy: ``model`` is unchanged. Returns the
+    (weight, bias) pairs of ``model.x_norm_layers()`` (what a set carries) and the fit metrics."""
+    import copy
+
+    if len(train) == 0 or len(val) == 0:
+        raise ModelError("X normalisation: empty train or validation set")
+    work = copy.deepcopy(model)
+    work.set_trainable("none")
+    params = [p for m in work.x.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)
+              for p in (m.weight, m.bias)]
+    for p in params:
+        p.requires_grad_(True)
+    torch.manual_seed(cfg.seed)
+    bench = DetBenchTrain(work.x)
+
+    def batches(epoch: int):
+        return [(epoch, k, idx) for k, idx in enumerate(epoch_order(len(train), cfg.batch_size, cfg.seed, epoch))]
+
+    def step_loss(item):
+        epoch, k, idx = item
+        b = make_batch(train, idx, rng=np.random.default_rng([cfg.seed, epoch, k])).to(work.device)
+        return bench(branch_input(work, "x", b), b.target)["loss"]
+
+    def score() -> float:
+        v = score_prepared(val, branch_detections(work, val, "x")).stats()["map50"]
+        return 0.0 if v is None else v
+
+    result = fit(module=_FrozenStats(work.x), params=params, step_loss=step_loss, epoch_batches=batches,
+                 score=score, cfg=cfg, progress=progress, label="x normalisation")
+    work.eval()
+    return work.x_norm_pairs(), result.as_dict() | {"parameters": sum(p.numel() for p in params),
+                                                    "train_images": len(train), "val_images": len(val)}

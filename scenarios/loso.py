@@ -110,8 +110,12 @@ PLANS: dict[str, LosoPlan] = {
     # nearest / fallback, 220 / 400 hidden frames): only this one gained with its paired interval
     # above 0 (+0.016 [+0.001, +0.025]); from the nearest set at 10 fps the new set lost -0.016.
     # One drive's consecutive frames are too alike to train on; docs/results/demo-variants.md.
+    # Its jobs train the X normalisation and a set on it (JobConfig.module "xnorm"): on the night
+    # learning curve that module beat the fallback beyond its interval from one drive's 150
+    # frames, where a set alone did not (docs/results/exposure.md).
     "demo": LosoPlan("demo", "demo", per_scene=300, known_frames=60, hidden_frames=220, drive_fps=2.5,
-                     job_init_from="fallback", novelty_score="mahalanobis", hysteresis={"m": 15}),
+                     job_init_from="fallback", novelty_score="mahalanobis", hysteresis={"m": 15},
+                     job={"module": "xnorm"}),
 }
 
 

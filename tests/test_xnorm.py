@@ -1,0 +1,95 @@
+"""A set that carries its own X normalisation: frames routed to it get X maps computed with it,
+other frames and the X branch itself are untouched, files round-trip strictly, and a job with
+``module="xnorm"`` trains one, gates it on its own X maps and registers it."""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import pytest
+import torch
+
+from adapt.agent import JOB_KIND
+from adapt.config import JobConfig
+from adapt.worker import work
+from detector.checkpoint import add_set_file, load_set, save_set
+from detector.errors import ModelError
+from detector.model import RGBXDetector
+from memory.store import Store
+
+SIZE = 64
+
+
+def requeue_with(agent_dir: Path, **job) -> int:
+    """The agent's pending job replaced by one on the same candidate with other JobConfig fields."""
+    with Store.open(agent_dir, create=False) as st:
+        old = st.claim("test", kinds=[JOB_KIND])
+        st.fail(old.id, "replaced by a test", owner="test")
+        return st.enqueue(JOB_KIND, old.candidate_id, {**old.params, "job": asdict(JobConfig(**{**old.params["job"], **job}))})
+
+
+@pytest.fixture(scope="module")
+def model() -> RGBXDetector:
+    torch.manual_seed(0)
+    m = RGBXDetector.from_preset("tiny", ["person", "car"], image_size=SIZE)
+    m.add_set("agnostic")
+    m.eval()
+    return m
+
+
+def shifted(m: RGBXDetector, scale: float = 1.5):
+    return [(w * scale, b + 0.1) for w, b in m.x_norm_pairs()]
+
+
+def test_routed_frames_get_the_sets_x_maps_and_nothing_else_moves(model):
+    t = torch.rand(4, 3, SIZE, SIZE)
+    before = [p.clone() for p in model.x.parameters()]
+    base = model.x_maps(t)
+    model.put_set("own", model.bank["agnostic"].with_xnorm(model.x_norm_pairs()), replace=True)
+    model.put_set("moved", model.bank["agnostic"].with_xnorm(shifted(model)), replace=True)
+    same = model.x_maps(t, ["own"] * 4)  # its normalisation is the branch's own: identical maps
+    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(base, same))
+    mixed = model.x_maps(t, ["agnostic", "moved", None, "moved"])
+    alone = model.x_maps(t[[1, 3]], ["moved", "moved"])
+    for level in range(len(base)):
+        assert torch.allclose(mixed[level][[0, 2]], base[level][[0, 2]], atol=1e-6)
+        assert torch.allclose(mixed[level][[1, 3]], alone[level], atol=1e-5)
+        assert not torch.allclose(mixed[level][[1, 3]], base[level][[1, 3]], atol=1e-3)
+    assert all(torch.equal(a, b) for a, b in zip(before, model.x.parameters()))  # restored after each group
+
+
+def test_a_set_with_x_normalisation_round_trips_strictly(model, tmp_path):
+    model.put_set("moved", model.bank["agnostic"].with_xnorm(shifted(model)), replace=True)
+    path = tmp_path / "moved.safetensors"
+    save_set(model, "moved", path)
+    info = json.loads(path.with_suffix(".json").read_text())
+    assert info["xnorm_channels"] == [b.num_features for b in model.x_norm_layers()]
+    fs, _ = load_set(path)
+    assert fs.has_xnorm and fs.xnorm_values() == 2 * sum(info["xnorm_channels"])
+    for (w, b), (w0, b0) in zip(fs.xnorm(), model.bank["moved"].xnorm()):
+        assert torch.equal(w, w0) and torch.equal(b, b0)
+    info["xnorm_channels"] = info["xnorm_channels"][:-1]  # a JSON that does not describe the file
+    path.with_suffix(".json").write_text(json.dumps(info))
+    with pytest.raises(ModelError, match="xnorm_b"):
+        add_set_file(model, path, name="broken")
+    assert "broken" not in model.sets
+
+
+def test_a_job_can_train_an_x_normalisation(agent_copy):
+    jid = requeue_with(agent_copy, module="xnorm", epochs=1, init_from="fallback")
+    status = work(agent_copy, once=True, device="cpu")[0]
+    assert status["id"] == jid and status["status"] in ("done", "rejected"), status
+    d = agent_copy / "jobs" / str(jid)
+    train = json.loads((d / "train.json").read_text())
+    assert train["module"] == "xnorm" and train["module_values"] > 0
+    assert set(train["module_val_map50"]) >= {"agnostic", "trained"}
+    assert train["module_kept"] in train["module_val_map50"]
+    fs, info = load_set(d / "set.safetensors")
+    assert fs.has_xnorm and info["meta"]["module"] == "xnorm"
+    gate = json.loads((d / "gate.json").read_text())
+    assert 0.0 <= gate["map50_new"] <= 1.0
+    with Store.open(agent_copy, create=False) as st:
+        if status["status"] == "done":
+            (entry,) = st.active_sets()
+            assert load_set(st.root / entry.path)[0].has_xnorm
