@@ -46,11 +46,12 @@ def drive(
     source: Optional[Path] = typer.Option(None, "--source", help="folder of pairs in any dataset format, in frame order"),
     labels: str = typer.Option("gt", "--labels", help="gt | pseudo | import | none: labels for adaptation jobs"),
     adapt: str = typer.Option("inline", "--adapt", help="inline (run jobs here) | worker (enqueue only) | off"),
-    trigger_frames: Optional[int] = typer.Option(None, "--trigger-frames", help="buffered frames that start a job"),
-    min_confidence: Optional[float] = typer.Option(None, "--min-confidence", help="classifier confidence to use a scene set"),
+    trigger_frames: Optional[int] = typer.Option(None, "--trigger-frames", min=1, help="buffered frames that start a job"),
+    min_confidence: Optional[float] = typer.Option(None, "--min-confidence", min=0.0, max=1.0,
+                                                   help="classifier confidence to use a scene set"),
     unknown_set: Optional[str] = typer.Option(None, "--unknown-set", help="set for frames the monitor calls unknown "
                                               "(default: the fallback set; x-adapter = thermal path only)"),
-    max_frames: Optional[int] = typer.Option(None, "--max-frames", help="stop after this many frames"),
+    max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1, help="stop after this many frames"),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as one JSON object"),
 ) -> None:

@@ -222,7 +222,7 @@ def eval_cmd(
     modes: str = typer.Option("rgb,x,agnostic,adaptive,x-adapter", "--modes", help="comma-separated modes (fixed:NAME too)"),
     detections: Optional[Path] = typer.Option(None, "--detections", help="write this mode's detections (COCO results)"),
     mode: str = typer.Option("adaptive", "--mode", help="mode whose detections --detections writes"),
-    min_confidence: float = typer.Option(0.5, "--min-confidence", help="adaptive: route to a scene set only above this"),
+    min_confidence: float = typer.Option(0.5, "--min-confidence", min=0.0, max=1.0, help="adaptive: route to a scene set only above this"),
     n_boot: int = typer.Option(200, "--n-boot", help="bootstrap resamples for the 95 % intervals (0 = none)"),
     seed: int = typer.Option(0, "--seed"),
     device: str = typer.Option("auto", "--device"),

@@ -97,7 +97,7 @@ def render(
     stats: bool = typer.Option(False, "--stats", help="Print the RGB-vs-X contrast table per scene; writes nothing."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
     force: bool = typer.Option(False, "--force", help="Replace a non-empty --out."),
-    sheet: int = typer.Option(3, "--sheet-per-scene", help="Pairs per scene on the contact sheet."),
+    sheet: int = typer.Option(3, "--sheet-per-scene", min=1, help="Pairs per scene on the contact sheet."),
 ) -> None:
     """Render a synthetic RGB-X dataset or drive (with a contact sheet), or print contrast stats."""
     from scenarios.contact import SheetCollector, contact_sheet

@@ -42,7 +42,7 @@ def viz_cmd(
     scenes: Optional[str] = typer.Option(None, "--scenes", help="comma-separated scenes (default: all in the split)"),
     threshold: float = typer.Option(0.3, "--threshold", help="draw predictions with score >= this"),
     attention_frames: int = typer.Option(64, "--attention-frames", help="frames per scene averaged for attention"),
-    min_confidence: float = typer.Option(0.5, "--min-confidence", help="adaptive: route to a scene set only above this"),
+    min_confidence: float = typer.Option(0.5, "--min-confidence", min=0.0, max=1.0, help="adaptive: route to a scene set only above this"),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
     threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads"),
     as_json: bool = typer.Option(False, "--json", help="print files and X shares as one JSON object"),

@@ -13,12 +13,12 @@ from detector.fusion import FusionSet
 
 AGNOSTIC = "agnostic"  # the fallback set, trained on every scene
 X_ADAPTER = "x-adapter"  # the control: a set trained with the RGB input zeroed
-_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")  # fullmatch: "$" would accept a trailing newline
 
 
 def check_set_name(name: str) -> str:
     """Set names double as file names: letters, digits, '-' and '_' only."""
-    if not isinstance(name, str) or not _NAME.match(name):
+    if not isinstance(name, str) or not _NAME.fullmatch(name):
         raise ModelError(f"invalid fusion set name {name!r} (letters, digits, '-', '_'; at most 64)")
     return name
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import re
+import reprlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
@@ -26,7 +27,8 @@ from scenarios.scenes import get_scene
 from scenarios.world import (CLASSES, DEFAULT_DENSITY, Street, Thing, _seed_of, check_classes,
                              check_modality, check_size, place, render_frame)
 
-NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
+MAX_FRAMES = 100_000  # frames per drive (almost 3 hours at 10 fps): a typo must not start a week of rendering
+NAME_RE = re.compile(r"[A-Za-z0-9_.-]+")  # used with fullmatch: "$" would let a trailing newline through
 DESPAWN = (1.0, 100.0)  # objects leave when closer / farther than this (m, camera distance)
 SPAWN_RATE = 0.5  # chance per frame to add an object while below the target count
 
@@ -75,20 +77,20 @@ class DriveSpec:
         known = {f for f in cls.__dataclass_fields__}
         extra = sorted(set(d) - known)
         if extra:
-            raise DataError(f"{source}: unknown field {extra[0]!r} (fields: {', '.join(sorted(known))})")
+            raise DataError(f"{source}: unknown field {_short(extra[0])} (fields: {', '.join(sorted(known))})")
         try:
             name = d["name"]
         except KeyError:
             raise DataError(f"{source}: missing field 'name'") from None
-        if not isinstance(name, str) or not NAME_RE.match(name):
-            raise DataError(f"{source}: name must be letters, digits, '_', '-' or '.', got {name!r}")
+        if not isinstance(name, str) or not NAME_RE.fullmatch(name):
+            raise DataError(f"{source}: name must be letters, digits, '_', '-' or '.', got {_short(name)}")
 
         def num(key, kind, default, lo, hi):
             v = d.get(key, default)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or \
                     (kind is int and not float(v).is_integer()) or not lo <= v <= hi:
                 raise DataError(f"{source}: {key} must be a{'n integer' if kind is int else ' number'}"
-                                f" in {lo}..{hi}, got {v!r}")
+                                f" in {lo}..{hi}, got {_short(v)}")
             return kind(v)
 
         seed = num("seed", int, 0, 0, 2**63 - 1)
@@ -110,19 +112,22 @@ class DriveSpec:
                 raise DataError(f"{where} needs 'scene' and 'frames'")
             bad = sorted(set(sg) - {"scene", "frames", "density"})
             if bad:
-                raise DataError(f"{where}: unknown field {bad[0]!r}")
+                raise DataError(f"{where}: unknown field {_short(bad[0])}")
             try:
                 get_scene(sg["scene"])
             except DataError as e:
                 raise DataError(f"{where}: {e}") from None
             fr = sg["frames"]
-            if isinstance(fr, bool) or not isinstance(fr, int) or fr < 1:
-                raise DataError(f"{where}: frames must be a positive integer, got {fr!r}")
+            if isinstance(fr, bool) or not isinstance(fr, int) or not 1 <= fr <= MAX_FRAMES:
+                raise DataError(f"{where}: frames must be an integer in 1..{MAX_FRAMES}, got {_short(fr)}")
             den = sg.get("density")
             if den is not None and (isinstance(den, bool) or not isinstance(den, (int, float))
                                     or not 0 <= den <= 100):
-                raise DataError(f"{where}: density must be a number in 0..100, got {den!r}")
+                raise DataError(f"{where}: density must be a number in 0..100, got {_short(den)}")
             segments.append(Segment(sg["scene"], fr, None if den is None else float(den)))
+        total = sum(sg.frames for sg in segments)
+        if total > MAX_FRAMES:
+            raise DataError(f"{source}: {total} frames in all; a drive holds at most {MAX_FRAMES}")
         return cls(name, seed, size, modality, fps, segments, speed, classes)
 
     @classmethod
@@ -142,6 +147,12 @@ class DriveSpec:
         except Exception as e:  # json and yaml raise different types; both mean "malformed"
             raise DataError(f"{path}: malformed drive spec ({str(e).splitlines()[0]})") from None
         return cls.from_dict(d, str(path))
+
+
+def _short(value) -> str:
+    """A value for an error message, cut short (reprlib bounds depth and length before building
+    the text: a YAML alias bomb must not become a megabyte of message)."""
+    return reprlib.repr(value)
 
 
 def _step(things: list[Thing], ego: float, dt: float) -> list[Thing]:

@@ -329,7 +329,10 @@ def check_classes(classes: Sequence[str]) -> tuple[str, ...]:
     classes = tuple(classes)
     bad = [c for c in classes if c not in CLASSES]
     if bad or not classes:
-        raise DataError(f"unknown class {bad[0] if bad else ''!r} (known: {', '.join(CLASSES)})")
+        raise DataError(f"unknown class {str(bad[0])[:40] if bad else ''!r} (known: {', '.join(CLASSES)})")
+    twice = sorted({c for c in classes if classes.count(c) > 1})
+    if twice:  # a class listed twice would get two category ids for one kind of object
+        raise DataError(f"class {twice[0]!r} is listed twice")
     return classes
 
 

@@ -56,7 +56,7 @@ def test_bad_specs(tmp_path):
     p.write_text("{oops")
     with pytest.raises(DataError, match="malformed drive spec"):
         DriveSpec.load(p)
-    with pytest.raises(DataError, match="frames must be a positive integer"):
+    with pytest.raises(DataError, match="frames must be an integer in 1..100000"):
         spec(segments=[{"scene": "day", "frames": 0}])
     with pytest.raises(DataError, match="unknown field 'sceen'"):
         spec(segments=[{"sceen": "day", "scene": "day", "frames": 2}])
