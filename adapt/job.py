@@ -206,8 +206,10 @@ class AdaptationJob:
         train, val, held, split = self._ranges(len(cache))
         return cache.subset(train), cache.subset(val), cache.subset(held), split
 
+    @functools.cached_property
     def block_samples(self) -> tuple[object, object, object]:
-        """(train, val, held) blocks as PreparedSets (for what trains on images, not the cache)."""
+        """(train, val, held) blocks as PreparedSets (for what trains on images, not the cache);
+        read from the store once per run."""
         rows = _load(self.dir / "labels.json")["rows"]
         train, val, held, _ = self._ranges(len(rows))
         return tuple(self.prepared([rows[i] for i in part]) for part in (train, val, held))
@@ -225,7 +227,7 @@ class AdaptationJob:
             return base
         key = f"{name}/{block}"
         if key not in self._own_caches:
-            _, vps, hps = self.block_samples()
+            _, vps, hps = self.block_samples
             self._own_caches[key] = FeatureCache.build(self.model, vps if block == "val" else hps,
                                                        progress=self.heartbeat, x_set=name)
         return self._own_caches[key]
@@ -294,7 +296,7 @@ class AdaptationJob:
         the X maps it gives; the early-stopping block chooses between that set and a plain copy
         of the fallback, ``init`` or the unknown-scene set carrying the normalisation (the
         held-out tail stays the gate's)."""
-        train_ps, val_ps, _ = self.block_samples()
+        train_ps, val_ps, _ = self.block_samples
         cfg = get_preset(self.model.config.preset).train
         cfg.max_epochs, cfg.patience, cfg.warmup_steps, cfg.seed = self.cfg.epochs or 20, 4, 10, self.cfg.seed
         self.log(f"train: X normalisation for {self.set_name} on {len(train_ps)} frames, {held} held out, {stop}")
@@ -303,12 +305,12 @@ class AdaptationJob:
 
         def candidate(parent: str) -> None:  # the normalisation carried by a copy of ``parent``
             self.model.put_set(self.set_name, self.model.bank[parent].with_xnorm(pairs), {"parent": parent}, replace=True)
-            self._own_caches.clear()
 
+        # every candidate carries the same normalisation, so one cache of its X maps serves them all
         for parent in dict.fromkeys(p for p in (init, self.fallback, self.unknown_set) if p in self.model.sets):
             candidate(parent)
             scores[parent] = score_set_on_cache(self.model, self.set_name, self.cache_for(self.set_name, "val"))[0]
-            states[parent] = (parent, self.model.bank[self.set_name])
+            states[parent] = self.model.bank[self.set_name]
         candidate(init)  # then a set trained on the normalised X maps, from init
         fcfg = get_preset(self.model.config.preset).fusion_train
         if self.cfg.epochs is not None:
@@ -318,11 +320,10 @@ class AdaptationJob:
         fm = train_fusion_set(self.model, self.set_name, own_train, self.cache_for(self.set_name, "val"), cfg=fcfg,
                               progress=self.heartbeat)
         scores["trained"] = fm["best_map50"]
-        states["trained"] = (init, self.model.bank[self.set_name])
+        states["trained"] = self.model.bank[self.set_name]
         best = max(scores, key=scores.get)  # first wins a tie: a copy before the trained set
-        parent, fs = states[best]
+        parent, fs = (init if best == "trained" else best), states[best]
         self.model.put_set(self.set_name, fs, {"parent": parent}, replace=True)
-        self._own_caches.clear()
         self.log(f"train: X normalisation ({fs.xnorm_values()} values) val X mAP@0.5 {m['best_map50']:.3f}; kept "
                  f"{'a set trained on it' if best == 'trained' else 'a copy of ' + best} (early-stopping block: "
                  + ", ".join(f"{k} {v:.3f}" for k, v in scores.items()) + ")")
