@@ -96,6 +96,17 @@ def model_monitor_config(model: RGBXDetector, config: MonitorConfig | None = Non
     return config
 
 
+def monitor_splits(dataset, known: set[str]) -> tuple[list[int], list[int]]:
+    """(train, val) indices of the known scenes the monitor fits and calibrates on; checked
+    before a base stack trains too, so a folder without splits fails in a second, not after it."""
+    train = list(dataset.indices(known, "train"))
+    val = list(dataset.indices(known, "val"))
+    if not train or not val:
+        raise ModelError(f"{getattr(dataset, 'root', 'dataset')}: need train and val splits of the known scenes "
+                         f"({', '.join(sorted(known))}) to fit the novelty monitor (render with --splits)")
+    return train, val
+
+
 def fit_base_monitor(model: RGBXDetector, models_dir: str | Path, dataset, config: MonitorConfig | None = None,
                      per_scene_cap: int = 300, seed: int = 0, progress=None) -> dict:
     """Fit + calibrate the monitor on the model's known scenes (train split fits, val split
@@ -105,11 +116,7 @@ def fit_base_monitor(model: RGBXDetector, models_dir: str | Path, dataset, confi
     if not known:
         raise ModelError("the model's classifier knows no scenes; train it first")
     scenes_of = [inf.scene for inf in dataset.infos]
-    train = [i for i in dataset.indices(known, "train")]
-    val = [i for i in dataset.indices(known, "val")]
-    if not train or not val:
-        raise ModelError(f"{getattr(dataset, 'root', 'dataset')}: need train and val splits of the known scenes "
-                         f"({', '.join(sorted(known))}) to fit the novelty monitor")
+    train, val = monitor_splits(dataset, known)
     train, val = _cap(train, scenes_of, per_scene_cap, seed), _cap(val, scenes_of, per_scene_cap, seed + 1)
     tp, tl = pooled_and_logits(model, prepare(dataset, train, model.image_size, progress))
     vp, vl = pooled_and_logits(model, prepare(dataset, val, model.image_size, progress))

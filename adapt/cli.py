@@ -1,7 +1,9 @@
 """The `rgbx` command: one typer app; each part of the product registers its own commands."""
 from __future__ import annotations
 
+import signal
 import sys
+import threading
 
 import click
 import typer
@@ -52,11 +54,23 @@ def _register() -> None:
 _register()
 
 
+class Terminated(BaseException):
+    """SIGTERM, raised like Ctrl-C so the same cleanup runs (temp folders, store transactions)."""
+
+
+def _on_sigterm(signum, frame) -> None:
+    raise Terminated()
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point: run the app, turning known input errors into one clear line."""
+    main_thread = threading.current_thread() is threading.main_thread()  # signal() works only there
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if main_thread else None
     try:
         rv = app(args=argv, standalone_mode=False)
         if isinstance(rv, int) and rv != 0:  # typer.Exit(code) comes back as a return value here
+            if rv == 130:  # typer turns Ctrl-C into Exit(130) without a word
+                print("rgbx: interrupted", file=sys.stderr)
             sys.exit(rv)
     except CLICK_EXIT as e:
         sys.exit(e.exit_code)
@@ -74,3 +88,9 @@ def main(argv: list[str] | None = None) -> None:
     except KeyboardInterrupt:
         print("rgbx: interrupted", file=sys.stderr)
         sys.exit(130)
+    except Terminated:
+        print("rgbx: terminated", file=sys.stderr)
+        sys.exit(143)
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)

@@ -33,6 +33,10 @@ def _print_table(summary: dict, console: Console) -> None:
     console.print(f"skipped: {skipped['count']}")
     for r in skipped["reasons"]:
         console.print(f"  {r['name']}: {r['reason']}", markup=False, highlight=False)
+    if "scenes_csv_unmatched" in summary:
+        u = summary["scenes_csv_unmatched"]
+        console.print(f"scenes.csv rows that name no pair: {u['count']} ({', '.join(u['names'])})",
+                      markup=False, highlight=False)
 
 
 @dataset_app.command("check")

@@ -17,6 +17,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from memory.bench import DEFAULT_FRAME_MS, run_bench
+from memory.errors import StoreError
+from memory.prune import check_policy
 from memory.store import Store
 
 bank_app = typer.Typer(help="The module bank registry of an agent store.", no_args_is_help=True)
@@ -257,6 +259,8 @@ def memory_import(agent: Path = AGENT, cand: int = typer.Argument(..., help="Can
                   file: Path = typer.Argument(..., help="Labelled COCO json."),
                   as_json: bool = JSON) -> None:
     """Attach a labelled COCO json (from export-candidate) to the candidate's frames."""
+    if not file.is_file():  # before the store is opened for writing
+        raise StoreError(f"{file}: no such file" if not file.exists() else f"{file}: not a file")
     with _open(agent, write=True) as s:
         n = s.import_labels(cand, file)
     if as_json:
@@ -275,6 +279,7 @@ def memory_prune(agent: Path = AGENT,
     """Bound the store's disk: drop old frames that neither the reservoir nor a candidate keeps,
     the image/feature blobs only they named, and blob files no row names (crash leftovers).
     Without --keep-last/--older-than-days only the leftovers go."""
+    check_policy(keep_last, None if older_than_days is None else older_than_days * 86400.0)  # before opening
     with _open(agent, write=True) as s:
         r = s.prune(keep_last, None if older_than_days is None else older_than_days * 86400.0, dry_run)
     if as_json:

@@ -61,7 +61,7 @@ def train_base_cmd(
 ) -> None:
     """Train both detectors, agnostic, x-adapter, one set per scene and the classifier; then fit
     and calibrate the novelty monitor on the known scenes (what `rgbx drive` needs)."""
-    from adapt.basefit import fit_base_monitor
+    from adapt.basefit import fit_base_monitor, monitor_splits
     from adapt.novelty import MonitorConfig
     from detector.checkpoint import load_models
     from detector.config import get_preset
@@ -76,6 +76,7 @@ def train_base_cmd(
     _threads(threads)
     get_preset(preset)
     ds = _open(data)
+    monitor_splits(ds, set(ds.scenes) - {exclude_scene})  # what the last step needs, checked first
     with _bar("train base") as progress:
         summary = train_base(ds, out, preset=preset, exclude_scene=exclude_scene, fusion=fusion, head=head,
                              device=device, max_epochs=max_epochs, seed=seed, progress=progress,

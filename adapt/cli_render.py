@@ -88,7 +88,7 @@ def render(
     per_scene: int = typer.Option(50, "--per-scene", help="Images per scene (also for --stats)."),
     size: int = typer.Option(256, "--size", help="Image size in pixels (square)."),
     modality: str = typer.Option("thermal", "--modality", help="X modality: thermal or gated."),
-    seed: int = typer.Option(0, "--seed", help="Dataset seed."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Dataset seed."),
     out: Optional[Path] = typer.Option(None, "--out", help="Output folder (paired-COCO layout)."),
     splits: Optional[str] = typer.Option(None, "--splits", help="Train,val,test fractions, e.g. 0.7,0.15,0.15."),
     drive: Optional[Path] = typer.Option(None, "--drive", help="Render a drive spec (JSON/YAML) instead."),

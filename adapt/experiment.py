@@ -12,7 +12,7 @@ from typing import Callable, Iterator
 
 from adapt.bankfiles import BankSync
 from adapt.config import DEFAULT_SCORE, AgentConfig, JobConfig
-from adapt.basefit import fit_base_monitor, load_base_monitor, model_monitor_config
+from adapt.basefit import fit_base_monitor, load_base_monitor, model_monitor_config, monitor_splits
 from adapt.novelty import MonitorConfig
 from detector.checkpoint import load_models
 from detector.model import RGBXDetector, resolve_device
@@ -90,6 +90,7 @@ def ensure_base(ds, out: Path, preset: str, exclude: str | None = None, score: s
             if not (dst / name).exists():
                 shutil.copyfile(src / name, dst / name)
     if not (out / "model.json").is_file():
+        monitor_splits(ds, set(ds.scenes) - {exclude})  # the monitor's splits, before an hour of training
         train_base(ds, out, preset=preset, exclude_scene=exclude, device=device, progress=progress, stage=stage,
                    max_epochs=max_epochs)
     model = load_models(out, resolve_device(device))

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import reprlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,6 +29,13 @@ class BranchConfig:
     fpn_cell_repeats: int | None = None
     box_class_repeats: int | None = None
     drop_path_rate: float | None = None
+
+    def __post_init__(self):
+        # bounds, so a hand-edited model.json fails with a line instead of deep inside effdet
+        for key, lo, hi in (("image_size", 32, 4096), ("num_classes", 1, 1000), ("in_chans", 1, 16)):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise ModelError(f"BranchConfig: {key} must be a whole number in {lo}..{hi}, got {v!r}")
 
 
 @dataclass
@@ -149,8 +158,27 @@ def _from_dict(cls: type, data: dict) -> Any:
         sub = _CONFIG_TYPES.get(
             ftype if isinstance(ftype, str) else getattr(ftype, "__name__", "")
         )
-        kwargs[key] = _from_dict(sub, value) if sub is not None else value
+        kwargs[key] = _from_dict(sub, value) if sub is not None else _typed(cls, key, ftype, value)
     return cls(**kwargs)
+
+
+_SCALARS = {"int": (int,), "float": (int, float), "str": (str,), "bool": (bool,)}
+
+
+def _typed(cls: type, key: str, ftype: Any, value: Any) -> Any:
+    """``value`` if it has the field's plain scalar type (``int``, ``float | None``, ...); other
+    annotations pass as they are."""
+    name = ftype if isinstance(ftype, str) else getattr(ftype, "__name__", "")
+    optional = name.endswith(" | None")
+    want = _SCALARS.get(name.removesuffix(" | None"))
+    if want is None or (optional and value is None):
+        return value
+    ok = isinstance(value, want) and (bool in want or not isinstance(value, bool))
+    if isinstance(value, float) and not math.isfinite(value):
+        ok = False
+    if not ok:
+        raise ModelError(f"{cls.__name__}: {key} must be {name}, got {reprlib.repr(value)}")
+    return value
 
 
 def from_dict(cls: type, data: dict) -> Any:

@@ -107,6 +107,8 @@ def _bad(path: Path, msg: str) -> StoreError:
 
 def parse_labels(store: "Store", cand_id: int, path: Path) -> dict[int, dict]:
     """Validate a labelled COCO file against the candidate; {frame_id: {"boxes", "labels"}}."""
+    if not path.is_file():
+        raise StoreError(f"{path}: no such file" if not path.exists() else f"{path}: not a file")
     try:
         coco = json.loads(path.read_text())
     except FileNotFoundError:
@@ -155,7 +157,10 @@ def parse_labels(store: "Store", cand_id: int, path: Path) -> dict[int, dict]:
                 or bb[2] <= 0 or bb[3] <= 0):
             raise _bad(path, f"annotation {a.get('id')} has bad bbox {bb!r} (x, y, w, h; w, h > 0)")
         x, y, w, h = (float(v) for v in bb)
-        out[iid]["boxes"].append([x, y, x + w, y + h])
+        f, tol = frames[iid], 0.5  # rounding of stored coordinates, as the dataset reader allows
+        if x < -tol or y < -tol or x + w > f.width + tol or y + h > f.height + tol:
+            raise _bad(path, f"annotation {a.get('id')} box {bb!r} is outside its {f.width}x{f.height} frame")
+        out[iid]["boxes"].append([max(x, 0.0), max(y, 0.0), min(x + w, f.width), min(y + h, f.height)])
         out[iid]["labels"].append(int(a["category_id"]) - 1)
     if not out:
         raise _bad(path, "holds no images")

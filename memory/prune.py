@@ -10,6 +10,7 @@ into place before the row naming it commits, and such a young file is in flight,
 """
 from __future__ import annotations
 
+import reprlib
 import sqlite3
 from pathlib import Path
 
@@ -21,8 +22,9 @@ _KEPT = ("SELECT frame_id FROM reservoir UNION SELECT frame_id FROM candidate_it
 
 
 def check_policy(keep_last: int | None, older_than_s: float | None) -> None:
-    if keep_last is not None and (isinstance(keep_last, bool) or not isinstance(keep_last, int) or keep_last < 1):
-        raise StoreError(f"prune: keep-last must be a whole number >= 1, got {keep_last!r}")
+    if keep_last is not None and (isinstance(keep_last, bool) or not isinstance(keep_last, int)
+                                  or not 1 <= keep_last <= 2**62):  # SQLite integers are 64-bit
+        raise StoreError(f"prune: keep-last must be a whole number in 1..2**62, got {reprlib.repr(keep_last)}")
     if older_than_s is not None and not older_than_s >= 0:
         raise StoreError(f"prune: older-than must be >= 0 seconds, got {older_than_s!r}")
 

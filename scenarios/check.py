@@ -94,4 +94,7 @@ def check_dataset(ds_or_path: PairDataset | Path | str, format: str = "auto",
     }
     if splits:
         summary["splits"] = dict(splits)
+    unmatched = getattr(ds, "unmatched_scene_rows", [])
+    if unmatched:  # rows that named no pair would otherwise vanish without a word
+        summary["scenes_csv_unmatched"] = {"count": len(unmatched), "names": unmatched[:MAX_REASONS]}
     return summary

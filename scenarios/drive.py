@@ -136,7 +136,10 @@ class DriveSpec:
         path = Path(path)
         if not path.is_file():
             raise DataError(f"{path}: drive spec not found")
-        text = path.read_text()
+        try:
+            text = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError as e:
+            raise DataError(f"{path}: a drive spec must be UTF-8 text ({e.reason} at byte {e.start})") from None
         try:
             if path.suffix.lower() in (".yaml", ".yml"):
                 import yaml

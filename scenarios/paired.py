@@ -6,9 +6,11 @@ it into place only when complete, so a crash never leaves a half dataset that lo
 """
 from __future__ import annotations
 
+import collections
 import json
 import math
 import os
+import reprlib
 import shutil
 import tempfile
 from pathlib import Path
@@ -73,7 +75,19 @@ def check_out_dir(out: str | Path, force: bool = False) -> Path:
         raise DataError(f"{out}: exists and is not a directory")
     if out.is_dir() and any(out.iterdir()) and not force:
         raise DataError(f"{out}: output directory is not empty (use --force to overwrite)")
+    up = out.parent
+    while not up.exists() and up != up.parent:
+        up = up.parent
+    if not up.is_dir():  # mkdir would fail after the first frame, not before
+        raise DataError(f"{out}: cannot be created, {up} is a file")
     return out
+
+
+def _umask_mode() -> int:
+    """The mode a plain mkdir would give (mkdtemp gives 0700 whatever the umask)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o777 & ~mask
 
 
 def write_paired(out: str | Path, samples: Iterable[Sample], class_names: Sequence[str],
@@ -113,6 +127,7 @@ def write_paired(out: str | Path, samples: Iterable[Sample], class_names: Sequen
                 "categories": [{"id": k + 1, "name": n} for k, n in enumerate(class_names)]}
         with open(tmp / ANNOTATIONS, "w") as f:
             json.dump(coco, f)
+        os.chmod(tmp, _umask_mode())
         _replace_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -147,6 +162,51 @@ def _read_image(path: Path, grey: bool) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if img.ndim == 3 else np.repeat(img[:, :, None], 3, 2)
 
 
+MAX_SIDE = 16384  # pixels; a larger entry is a typo or an attack, and cv2 refuses such images anyway
+
+
+def _short(value: Any) -> str:
+    return reprlib.repr(value)
+
+
+def _whole(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) or isinstance(v, float) and v.is_integer()
+
+
+def _coco_shape(coco: Any, ann_path: Path) -> tuple[list[dict], list[dict], list[dict]]:
+    """(categories sorted by id, images, annotations) once the file's structure is checked: every
+    section a list of objects, every category an id and a name, no id twice (a duplicated image
+    id would pool two images' boxes)."""
+    if not isinstance(coco, dict):
+        raise DataError(f"{ann_path}: not a COCO file (the top level is {type(coco).__name__}, not an object)")
+    sections = {}
+    for key, required in (("categories", True), ("images", True), ("annotations", False)):
+        if key not in coco and required:
+            raise DataError(f"{ann_path}: not a COCO file (missing '{key}')")
+        part = coco.get(key, [])
+        if not isinstance(part, list) or not all(isinstance(e, dict) for e in part):
+            raise DataError(f"{ann_path}: '{key}' must be a list of objects")
+        sections[key] = part
+    for c in sections["categories"]:
+        if "id" not in c or not isinstance(c.get("name"), str) or not c["name"]:
+            raise DataError(f"{ann_path}: category {_short(c)} needs an id and a non-empty name")
+        if not _whole(c["id"]):
+            raise DataError(f"{ann_path}: category id {_short(c['id'])} is not a whole number")
+    for key, what in (("categories", "category"), ("images", "image"), ("annotations", "annotation")):
+        ids = [e.get("id") for e in sections[key] if e.get("id") is not None]
+        if any(isinstance(i, (dict, list)) for i in ids):
+            raise DataError(f"{ann_path}: a {what} id is not a number or a string")
+        dup = next((i for i, n in collections.Counter(ids).items() if n > 1), None)
+        if dup is not None:
+            raise DataError(f"{ann_path}: {what} id {_short(dup)} is used twice")
+    for a in sections["annotations"]:
+        if any(isinstance(a.get(k), (dict, list)) for k in ("image_id", "category_id", "track_id")):
+            raise DataError(f"{ann_path}: annotation {_short(a.get('id'))} has an image, category or track id "
+                            "that is not a number")
+    cats = sorted(sections["categories"], key=lambda c: c["id"])
+    return cats, sections["images"], sections["annotations"]
+
+
 class PairedDataset(PairDataset):
     """Reader of the paired-COCO format (see module docstring).
 
@@ -156,22 +216,21 @@ class PairedDataset(PairDataset):
     when present, else by file name. ``split`` keeps only images whose ``split`` field matches.
     """
 
-    def __init__(self, root: str | Path, split: str | None = None):
+    def __init__(self, root: str | Path, split: str | None = None, skip_bad: bool = False):
         self.root = Path(root)
+        self.skip_bad = skip_bad  # an image entry that fails its checks is dropped and listed, not fatal
+        self.skipped: list[tuple[str, str]] = []
         ann_path = self.root / ANNOTATIONS
         if not ann_path.is_file():
             raise DataError(f"{ann_path}: annotation file not found")
         try:
             with open(ann_path) as f:
                 coco = json.load(f)
-            cats = sorted(coco["categories"], key=lambda c: c["id"])
-            images = list(coco["images"])
-            anns = list(coco.get("annotations", []))
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise DataError(f"{ann_path}: malformed json ({e})") from None
-        except (KeyError, TypeError) as e:
-            raise DataError(f"{ann_path}: not a COCO file (missing {e})") from None
-        self.info: dict = coco.get("info") or {}
+        cats, images, anns = _coco_shape(coco, ann_path)
+        info = coco.get("info")
+        self.info: dict = info if isinstance(info, dict) else {}
         self.class_names = [str(c["name"]) for c in cats]
         cat_index = {c["id"]: k for k, c in enumerate(cats)}
 
@@ -182,7 +241,12 @@ class PairedDataset(PairDataset):
         for img in images:
             if split is not None and img.get("split") != split:
                 continue
-            records.append(self._record(img, by_image.get(img.get("id"), []), cat_index, ann_path))
+            try:
+                records.append(self._record(img, by_image.get(img.get("id"), []), cat_index, ann_path))
+            except DataError as e:
+                if not skip_bad:
+                    raise
+                self.skipped.append((str(img.get("file_name", img.get("id"))), str(e)))
         records.sort(key=lambda r: (r["drive"] is None, r["drive"] or "",
                                     r["frame_index"] if r["frame_index"] is not None else -1,
                                     r["file_name"]))
@@ -194,8 +258,13 @@ class PairedDataset(PairDataset):
     def _record(self, img: dict, anns: list[dict], cat_index: dict, ann_path: Path) -> dict:
         try:
             file_name, w, h = str(img["file_name"]), int(img["width"]), int(img["height"])
-        except (KeyError, TypeError, ValueError) as e:
-            raise DataError(f"{ann_path}: image entry {img.get('id')!r} lacks {e}") from None
+        except KeyError as e:
+            raise DataError(f"{ann_path}: image entry {_short(img.get('id'))} lacks {e}") from None
+        except (TypeError, ValueError, OverflowError):
+            raise DataError(f"{ann_path}: image entry {_short(img.get('id'))} has a width or height that is "
+                            "not a whole number") from None
+        if not (0 < w <= MAX_SIDE and 0 < h <= MAX_SIDE):
+            raise DataError(f"{ann_path}: image entry {_short(img.get('id'))} is {w}x{h}; sides must be 1..{MAX_SIDE}")
         for sub in ("rgb", "x"):
             p = inside(self.root / sub, file_name, ann_path, self.root)
             if not p.is_file():
@@ -221,6 +290,10 @@ class PairedDataset(PairDataset):
             labels.append(cat_index[cid])
             tracks.append(a.get("track_id"))
         fi = img.get("frame_index")
+        if fi is not None and not _whole(fi):
+            raise DataError(f"{ann_path}: image {file_name} has frame_index {_short(fi)}, not a whole number")
+        if not all(t is None or _whole(t) for t in tracks):
+            raise DataError(f"{ann_path}: an annotation of {file_name} has a track_id that is not a whole number")
         has_tracks = bool(tracks) and all(t is not None for t in tracks)
         return {
             "id": img.get("id"), "file_name": file_name, "name": Path(file_name).stem,

@@ -84,7 +84,13 @@ class FilePairDataset(SkipBadIteration, PairDataset):
     def side_scenes(self) -> dict[str, str]:
         """Optional ROOT/scenes.csv (name,scene) that any format may carry."""
         path = self.root / "scenes.csv"
-        return read_scene_csv(path) if path.is_file() else {}
+        self.scene_rows = read_scene_csv(path) if path.is_file() else {}
+        return self.scene_rows
+
+    @property
+    def unmatched_scene_rows(self) -> list[str]:
+        """scenes.csv names that match no pair read (a typo, or an image that is gone)."""
+        return sorted(set(getattr(self, "scene_rows", {})) - {e.info.name for e in self.entries})
 
     # -- decoding -------------------------------------------------------------------------
     def load(self, i: int) -> Sample:

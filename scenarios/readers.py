@@ -107,8 +107,7 @@ def open_dataset(path: Path | str, format: str = "auto", skip_bad: bool = False,
         raise DataError(f"unknown dataset format {name!r} (known: auto, {', '.join(FORMATS)})")
     fmt = FORMATS[name]
     options = {**fmt.options, **kw}
-    if fmt.name != "coco":  # the paired-COCO reader takes (root, split=None) only
-        options["skip_bad"] = skip_bad
+    options["skip_bad"] = skip_bad
     reader = fmt.reader
     accepted = inspect.signature(reader).parameters
     if not any(p.kind is p.VAR_KEYWORD for p in accepted.values()):

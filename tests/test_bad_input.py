@@ -5,10 +5,17 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import signal
+import stat
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
 
+from adapt import zoo
 from adapt.cli import main
 from detector.bank import check_set_name
 from detector.errors import ModelError
@@ -26,7 +33,76 @@ def spec_file(root: Path, **over) -> Path:
     return p
 
 
+def coco_dir(root: Path, **over) -> Path:
+    """A one-image paired-COCO folder whose annotations.json has the keys of ``over`` replaced."""
+    import cv2
+    import numpy as np
+
+    d = root / "data"
+    for sub in ("rgb", "x"):
+        (d / sub).mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(d / sub / "a.png"), np.zeros((32, 32, 3) if sub == "rgb" else (32, 32), np.uint8))
+    coco = {"images": [{"id": 1, "file_name": "a.png", "width": 32, "height": 32}],
+            "annotations": [{"id": 1, "image_id": 1, "category_id": 1, "bbox": [1, 1, 5, 5]}],
+            "categories": [{"id": 1, "name": "person"}], **over}
+    (d / "annotations.json").write_text(json.dumps(coco))
+    return d
+
+
+def store_dir(root: Path) -> Path:
+    from memory.store import Store
+
+    Store.open(root / "agent", create=True).close()
+    return root / "agent"
+
+
+def stack_with(root: Path, **x_over) -> Path:
+    """A copy of the shipped demo stack's model.json (weights are not read before it) with the X
+    branch's config keys replaced."""
+    m = root / "m"
+    m.mkdir()
+    d = json.loads((Path(zoo.__file__).parent / "stacks" / "demo-deploy-night" / "model.json").read_text())
+    d["config"]["x"].update(x_over)
+    (m / "model.json").write_text(json.dumps(d))
+    return m
+
+
+def non_utf8_spec(root: Path) -> Path:
+    p = root / "spec.json"
+    p.write_bytes(b"\xff\xfe{}")
+    return p
+
+
+def a_file(root: Path) -> Path:
+    (root / "f").write_text("x")
+    return root / "f"
+
+
+def unsplit_world(root: Path) -> Path:
+    from scenarios.world import render_dataset
+
+    return render_dataset(root / "w", ["day", "fog"], 2, 64, "thermal", 0, None)
+
+
 CASES = {
+    "train base on a folder without splits": lambda r: ["train", "base", "--data", str(unsplit_world(r)),
+                                                         "--out", str(r / "m")],
+    # tracebacks before: one check per input kind now
+    "category without a name": lambda r: ["dataset", "check", str(coco_dir(r, categories=[{"id": 1}]))],
+    "images entry not an object": lambda r: ["dataset", "check", str(coco_dir(r, images=[5]))],
+    "duplicated image id": lambda r: ["dataset", "check", str(coco_dir(r, images=[
+        {"id": 1, "file_name": "a.png", "width": 32, "height": 32}] * 2))],
+    "infinite image width": lambda r: ["dataset", "check", str(coco_dir(r, images=[
+        {"id": 1, "file_name": "a.png", "width": 1e999, "height": 32}]))],
+    "drive spec not UTF-8": lambda r: ["render", "--drive", str(non_utf8_spec(r)), "--out", str(r / "o")],
+    "negative render seed": lambda r: ["render", "--seed", "-1", "--per-scene", "1", "--out", str(r / "o")],
+    "out under a file": lambda r: ["render", "--per-scene", "1", "--out", str(a_file(r) / "o")],
+    "keep-last beyond SQLite": lambda r: ["memory", "prune", str(store_dir(r)), "--keep-last", str(10**30)],
+    "import-labels given a folder": lambda r: ["memory", "import-labels", str(store_dir(r)), "1", str(r)],
+    "negative image_size": lambda r: ["eval", "--models", str(stack_with(r, image_size=-5)), "--data", str(r / "d")],
+    "absurd image_size": lambda r: ["eval", "--models", str(stack_with(r, image_size=10**9)), "--data", str(r / "d")],
+    "image_size as text": lambda r: ["eval", "--models", str(stack_with(r, image_size="128")), "--data", str(r / "d")],
+    # accepted but wrong, and unbounded
     "drive name with a trailing newline": lambda r: ["render", "--drive", str(spec_file(r, name="s\n")), "--out", str(r / "o")],
     "a billion frames": lambda r: ["render", "--drive", str(spec_file(r, segments=[{"scene": "day", "frames": 10**9}])),
                                    "--out", str(r / "o")],
@@ -52,7 +128,13 @@ SAYS = {"drive name with a trailing newline": "name must be", "a billion frames"
         "frames in all over the bound": "at most 100000", "a huge value is cut short": "seed",
         "duplicate classes": "listed twice", "negative sheet": "--sheet-per-scene",
         "min-confidence above 1": "--min-confidence", "trigger-frames 0": "--trigger-frames",
-        "max-frames -1": "--max-frames", "eval min-confidence below 0": "--min-confidence"}
+        "max-frames -1": "--max-frames", "eval min-confidence below 0": "--min-confidence",
+        "category without a name": "non-empty name", "images entry not an object": "list of objects",
+        "duplicated image id": "used twice", "infinite image width": "whole number",
+        "drive spec not UTF-8": "UTF-8", "negative render seed": "--seed", "out under a file": "is a file",
+        "keep-last beyond SQLite": "1..2**62", "import-labels given a folder": "not a file",
+        "negative image_size": "image_size must be", "absurd image_size": "32..4096",
+        "image_size as text": "image_size must be int", "train base on a folder without splits": "need train and val"}
 
 
 @pytest.mark.parametrize("case", sorted(CASES))
@@ -74,3 +156,53 @@ def test_set_names_refuse_a_trailing_newline():
     assert check_set_name("new-1") == "new-1"
     with pytest.raises(ModelError):
         check_set_name("new-1\n")
+
+
+@pytest.mark.parametrize("sig, code, line", [(signal.SIGTERM, 143, "rgbx: terminated"),
+                                             (signal.SIGINT, 130, "rgbx: interrupted")])
+def test_a_render_stopped_by_a_signal_says_so_and_leaves_no_temp_folder(sig, code, line, tmp_path):
+    spec = spec_file(tmp_path, segments=[{"scene": "day", "frames": 5000}])
+    before = listing(tmp_path)
+    p = subprocess.Popen([sys.executable, "-m", "adapt", "render", "--drive", str(spec), "--out", str(tmp_path / "o")],
+                         stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not list(tmp_path.glob(".o.tmp-*")) and time.monotonic() < deadline:  # rendering has begun
+        time.sleep(0.1)
+    assert list(tmp_path.glob(".o.tmp-*")), "the render never started"
+    time.sleep(1.0)
+    p.send_signal(sig)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == code, err
+    assert err.strip().splitlines()[-1] == line, err
+    assert listing(tmp_path) == before
+
+
+def test_rendered_folders_follow_the_umask(tmp_path):
+    old = os.umask(0o022)
+    try:
+        main(["render", "--per-scene", "1", "--scenes", "day", "--size", "64", "--out", str(tmp_path / "o")])
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "o").stat().st_mode) == 0o755
+
+
+def test_skip_bad_drops_a_coco_entry_that_fails_at_indexing(tmp_path, capsys):
+    d = coco_dir(tmp_path, images=[{"id": 1, "file_name": "a.png", "width": 32, "height": 32},
+                                   {"id": 2, "file_name": "gone.png", "width": 32, "height": 32}])
+    with pytest.raises(SystemExit):
+        main(["dataset", "check", str(d), "--json"])  # without it: the first bad entry is the error
+    assert "missing partner" in capsys.readouterr().err
+    main(["dataset", "check", str(d), "--json", "--skip-bad"])
+    out = json.loads(capsys.readouterr().out)
+    assert out["pairs"] == 1 and out["skipped"]["count"] == 1, out
+
+
+def test_dataset_check_counts_scenes_csv_rows_that_name_no_pair(tmp_path, capsys):
+    from test_readers import make_folder  # tests/ is on sys.path (rootdir conftest, prepend import mode)
+
+    root = make_folder(tmp_path / "ds")
+    with open(root / "scenes.csv", "a") as f:
+        f.write("gone,fog\n")
+    main(["dataset", "check", str(root), "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert out["scenes_csv_unmatched"] == {"count": 1, "names": ["gone"]}, out

@@ -228,6 +228,13 @@ def test_annotation_round_trip(store, tmp_path):
     bad_path.write_text(json.dumps(bad))
     with pytest.raises(StoreError, match="not a frame of candidate"):
         store.import_labels(cid, bad_path)
+    outside = json.loads(json.dumps(coco))
+    w = outside["images"][0]["width"]
+    outside["annotations"][0]["bbox"] = [w - 2, 1, 5, 5]  # a box past the frame's right edge
+    outside_path = tmp_path / "outside.json"
+    outside_path.write_text(json.dumps(outside))
+    with pytest.raises(StoreError, match="outside its"):
+        store.import_labels(cid, outside_path)
     assert store.stats()["annotated"] == 0  # a mismatched file changed nothing
     assert store.import_labels(cid, good) == 3
     f0, f2 = store.frame(ids[0]), store.frame(ids[2])
