@@ -33,8 +33,18 @@ def loso(
                                   "--only baselines (deploy protocol) in two processes at once"),
     retrain: bool = typer.Option(False, "--retrain", help="train the oracle and deploy baselines even when the zoo "
                                  "ships this plan's stacks (a fresh --out takes them from the zoo)"),
+    exposure: str = typer.Option(None, "--exposure", show_default=False,
+                                 help="the learning curve instead of the study: frames seen in the hidden scene, "
+                                      "e.g. 150,600,2400 (deploy protocol, from the zoo's stack; writes "
+                                      "exposure-SCENE.json, curve-SCENE.png, table-SCENE.md; a rerun keeps finished rows)"),
+    variants: str = typer.Option("set,x-adabn+set,x-bn+set,bn+set", "--variants",
+                                 help="with --exposure: module variants, comma list (see adapt/exposure.py)"),
+    buffer: int = typer.Option(600, "--buffer", min=10, max=100_000, help="with --exposure: buffered frames at most"),
+    split: str = typer.Option("test", "--split", help="with --exposure: stills scored, test | val (val to choose)"),
 ) -> None:
-    """Leave-one-scene-out: train without a scene, drive into it, adapt, and report before/after/oracle."""
+    """Leave-one-scene-out: train without a scene, drive into it, adapt, and report before/after/oracle.
+
+    With --exposure: the learning curve of the hidden scene (how many frames before a module pays)."""
     from adapt.loso import resolve_hidden, resolve_labels, resolve_protocol, run_loso
     from adapt.loso_report import recovery_null_of
     from scenarios.errors import DataError
@@ -47,6 +57,9 @@ def loso(
     arms = resolve_labels(labels)
     if out.exists() and not out.is_dir():
         raise DataError(f"--out {out}: exists and is not a folder")
+    if exposure is not None:
+        _exposure(p, hidden, out, exposure, variants, buffer, split, as_json)
+        return
     with progress_bar("loso") as progress:
         res = run_loso(p, hidden, arms, out, device=device, log=_log, progress=progress, only=only,
                        use_zoo=not retrain)
@@ -68,6 +81,36 @@ def loso(
                      f"{_f(m['after'])} (oracle {m['oracle']:.3f}, recovery {rec}); all scenes {a['adaptive']:.3f} -> "
                      f"{_f(a['after'])}; job {r['job_status']}")
     typer.echo("\n".join(lines))
+
+
+def _exposure(p, hidden: list[str], out: Path, exposure: str, variants: str, buffer: int, split: str,
+              as_json: bool) -> None:
+    """`loso --exposure`: checks first, then one curve per hidden scene."""
+    from adapt.exposure import check_variants, run_exposure, stack_for
+    from scenarios.errors import DataError
+
+    if p.protocol != "deploy":
+        raise DataError("--exposure needs --protocol deploy (the stack never saw the scene)")
+    try:
+        points = [int(v) for v in exposure.split(",")]
+    except ValueError:
+        raise DataError(f"--exposure: whole numbers of frames, comma separated, got {exposure[:80]!r}") from None
+    if not points or any(not 1 <= n <= 100_000 for n in points):
+        raise DataError(f"--exposure: each point must be 1..100000 frames, got {exposure[:80]!r}")
+    if split not in ("test", "val"):
+        raise DataError(f"--split must be test or val, got {split[:40]!r}")
+    names = check_variants([v for v in variants.split(",") if v])
+    for scene in hidden:  # every stack before the first curve starts
+        stack_for(p, scene)
+    runs = {}
+    with progress_bar("exposure") as progress:
+        for scene in hidden:
+            runs[scene] = run_exposure(p, scene, out, points, names, buffer, split, log=_log, progress=progress)
+    if as_json:
+        emit(runs, True)
+        return
+    for scene in hidden:
+        typer.echo(f"{scene}: {out / f'table-{scene}.md'}, {out / f'curve-{scene}.png'}")
 
 
 def _f(v) -> str:

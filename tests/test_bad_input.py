@@ -102,6 +102,12 @@ CASES = {
     "negative image_size": lambda r: ["eval", "--models", str(stack_with(r, image_size=-5)), "--data", str(r / "d")],
     "absurd image_size": lambda r: ["eval", "--models", str(stack_with(r, image_size=10**9)), "--data", str(r / "d")],
     "image_size as text": lambda r: ["eval", "--models", str(stack_with(r, image_size="128")), "--data", str(r / "d")],
+    "exposure on the paper protocol": lambda r: ["loso", "--plan", "demo", "--hide", "night", "--protocol", "paper",
+                                                 "--exposure", "150", "--out", str(r / "o")],
+    "exposure of an unknown variant": lambda r: ["loso", "--plan", "demo", "--hide", "night", "--protocol", "deploy",
+                                                 "--exposure", "150", "--variants", "x-bn,magic", "--out", str(r / "o")],
+    "exposure of no frames": lambda r: ["loso", "--plan", "demo", "--hide", "night", "--protocol", "deploy",
+                                        "--exposure", "150,0", "--out", str(r / "o")],
     # accepted but wrong, and unbounded
     "drive name with a trailing newline": lambda r: ["render", "--drive", str(spec_file(r, name="s\n")), "--out", str(r / "o")],
     "a billion frames": lambda r: ["render", "--drive", str(spec_file(r, segments=[{"scene": "day", "frames": 10**9}])),
@@ -134,7 +140,9 @@ SAYS = {"drive name with a trailing newline": "name must be", "a billion frames"
         "drive spec not UTF-8": "UTF-8", "negative render seed": "--seed", "out under a file": "is a file",
         "keep-last beyond SQLite": "1..2**62", "import-labels given a folder": "not a file",
         "negative image_size": "image_size must be", "absurd image_size": "32..4096",
-        "image_size as text": "image_size must be int", "train base on a folder without splits": "need train and val"}
+        "image_size as text": "image_size must be int", "train base on a folder without splits": "need train and val",
+        "exposure on the paper protocol": "--protocol deploy", "exposure of an unknown variant": "'magic'",
+        "exposure of no frames": "1..100000"}
 
 
 @pytest.mark.parametrize("case", sorted(CASES))

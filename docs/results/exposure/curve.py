@@ -1,241 +1,25 @@
-"""How long must a car drive in a scene its stack never saw before a small module pays? A learning
-curve on the shipped deploy stack: for each exposure (frames seen in the hidden scene, from
-several drives with fresh streets and traffic), each module variant is fitted on a time-spread
-buffer of those frames (ground-truth labels), chosen on its validation block, and scored on the
-hidden scene's independent test stills, paired with the fallback and the x-adapter copy.
+"""The learning curve as the study ran it before `rgbx loso --exposure` existed: the same code
+(adapt/exposure.py, moved there unchanged but for the bn variants and the rgb column), called on
+a scratch folder with a zoo stack named directly. The figures in exposure.md came from this
+command; `rgbx loso --plan demo --protocol deploy --hide SCENE --exposure ...` is the product's.
 
     python docs/results/exposure/curve.py WORK [--stack demo-deploy-night] [--exposure 150,600]
                                           [--variants all|a,b,...] [--buffer 600] [--out FILE.json]
                                           [--split test|val]
-
-WORK: a scratch folder (the plan's world is rendered there once, the stack copied there). The
-hidden scene is the stack's. Exposure N: ceil(N / 150) drives of the hidden scene only (150 frames
-each at the plan's 2.5 fps, one minute of road; drive k has seed plan.seed + 1000 + k, its own
-street and traffic); the buffer is at most --buffer of those N frames, spread evenly in time.
-Each drive's last 20 % (after a 4-frame gap) is the validation block; the rest trains. Nothing
-reads the test stills before scoring; --split val scores the val stills instead (to choose
-the product's module on validation data). One thread; seeds fixed (training seed 0, bootstrap seed
-0 with 200 resamples, the evaluation's).
-
-Variants (each on a fresh copy of the stack; parameters counted against the stack's):
-  set           a fusion set trained as the job trains it today (from the fallback)
-  set-l2        the same, starting at the fallback with an L2 pull toward it (a residual delta)
-  x-adabn       X backbone + BiFPN BatchNorm statistics mixed with the buffer's by a prior
-                alpha (no labels), alpha chosen on validation from 0.1, 0.3, 1.0
-  x-bn          the X branch's BatchNorm affine parameters trained (statistics frozen), X loss
-  x-adapter-fpn zero-initialised bottleneck adapters (rank 8) on the X BiFPN outputs, X loss
-  x-ft          the whole X detector fine-tuned (baseline row, not a module)
-  x-adabn+set   x-adabn, then a fusion set trained on its X features (from the fallback): a
-                whole scene module (X statistics + set)
-  x-bn+set      the same after x-bn
-Every X-side variant is then scored in the modes x-adapter and agnostic over its new X features;
-the mode (and alpha) with the better validation mAP@0.5 is the one reported.
 """
 from __future__ import annotations
 
 import argparse
-import copy
 import json
-import math
-import time
 from pathlib import Path
 
-import numpy as np
 import torch
-from effdet import DetBenchTrain
-from torch import nn
 
 from adapt import zoo
 from adapt.envinfo import environment
 from adapt.experiment import plan_world
-from detector.cache import FeatureCache
+from adapt.exposure import VARIANTS, learning_curve
 from detector.checkpoint import load_models
-from detector.coco import score_prepared
-from detector.config import get_preset
-from detector.data import epoch_order, make_batch, prepare, prepare_samples
-from detector.evaluate import evaluate, format_gain, paired_gain
-from detector.fusion import count_parameters
-from detector.loop import fit
-from detector.train_detector import branch_detections, branch_input
-from detector.train_fusion import train_fusion_set
-from scenarios.drive import drive_from_segments, iter_drive
-
-DRIVE_FRAMES, VAL_FRACTION, GAP = 150, 0.2, 4
-VARIANTS = ("set", "set-l2", "x-adabn", "x-bn", "x-adapter-fpn", "x-ft", "x-adabn+set", "x-bn+set")
-ALPHAS = (0.1, 0.3, 1.0)
-
-
-def log(line: str) -> None:
-    print(line, flush=True)
-
-
-def bns(module: nn.Module) -> list[nn.modules.batchnorm._BatchNorm]:
-    return [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
-
-
-class FrozenStats(nn.Module):
-    """A branch whose BatchNorm layers stay in eval mode when it trains (statistics frozen)."""
-
-    def __init__(self, inner: nn.Module):
-        super().__init__()
-        self.inner = inner
-
-    def train(self, mode: bool = True):
-        super().train(mode)
-        for b in bns(self.inner):
-            b.eval()
-        return self
-
-
-class Adapted(nn.Module):
-    """BiFPN whose every output map gets a zero-initialised bottleneck residual: starts exactly at the base."""
-
-    def __init__(self, fpn: nn.Module, channels: int, levels: int, rank: int = 8):
-        super().__init__()
-        self.fpn = fpn
-        self.adapters = nn.ModuleList()
-        for _ in range(levels):
-            down, up = nn.Conv2d(channels, rank, 1), nn.Conv2d(rank, channels, 1)
-            nn.init.zeros_(up.weight)
-            nn.init.zeros_(up.bias)
-            self.adapters.append(nn.Sequential(down, nn.ReLU(), up))
-
-    def forward(self, feats):
-        return [m + a(m) for m, a in zip(self.fpn(feats), self.adapters)]
-
-
-def exposure_data(plan, scene: str, n: int, buffer: int, model):
-    """(train, val) PreparedSets of exposure n: drives of the hidden scene, time-spread buffer."""
-    drives = math.ceil(n / DRIVE_FRAMES)
-    keep_every = max(1, round(n / buffer))
-    train, val = [], []
-    seen = 0
-    for k in range(drives):
-        frames = min(DRIVE_FRAMES, n - seen)
-        seen += frames
-        spec = drive_from_segments(f"expo-{scene}-{k}", [(scene, frames)], seed=plan.seed + 1000 + k,
-                                   size=plan.size, modality=plan.modality, fps=plan.drive_fps)
-        cut = int(frames * (1 - VAL_FRACTION))
-        for i, s in enumerate(iter_drive(spec)):
-            if (k * DRIVE_FRAMES + i) % keep_every:
-                continue
-            if i < cut - GAP:
-                train.append(s)
-            elif i >= cut:
-                val.append(s)
-    prep = lambda ss: prepare_samples(iter(ss), len(ss), model.image_size, model.class_names)  # noqa: E731
-    return prep(train), prep(val), drives
-
-
-def x_fit(model, train_ps, val_ps, module: nn.Module, params: list, cfg, l2: float = 0.0) -> dict:
-    """Train ``params`` with the X detector's own loss; early stopping on X's validation mAP@0.5."""
-    for p in model.parameters():
-        p.requires_grad_(False)
-    for p in params:
-        p.requires_grad_(True)
-    bench = DetBenchTrain(model.x)
-    start = [(p, p.detach().clone()) for p in params] if l2 else []
-
-    def step_loss(item):
-        epoch, k, idx = item
-        b = make_batch(train_ps, idx, rng=np.random.default_rng([cfg.seed, epoch, k]))
-        loss = bench(branch_input(model, "x", b), b.target)["loss"]
-        if start:
-            loss = loss + l2 * sum(((p - p0) ** 2).sum() for p, p0 in start)
-        return loss
-
-    def score() -> float:
-        v = score_prepared(val_ps, branch_detections(model, val_ps, "x")).stats()["map50"]
-        return 0.0 if v is None else v
-
-    r = fit(module=module, params=params, step_loss=step_loss, score=score, cfg=cfg, label="x module",
-            epoch_batches=lambda e: [(e, k, idx) for k, idx in enumerate(epoch_order(len(train_ps), cfg.batch_size, cfg.seed, e))])
-    for p in model.parameters():
-        p.requires_grad_(False)
-    model.eval()
-    return {"best_val_x": round(r.best_score, 4), "epochs": r.epochs, "seconds": round(r.seconds, 1)}
-
-
-@torch.no_grad()
-def adabn(model, train_ps, alpha: float, source: dict) -> None:
-    """X backbone + BiFPN statistics := (1 - alpha) source + alpha buffer (plain average over the buffer)."""
-    layers = bns(model.x.backbone) + bns(model.x.fpn)
-    for b, (m0, v0) in zip(layers, source["x"]):
-        b.running_mean.copy_(m0)
-        b.running_var.copy_(v0)
-    mom = [b.momentum for b in layers]
-    for b in layers:
-        b.reset_running_stats()
-        b.momentum = None
-        b.train()
-    for s in range(0, len(train_ps), 16):
-        bt = make_batch(train_ps, range(s, min(len(train_ps), s + 16)))
-        model.x.fpn(list(model.x.backbone(branch_input(model, "x", bt))))
-    for b, m, (m0, v0) in zip(layers, mom, source["x"]):
-        b.momentum = m
-        b.running_mean.mul_(alpha).add_((1 - alpha) * m0)
-        b.running_var.mul_(alpha).add_((1 - alpha) * v0)
-        b.eval()
-
-
-def run_variant(name: str, base, train_ps, val_ps, world, modes_eval, epochs: int | None = None):
-    """(model copy, candidate modes, extra info). The model copy holds the variant."""
-    m = copy.deepcopy(base)
-    m.eval()
-    info: dict = {}
-    fallback = m.config.fallback
-    det_cfg = copy.deepcopy(get_preset(m.config.preset).train)
-    det_cfg.max_epochs, det_cfg.patience, det_cfg.warmup_steps, det_cfg.seed = epochs or 20, 4, 10, 0
-    if name in ("set", "set-l2"):
-        cfg = copy.deepcopy(get_preset(m.config.preset).fusion_train)
-        cfg.seed = 0
-        cfg.max_epochs = epochs or cfg.max_epochs
-        r = train_fusion_set(m, "new", FeatureCache.build(m, train_ps), FeatureCache.build(m, val_ps),
-                             init_from=fallback, cfg=cfg, l2_to_init=1.0 if name == "set-l2" else 0.0)
-        info |= {"params": count_parameters(m.bank["new"]), "epochs": r["epochs"], "seconds": round(r["seconds"], 1)}
-        return m, ["fixed:new"], info
-    if name.endswith("+set"):  # the X part first, then a set on the features it gives
-        m, modes, info = run_variant(name[:-len("+set")], base, train_ps, val_ps, world, modes_eval, epochs)
-        cfg = copy.deepcopy(get_preset(m.config.preset).fusion_train)
-        cfg.seed = 0
-        cfg.max_epochs = epochs or cfg.max_epochs
-        r = train_fusion_set(m, "new", FeatureCache.build(m, train_ps), FeatureCache.build(m, val_ps),
-                             init_from=fallback, cfg=cfg)
-        info["params"] += count_parameters(m.bank["new"])
-        info["seconds"] = round(info.get("seconds", 0) + r["seconds"], 1)
-        return m, list(dict.fromkeys(modes + ["fixed:new"])), info
-    if name == "x-adabn":
-        layers = bns(m.x.backbone) + bns(m.x.fpn)
-        source = {"x": [(b.running_mean.clone(), b.running_var.clone()) for b in layers]}
-        info["params"] = sum(2 * b.num_features for b in layers)
-        best = None
-        for a in ALPHAS:
-            adabn(m, train_ps, a, source)
-            ev = evaluate(m, world, modes=modes_eval, prepared=val_ps, n_boot=0)
-            for mode in modes_eval:
-                v = ev["map50"][mode]["all"]
-                if best is None or v > best[0]:
-                    best = (v, a, mode)
-        info |= {"alpha": best[1], "val_choice": round(best[0], 4)}
-        adabn(m, train_ps, best[1], source)
-        return m, [best[2]], info
-    if name == "x-bn":
-        params = [p for b in bns(m.x) for p in (b.weight, b.bias)]
-        info["params"] = sum(p.numel() for p in params)
-        info |= x_fit(m, train_ps, val_ps, FrozenStats(m.x), params, det_cfg, l2=0.0)
-    elif name == "x-adapter-fpn":
-        ch = m.config.x.fpn_channels or m.x.config.fpn_channels
-        m.x.fpn = Adapted(m.x.fpn, ch, m.num_levels)
-        params = list(m.x.fpn.adapters.parameters())
-        info["params"] = sum(p.numel() for p in params)
-        info |= x_fit(m, train_ps, val_ps, m.x.fpn.adapters, params, det_cfg)
-    elif name == "x-ft":
-        params = list(m.x.parameters())
-        info["params"] = sum(p.numel() for p in params)
-        info |= x_fit(m, train_ps, val_ps, m.x, params, det_cfg)
-    else:
-        raise SystemExit(f"unknown variant {name!r} ({', '.join(VARIANTS)})")
-    return m, list(modes_eval), info
 
 
 def main() -> None:
@@ -251,48 +35,16 @@ def main() -> None:
     a = ap.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    exposures = [int(x) for x in a.exposure.split(",")]
-    variants = VARIANTS if a.variants == "all" else tuple(a.variants.split(","))
+    variants = list(VARIANTS if a.variants == "all" else a.variants.split(","))
     plan, scene = zoo.parse_name(a.stack)
     a.work.mkdir(parents=True, exist_ok=True)
     world = plan_world(plan, a.work / "world")
-    base = load_models(zoo.materialize(a.stack, a.work / "stack"), "cpu")
-    base.eval()
-    fallback = base.config.fallback
-    stack_params = sum(p.numel() for p in base.parameters())
-    test_ps = prepare(world, world.indices(scenes={scene}, split=a.split), base.image_size)
-    modes_eval = ["x-adapter", fallback]
-    ref = evaluate(base, world, modes=["x", *modes_eval], prepared=test_ps)
-    log(f"{a.stack}: {scene} {a.split} stills {len(test_ps)}; base x {ref['map50']['x'][scene]:.3f}, x-adapter "
-        f"{ref['map50']['x-adapter'][scene]:.3f}, {fallback} {ref['map50'][fallback][scene]:.3f}; stack {stack_params} parameters")
-    rows = []
-    for n in exposures:
-        t = time.perf_counter()
-        train_ps, val_ps, drives = exposure_data(plan, scene, n, a.buffer, base)
-        log(f"exposure {n}: {drives} drives, buffer train {len(train_ps)} + val {len(val_ps)} ({time.perf_counter() - t:.0f} s)")
-        for name in variants:
-            t = time.perf_counter()
-            m, modes, info = run_variant(name, base, train_ps, val_ps, world, modes_eval, a.epochs)
-            if len(modes) > 1:  # choose the mode on validation, never on test
-                ev = evaluate(m, world, modes=modes, prepared=val_ps, n_boot=0)
-                modes = [max(modes, key=lambda md: ev["map50"][md]["all"])]
-            mode = modes[0]
-            res = evaluate(m, world, modes=[mode, "x"], prepared=test_ps)
-            v = res["map50"][mode][scene]
-            row = {"exposure": n, "drives": drives, "train": len(train_ps), "val": len(val_ps), "variant": name,
-                   "mode": mode, "map50": round(v, 4), "ci95": res["ci95_map50"][mode][scene],
-                   "x_alone": round(res["map50"]["x"][scene], 4),
-                   "vs_fallback": paired_gain(res, mode, ref, fallback, scene),
-                   "vs_x_adapter": paired_gain(res, mode, ref, "x-adapter", scene),
-                   "params_pct": round(100 * info["params"] / stack_params, 3), **info,
-                   "wall_s": round(time.perf_counter() - t, 1)}
-            rows.append(row)
-            log(f"| {n} | {name} | {mode} | {v:.3f} {row['ci95']} | {format_gain(row['vs_fallback'])} | "
-                f"{format_gain(row['vs_x_adapter'])} | {row['x_alone']:.3f} | {info['params']} ({row['params_pct']:.2f} %) | "
-                f"{row['wall_s']:.0f} s |")
+    base = load_models(zoo.materialize(a.stack, a.work / "stack"), "cpu")  # a shipped stack, checked
+    log = lambda line: print(line, flush=True)  # noqa: E731
+    res = learning_curve(base, world, plan, scene, [int(x) for x in a.exposure.split(",")], variants, a.buffer,
+                         a.split, a.epochs, log)
     if a.out:
-        a.out.write_text(json.dumps({"stack": a.stack, "scene": scene, "split": a.split, "base": {k: ref["map50"][k][scene] for k in ["x", *modes_eval]},
-                                     "stack_params": stack_params, "rows": rows, "env": environment()}, indent=1))
+        a.out.write_text(json.dumps({"stack": a.stack, **res, "env": environment()}, indent=1))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,61 @@
+"""The learning curve's figure (PNG) and table (markdown) from one or more curve results."""
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def _rows(runs: list[dict]) -> list[dict]:
+    return sorted((r for run in runs for r in run["rows"]), key=lambda r: (r["variant"], r["exposure"]))
+
+
+def figure(runs: list[dict], out: Path) -> Path:
+    """One line per variant (mAP@0.5 with its 95 % interval against frames seen), the stack's
+    fallback, x-adapter and x as grey rules."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows, base, scene, stack = _rows(runs), runs[0]["base"], runs[0]["scene"], runs[0]["stack"]
+    fallback = [k for k in base if k not in ("x", "rgb", "x-adapter")][0]
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for name in dict.fromkeys(r["variant"] for r in rows):
+        rs = [r for r in rows if r["variant"] == name]
+        ax.errorbar([r["exposure"] for r in rs], [r["map50"] for r in rs],
+                    yerr=[[r["map50"] - r["ci95"][0] for r in rs], [r["ci95"][1] - r["map50"] for r in rs]],
+                    marker="o", capsize=3, label=name, alpha=0.85)
+    for key, style in ((fallback, "--"), ("x-adapter", ":"), ("x", "-.")):
+        ax.axhline(base[key], color="grey", linestyle=style, linewidth=1, label=f"base {key} {base[key]:.3f}")
+    ax.set_xscale("log")
+    ax.set_xlabel(f"frames seen in {scene} (drives of 150 frames at 2.5 fps)")
+    ax.set_ylabel(f"{scene} {runs[0].get('split', 'test')} stills mAP@0.5 (95 % bootstrap)")
+    ax.set_title(f"{stack}: one module per variant, fitted on the buffer")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def _gain(g: dict | None) -> str:
+    if not g:
+        return "-"
+    ci = g.get("ci95")
+    s = f"{g['delta']:+.3f}" + (f" [{ci[0]:+.3f}, {ci[1]:+.3f}]" if ci else "")
+    return f"**{s}**" if ci and ci[0] > 0 else s  # bold: beyond the interval
+
+
+def table(runs: list[dict]) -> str:
+    """The markdown table: a row per (exposure, variant)."""
+    base, scene = runs[0]["base"], runs[0]["scene"]
+    fallback = [k for k in base if k not in ("x", "rgb", "x-adapter")][0]
+    split = runs[0].get("split", "test")
+    lines = [f"| frames seen | drives | buffer train + val | variant | scored mode | {scene} {split} mAP@0.5 | "
+             f"minus {fallback}, paired | minus x-adapter, paired | x alone | parameters (% of stack) | fit seconds |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in sorted(_rows(runs), key=lambda r: (r["exposure"], r["variant"])):
+        lines.append(f"| {r['exposure']} | {r['drives']} | {r['train']} + {r['val']} | {r['variant']} | {r['mode']} | "
+                     f"{r['map50']:.3f} [{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}] | {_gain(r['vs_fallback'])} | "
+                     f"{_gain(r['vs_x_adapter'])} | {r['x_alone']:.3f} | {r['params']} ({r['params_pct']:.2f} %) | "
+                     f"{r.get('seconds', '-')} |")
+    return "\n".join(lines) + "\n"
