@@ -27,7 +27,7 @@ def emit(obj, as_json: bool, text: str = "") -> None:
 
 
 def log_line(line: str) -> None:
-    err.print(f"[dim]{escape(line)}[/dim]", highlight=False)
+    err.print(f"[dim]{escape(line)}[/dim]", highlight=False, soft_wrap=True)  # a log file gets whole lines
 
 
 class _Lines:

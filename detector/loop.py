@@ -1,11 +1,13 @@
 """One training loop for every part (branch, fusion set, classifier): AdamW, linear warmup +
 cosine decay, per-epoch validation, early stopping on a validation score, and an atomic
-per-epoch checkpoint that a rerun resumes from (same epoch, optimiser, schedule and RNG).
+per-epoch checkpoint that a rerun resumes from (same epoch, optimiser, schedule and RNG), in
+safetensors with its structure as JSON in the header: nothing is unpickled.
 
 Why shared: the three trainings differ only in what a step computes and what is scored; the
 stopping/resume rules must be identical or results are not comparable."""
 from __future__ import annotations
 
+import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -19,7 +21,7 @@ from detector.config import TrainConfig
 from detector.errors import ModelError
 
 Progress = Callable[[int, int, str], None]
-CKPT_VERSION = 1
+CKPT_VERSION = 2  # 2: safetensors + JSON header (1 was a torch pickle)
 
 
 def lr_lambda(cfg: TrainConfig, total_steps: int) -> Callable[[int], float]:
@@ -56,10 +58,63 @@ def _rank() -> tuple[int, int]:
     return 0, 1
 
 
+_META_KEY = "rgbx_fit"
+
+
+def _flatten(obj, tensors: dict[str, torch.Tensor]):
+    """``obj`` as JSON, its tensors moved into ``tensors`` under path-like keys (safetensors
+    holds the arrays, the header the structure: a checkpoint that never unpickles code)."""
+    if isinstance(obj, torch.Tensor):
+        key = f"t{len(tensors)}"
+        tensors[key] = obj.detach().cpu().contiguous().clone()
+        return {"__tensor__": key}
+    if isinstance(obj, dict):
+        if all(isinstance(k, str) for k in obj):
+            return {"__dict__": {k: _flatten(v, tensors) for k, v in obj.items()}}
+        return {"__items__": [[k, _flatten(v, tensors)] for k, v in obj.items()]}  # the optimiser's int keys
+    if isinstance(obj, (list, tuple)):
+        return [_flatten(v, tensors) for v in obj]
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    raise ModelError(f"checkpoint: cannot store a {type(obj).__name__}")
+
+
+def _unflatten(tree, tensors: dict[str, torch.Tensor]):
+    if isinstance(tree, list):
+        return [_unflatten(v, tensors) for v in tree]
+    if isinstance(tree, dict):
+        if "__tensor__" in tree:
+            return tensors[tree["__tensor__"]]
+        if "__items__" in tree:
+            return {k: _unflatten(v, tensors) for k, v in tree["__items__"]}
+        return {k: _unflatten(v, tensors) for k, v in tree["__dict__"].items()}
+    return tree
+
+
 def _save_atomic(obj: dict, path: Path) -> None:
+    from safetensors.torch import save_file
+
+    tensors: dict[str, torch.Tensor] = {}
+    tree = _flatten(obj, tensors)
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
+    save_file(tensors, str(tmp), metadata={_META_KEY: json.dumps(tree)})
     tmp.replace(path)
+
+
+def _load_checkpoint(path: Path, label: str) -> dict:
+    from safetensors import SafetensorError, safe_open
+
+    try:
+        with safe_open(str(path), framework="pt", device="cpu") as f:
+            meta = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+        ck = _unflatten(json.loads(meta[_META_KEY]), tensors)
+    except (SafetensorError, KeyError, ValueError, OSError) as e:
+        raise ModelError(f"{path}: not a {label!r} training checkpoint of this rgbx (delete it to start the "
+                         f"stage afresh; {str(e)[:80]})") from None
+    if ck.get("version") != CKPT_VERSION or ck.get("label") != label:
+        raise ModelError(f"{path}: not a {label!r} checkpoint of this rgbx")
+    return ck
 
 
 def fit(*, module: torch.nn.Module, params: Iterable[torch.nn.Parameter],
@@ -90,9 +145,7 @@ def fit(*, module: torch.nn.Module, params: Iterable[torch.nn.Parameter],
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg, total))
     start, best, best_epoch, bad, history, best_state = 0, -1.0, -1, 0, [], None
     if checkpoint is not None and checkpoint.is_file():
-        ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
-        if ck.get("version") != CKPT_VERSION or ck.get("label") != label:
-            raise ModelError(f"{checkpoint}: not a {label!r} checkpoint of this rgbx")
+        ck = _load_checkpoint(checkpoint, label)
         module.load_state_dict(ck["module"])
         opt.load_state_dict(ck["opt"])
         sched.load_state_dict(ck["sched"])

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import shutil
 import subprocess
 import sys
@@ -281,6 +282,14 @@ def test_detector_resume_continues_from_saved_epoch(synth, tmp_path):
     assert [h["epoch"] for h in resumed["history"]] == [0, 1, 2]
     np.testing.assert_allclose([h["loss"] for h in resumed["history"]], [h["loss"] for h in whole["history"]],
                                rtol=1e-5)
+    from safetensors import safe_open
+
+    ckpt = tmp_path / "b" / "x_detector.ckpt"
+    with safe_open(str(ckpt), framework="pt") as f:  # arrays and a JSON header: nothing to unpickle
+        assert "rgbx_fit" in f.metadata()
+    ckpt.write_bytes(pickle.dumps({"version": 2}))
+    with pytest.raises(ModelError, match="not a 'x detector' training checkpoint"):
+        train_detector(fresh(), "x", tr, va, cfg, out_dir=tmp_path / "b", device="cpu")
 
 
 @pytest.mark.slow
