@@ -22,6 +22,7 @@ import torch
 from adapt.basefit import REPLAY_FILE, Replay, load_base_monitor
 from adapt.bankfiles import SET_KIND, current_classifier_scenes, load_classifier, save_classifier
 from adapt.config import JobConfig
+from adapt.gate import GateRules, GateScores, decide
 from adapt.labels import ground_truth, pseudo_labels, pseudo_quality
 from adapt.novelty import NoveltyMonitor
 from detector.cache import FeatureCache
@@ -31,7 +32,6 @@ from detector.data import prepare_samples
 from detector.errors import ModelError
 from detector.model import RGBXDetector
 from detector.train_classifier import classifier_top1, train_classifier
-from detector.coco import paired_interval
 from detector.train_detector import train_x_norm
 from detector.train_fusion import score_set_on_cache, train_fusion_set
 from memory.store import BankEntry, Job, Store
@@ -423,67 +423,23 @@ class AdaptationJob:
         result = self.dir / "gate.json"
         if not result.exists():
             _, held = self.splits()
-            level, margin = self.cfg.gate_level, self.cfg.gate_margin
+            level = self.cfg.gate_level
             draws = 0 if level is None else self.cfg.gate_draws
-            scored = {}
 
-            def score(name: str) -> float:
-                scored[name] = score_set_on_cache(self.model, name, self.cache_for(name, "held"), draws, self.cfg.seed)
-                return scored[name][0]
+            def score(name: str):
+                return score_set_on_cache(self.model, name, self.cache_for(name, "held"), draws, self.cfg.seed)
 
-            def beats(a: str, b: str) -> tuple[bool, list | None]:
-                """a wins over b: by the lower end of their paired interval (None: point values)."""
-                (va, da), (vb, db) = scored[a], scored[b]
-                if level is None:
-                    return va > vb + margin, None
-                ci = paired_interval(da, db, level)
-                return ci is not None and ci[0] > margin, None if ci is None else [round(c, 4) for c in ci]
-
-            new, fb = score(self.set_name), score(self.fallback)
-            # the new set must beat what the agent does for this scene without it: the fallback,
-            # the unknown-scene set its frames were detected with while unknown, and for a
-            # refinement the scene's current version
-            rivals = {"fallback": (f"the fallback {self.fallback}", self.fallback)}
-            unk = cur = None
-            if self.unknown_set not in (None, self.fallback) and self.unknown_set in self.model.sets:
-                unk = score(self.unknown_set)
-                rivals["unknown_set"] = (f"the unknown-scene set {self.unknown_set}", self.unknown_set)
-            if self.refine:
-                cur = score(self.refine)
-                rivals["current"] = (f"the current {self.refine}", self.refine)
-            wins = {k: beats(self.set_name, name) for k, (_, name) in rivals.items()}
-            # a trained set that does not win need not cost the scene its entry: if the unknown-scene
-            # set beats the other rivals, a copy of it is the better set for this scene (a tie between
-            # the two keeps the set the agent already used for these frames). Not on pseudo-labels:
-            # they are the unknown-scene set's own detections, so it wins by construction.
-            adopt_wins = {k: beats(self.unknown_set, name) for k, (_, name) in rivals.items()
-                          if k != "unknown_set"} if unk is not None else {}
-            may_adopt = self.cfg.adopt_unknown_set and self.cfg.labels != "pseudo" and unk is not None
-            adopt = (may_adopt and (not all(w for w, _ in wins.values()) if level is not None else unk > new)
-                     and all(w for w, _ in adopt_wins.values()))
+            has_unk = self.unknown_set not in (None, self.fallback) and self.unknown_set in self.model.sets
             cls = _load(self.dir / "classifier.json")
-            drop = cls["old_before"] - cls["old_after"]
-            at = "" if level is None else f" at {level:.0%}"
-
-            def lost(results: dict, head: str, diff: str) -> list[str]:
-                return [f"{head} does not beat {who}'s {scored[name][0]:.3f}{at}"
-                        + ("" if results[k][1] is None else f" ({diff}: {results[k][1][0]:+.3f} .. {results[k][1][1]:+.3f})")
-                        for k, (who, name) in rivals.items() if k in results and not results[k][0]]
-
-            reasons = [] if adopt else lost(wins, f"held-out mAP@0.5 {new:.3f}", "new - it")
-            if reasons and may_adopt and level is not None:
-                reasons += lost(adopt_wins, f"no copy of {self.unknown_set}: it", "it - that")
-            if drop > self.cfg.gate_max_cls_drop:
-                reasons.append(f"old-scene classifier top-1 drops {drop:.3f} (> {self.cfg.gate_max_cls_drop})")
+            scores = GateScores(
+                new=score(self.set_name), fallback=score(self.fallback), fallback_name=self.fallback,
+                cls_drop=cls["old_before"] - cls["old_after"],
+                unknown=score(self.unknown_set) if has_unk else None, unknown_name=self.unknown_set if has_unk else None,
+                current=score(self.refine) if self.refine else None, current_name=self.refine, draws=draws)
+            rules = GateRules(level=level, margin=self.cfg.gate_margin, max_cls_drop=self.cfg.gate_max_cls_drop,
+                              adopt_unknown_set=self.cfg.adopt_unknown_set, labels=self.cfg.labels)
             # written before the copy is made (its own file, ADOPTED_FILE), so a resumed job copies again
-            _dump(result, {"map50_new": new, "map50_fallback": fb, "map50_unknown_set": unk, "map50_current": cur,
-                           "unknown_set": self.unknown_set if unk is not None else None, "cls_drop": drop,
-                           "level": level, "draws": draws,
-                           "ci_new": {k: ci for k, (_, ci) in wins.items()},
-                           "ci_unknown_set": {k: ci for k, (_, ci) in adopt_wins.items()},
-                           "adopted": self.unknown_set if adopt else "trained",
-                           "map50_adopted": unk if adopt else new,
-                           "accepted": not reasons, "reasons": reasons})
+            _dump(result, decide(scores, rules).to_dict())
         g = _load(result)
         unk = g.get("map50_unknown_set")
         adopted = g.get("adopted", "trained")
