@@ -9,7 +9,7 @@ import datetime as _dt
 import json
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Callable, Optional
 
 import typer
 from rich.console import Console
@@ -34,6 +34,15 @@ err = Console(stderr=True)
 
 def _open(agent: Path, write: bool = False) -> Store:
     return Store.open(agent, create=False, readonly=not write)
+
+
+def _write(agent: Path, op: Callable[[Store], Any]) -> Any:
+    """``op`` on a scratch copy of the store first, then on the store: a refused write (bad name,
+    id or file) leaves the store as it was, schema and folders included."""
+    with Store.scratch_copy(agent) as s:
+        op(s)
+    with _open(agent, write=True) as s:
+        return op(s)
 
 
 def _when(t: float | None) -> str:
@@ -123,9 +132,7 @@ def bank_retire(agent: Path = AGENT, name: str = typer.Argument(..., help="Set n
                 version: Optional[int] = typer.Option(None, help="Version (default: active)."),
                 as_json: bool = JSON) -> None:
     """Retire a set (the agent stops using it at its next bank check)."""
-    with _open(agent, write=True) as s:
-        changed = s.set_status(name, version, "retired")
-        bv = s.bank_version()
+    changed, bv = _write(agent, lambda s: (s.set_status(name, version, "retired"), s.bank_version()))
     if as_json:
         _print_json({"retired": [e.ref for e in changed], "bank_version": bv})
     else:
@@ -136,9 +143,7 @@ def bank_retire(agent: Path = AGENT, name: str = typer.Argument(..., help="Set n
 def bank_rename(agent: Path = AGENT, old: str = typer.Argument(..., help="Current name."),
                 new: str = typer.Argument(..., help="New name."), as_json: bool = JSON) -> None:
     """Rename a set (all its versions), e.g. new-1 -> fog."""
-    with _open(agent, write=True) as s:
-        n = s.rename(old, new)
-        bv = s.bank_version()
+    n, bv = _write(agent, lambda s: (s.rename(old, new), s.bank_version()))
     if as_json:
         _print_json({"renamed": n, "old": old, "new": new, "bank_version": bv})
     else:
@@ -187,9 +192,7 @@ def jobs_show(agent: Path = AGENT, job_id: int = typer.Argument(..., help="Job i
 def jobs_retry(agent: Path = AGENT, job_id: int = typer.Argument(..., help="Job id."),
                as_json: bool = JSON) -> None:
     """Put a failed or rejected job back in the queue."""
-    with _open(agent, write=True) as s:
-        s.retry(job_id)
-        j = s.job(job_id)
+    j = _write(agent, lambda s: (s.retry(job_id), s.job(job_id))[1])
     if as_json:
         _print_json({"id": j.id, "status": j.status})
     else:
@@ -261,8 +264,7 @@ def memory_import(agent: Path = AGENT, cand: int = typer.Argument(..., help="Can
     """Attach a labelled COCO json (from export-candidate) to the candidate's frames."""
     if not file.is_file():  # before the store is opened for writing
         raise StoreError(f"{file}: no such file" if not file.exists() else f"{file}: not a file")
-    with _open(agent, write=True) as s:
-        n = s.import_labels(cand, file)
+    n = _write(agent, lambda s: s.import_labels(cand, file))
     if as_json:
         _print_json({"imported": n, "candidate": cand})
     else:

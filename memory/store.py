@@ -123,12 +123,33 @@ class Store:
         self.blobs = BlobFiles(root / BLOB_DIR, fsync=config.fsync)
         self.policy = ReservoirPolicy(config.seed)
         self._lock = threading.RLock()
+        self._scratch = False  # a scratch_copy: its database is in memory, its blobs must not be written
 
     # ------------------------------------------------------------------ open / close
 
     @classmethod
+    @contextmanager
+    def scratch_copy(cls, path: str | Path) -> Iterator["Store"]:
+        """A writable copy of the store's database in memory (migrated there, never on disk;
+        blob writes refused): a command runs its write on it first, so bad arguments fail before
+        the real store is opened for writing, migrated or given its folders."""
+        src = cls.open(path, create=False, readonly=True, allow_older=True)
+        mem = sqlite3.connect(":memory:", isolation_level=None, check_same_thread=False)
+        try:
+            src.conn.backup(mem)
+        finally:
+            src.close()
+        migrate(Database(mem))
+        scratch = cls(src.root, mem, False, src.config)
+        scratch._scratch = True
+        try:
+            yield scratch
+        finally:
+            mem.close()
+
+    @classmethod
     def open(cls, path: str | Path, create: bool = True, config: StoreConfig | None = None,
-             readonly: bool = False) -> "Store":
+             readonly: bool = False, allow_older: bool = False) -> "Store":
         """Open the store at directory ``path`` (created with ``config`` if absent and ``create``).
 
         ``readonly=True`` opens with SQLite ``mode=ro`` and never creates or migrates anything
@@ -168,7 +189,7 @@ class Store:
         if readonly:
             if version == 0:
                 raise StoreError(f"{db_path}: not a store (empty database)")
-            if version < SCHEMA_VERSION:
+            if version < SCHEMA_VERSION and not allow_older:  # allow_older: only for scratch_copy
                 raise StoreError(f"{db_path}: store schema version {version} is older than "
                                  f"{SCHEMA_VERSION}; open it writable once to migrate")
             conn = cls._connect(db_path, timeout, readonly=True)
@@ -337,7 +358,7 @@ class Store:
                   [sha, ext, size, _time.time()])
 
     def _write_blob(self, data: bytes, ext: str, sync_dir: bool = True) -> tuple[str, str, int]:
-        if self.readonly:
+        if self.readonly or self._scratch:
             raise StoreError(f"{self.root}: store opened read-only (put blob)")
         ext = normalize_ext(ext)
         sha, _ = self.blobs.put(data, ext, sync_dir)

@@ -56,6 +56,27 @@ def store_dir(root: Path) -> Path:
     return root / "agent"
 
 
+def old_store(root: Path) -> Path:
+    """A store at schema version 1 (a rejected command must not migrate it)."""
+    import sqlite3
+
+    from sqlite_utils import Database
+
+    from memory.schema import migrate
+
+    (root / "old").mkdir()
+    db = Database(sqlite3.connect(root / "old" / "store.db", isolation_level=None))
+    migrate(db, target=1)
+    db.execute("INSERT INTO frames(drive, frame_index, flagged, created) VALUES ('d', 7, 0, 0)")
+    db.conn.close()
+    return root / "old"
+
+
+def labels_file(root: Path) -> Path:
+    (root / "labels.json").write_text(json.dumps({"images": [], "annotations": [], "categories": []}))
+    return root / "labels.json"
+
+
 def stack_with(root: Path, **x_over) -> Path:
     """A copy of the shipped demo stack's model.json (weights are not read before it) with the X
     branch's config keys replaced."""
@@ -108,6 +129,13 @@ CASES = {
                                                  "--exposure", "150", "--variants", "x-bn,magic", "--out", str(r / "o")],
     "exposure of no frames": lambda r: ["loso", "--plan", "demo", "--hide", "night", "--protocol", "deploy",
                                         "--exposure", "150,0", "--out", str(r / "o")],
+    # a rejected command changes nothing, not even an old store's schema or folders
+    "retire no set on an old store": lambda r: ["bank", "retire", str(old_store(r)), "nosuch"],
+    "rename no set on an old store": lambda r: ["bank", "rename", str(old_store(r)), "nosuch", "x"],
+    "retry no job on an old store": lambda r: ["jobs", "retry", str(old_store(r)), "999"],
+    "labels for no candidate on an old store": lambda r: ["memory", "import-labels", str(old_store(r)), "5",
+                                                          str(labels_file(r))],
+    "prune keep-last 0 on an old store": lambda r: ["memory", "prune", str(old_store(r)), "--keep-last", "0"],
     # accepted but wrong, and unbounded
     "drive name with a trailing newline": lambda r: ["render", "--drive", str(spec_file(r, name="s\n")), "--out", str(r / "o")],
     "a billion frames": lambda r: ["render", "--drive", str(spec_file(r, segments=[{"scene": "day", "frames": 10**9}])),
@@ -142,7 +170,9 @@ SAYS = {"drive name with a trailing newline": "name must be", "a billion frames"
         "negative image_size": "image_size must be", "absurd image_size": "32..4096",
         "image_size as text": "image_size must be int", "train base on a folder without splits": "need train and val",
         "exposure on the paper protocol": "--protocol deploy", "exposure of an unknown variant": "'magic'",
-        "exposure of no frames": "1..100000"}
+        "exposure of no frames": "1..100000", "retire no set on an old store": "nosuch",
+        "rename no set on an old store": "no set 'nosuch'", "retry no job on an old store": "999",
+        "labels for no candidate on an old store": "candidate", "prune keep-last 0 on an old store": "keep-last"}
 
 
 @pytest.mark.parametrize("case", sorted(CASES))
