@@ -28,7 +28,7 @@ from scenarios.world import (CLASSES, DEFAULT_DENSITY, Street, Thing, _seed_of, 
                              check_modality, check_size, place, render_frame)
 
 MAX_FRAMES = 100_000  # frames per drive (almost 3 hours at 10 fps): a typo must not start a week of rendering
-NAME_RE = re.compile(r"[A-Za-z0-9_.-]+")  # used with fullmatch: "$" would let a trailing newline through
+NAME_RE = re.compile(r"[A-Za-z0-9_.-]{1,100}")  # fullmatch (a "$" lets a trailing newline through); 100: file names stay short
 DESPAWN = (1.0, 100.0)  # objects leave when closer / farther than this (m, camera distance)
 SPAWN_RATE = 0.5  # chance per frame to add an object while below the target count
 
@@ -83,12 +83,12 @@ class DriveSpec:
         except KeyError:
             raise DataError(f"{source}: missing field 'name'") from None
         if not isinstance(name, str) or not NAME_RE.fullmatch(name):
-            raise DataError(f"{source}: name must be letters, digits, '_', '-' or '.', got {_short(name)}")
+            raise DataError(f"{source}: name must be 1..100 letters, digits, '_', '-' or '.', got {_short(name)}")
 
         def num(key, kind, default, lo, hi):
             v = d.get(key, default)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or \
-                    (kind is int and not float(v).is_integer()) or not lo <= v <= hi:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi or \
+                    (kind is int and not float(v).is_integer()):  # range first: float() of a huge int overflows
                 raise DataError(f"{source}: {key} must be a{'n integer' if kind is int else ' number'}"
                                 f" in {lo}..{hi}, got {_short(v)}")
             return kind(v)

@@ -98,9 +98,13 @@ def inside(base: Path, rel: str, source: Path, root: Path | None = None) -> Path
     root = Path(root or base)
     if not rel or Path(rel).is_absolute():
         raise DataError(f"{source}: image file name {rel[:80]!r} must be a path relative to {base}")
+    if "\0" in rel or any(len(part.encode()) > 255 for part in Path(rel).parts):  # what no file system names
+        raise DataError(f"{source}: image file name {rel[:80]!r} is not a usable file name")
     full = Path(base) / rel
     try:
         full.resolve().relative_to(root.resolve())
     except ValueError:
         raise DataError(f"{source}: image file name {rel[:80]!r} leads outside {root}") from None
+    except OSError as e:  # a path too long in all, a loop of links
+        raise DataError(f"{source}: image file name {rel[:80]!r} cannot be looked up ({e.strerror})") from None
     return full

@@ -112,7 +112,7 @@ def write_paired(out: str | Path, samples: Iterable[Sample], class_names: Sequen
             split = next(split_iter) if split_iter is not None else None
             file_name = f"{s.name}.png"
             if file_name in seen:
-                raise DataError(f"{out}: duplicate sample name {s.name!r}")
+                raise DataError(f"{out}: duplicate sample name {_short(s.name)}")
             seen.add(file_name)
             if s.x.ndim != 2 or s.rgb.shape[:2] != s.x.shape:
                 raise DataError(f"{s.name}: rgb {s.rgb.shape} and x {s.x.shape} do not pair")
@@ -274,7 +274,7 @@ class PairedDataset(PairDataset):
             cid = a.get("category_id")
             if cid not in cat_index:
                 raise DataError(f"{ann_path}: annotation {a.get('id')} of {file_name} has "
-                                f"unknown category id {cid!r}")
+                                f"unknown category id {_short(cid)}")
             try:
                 x, y, bw, bh = (float(v) for v in a["bbox"])
             except (KeyError, TypeError, ValueError):

@@ -9,6 +9,8 @@ cold background; fog attenuates RGB with depth (Koschmieder) and thermal far les
 """
 from __future__ import annotations
 
+import reprlib
+
 from dataclasses import dataclass
 
 
@@ -127,7 +129,6 @@ def get_scene(name: str) -> Scene:
     """The scene called ``name``; an unknown name is a DataError listing the known ones."""
     from scenarios.errors import DataError
 
-    try:
-        return SCENES[name]
-    except KeyError:
-        raise DataError(f"unknown scene {name!r} (known: {', '.join(SCENES)})") from None
+    if not isinstance(name, str) or name not in SCENES:
+        raise DataError(f"unknown scene {reprlib.repr(name)} (known: {', '.join(SCENES)})")
+    return SCENES[name]

@@ -10,6 +10,7 @@ map, and looked up into every layer, so boxes are identical in both modalities b
 """
 from __future__ import annotations
 
+import reprlib
 import zlib
 from dataclasses import dataclass
 from functools import lru_cache
@@ -326,13 +327,15 @@ CLASSES: dict[str, ObjectClass] = {
 
 
 def check_classes(classes: Sequence[str]) -> tuple[str, ...]:
+    if not isinstance(classes, (list, tuple)) or not all(isinstance(c, str) for c in classes):
+        raise DataError(f"classes must be a list of class names, got {reprlib.repr(classes)}")
     classes = tuple(classes)
     bad = [c for c in classes if c not in CLASSES]
     if bad or not classes:
         raise DataError(f"unknown class {str(bad[0])[:40] if bad else ''!r} (known: {', '.join(CLASSES)})")
     twice = sorted({c for c in classes if classes.count(c) > 1})
     if twice:  # a class listed twice would get two category ids for one kind of object
-        raise DataError(f"class {twice[0]!r} is listed twice")
+        raise DataError(f"class {reprlib.repr(twice[0])} is listed twice")
     return classes
 
 
@@ -770,13 +773,13 @@ MODALITIES: dict[str, Callable] = {"thermal": render_thermal, "gated": render_ga
 
 def check_modality(modality: str) -> str:
     if modality not in MODALITIES:
-        raise DataError(f"unknown modality {modality!r} (known: {', '.join(MODALITIES)})")
+        raise DataError(f"unknown modality {reprlib.repr(modality)} (known: {', '.join(MODALITIES)})")
     return modality
 
 
 def check_size(size: int) -> int:
     if not isinstance(size, (int, np.integer)) or not 32 <= int(size) <= 2048:
-        raise DataError(f"image size must be an integer in 32..2048, got {size!r}")
+        raise DataError(f"image size must be an integer in 32..2048, got {reprlib.repr(size)}")
     return int(size)
 
 
@@ -785,7 +788,7 @@ def check_density(density: float | None) -> float:
     if density is None:
         return DEFAULT_DENSITY
     if isinstance(density, bool) or not isinstance(density, (int, float)) or not 0 <= density <= 100:
-        raise DataError(f"density must be a number in 0..100, got {density!r}")
+        raise DataError(f"density must be a number in 0..100, got {reprlib.repr(density)}")
     return float(density)
 
 
