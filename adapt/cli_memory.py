@@ -281,9 +281,14 @@ def memory_prune(agent: Path = AGENT,
     """Bound the store's disk: drop old frames that neither the reservoir nor a candidate keeps,
     the image/feature blobs only they named, and blob files no row names (crash leftovers).
     Without --keep-last/--older-than-days only the leftovers go."""
-    check_policy(keep_last, None if older_than_days is None else older_than_days * 86400.0)  # before opening
-    with _open(agent, write=True) as s:
-        r = s.prune(keep_last, None if older_than_days is None else older_than_days * 86400.0, dry_run)
+    older = None if older_than_days is None else older_than_days * 86400.0
+    check_policy(keep_last, older)  # before opening
+    if dry_run:  # counted on a scratch copy: works on read-only media and never migrates
+        with Store.scratch_copy(agent) as s:
+            r = s.prune(keep_last, older, dry_run=True)
+    else:
+        with _open(agent, write=True) as s:
+            r = s.prune(keep_last, older, dry_run=False)
     if as_json:
         _print_json(r)
     else:

@@ -23,6 +23,7 @@ Typical use (the agent)::
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 import threading
 import time as _time
@@ -246,6 +247,16 @@ class Store:
                                    check_same_thread=False)
             conn.execute(f"PRAGMA busy_timeout = {int(timeout * 1000)}")
             conn.execute("PRAGMA foreign_keys = ON")
+            if readonly and not os.access(db_path.parent, os.W_OK):
+                try:
+                    conn.execute("SELECT 1 FROM sqlite_master LIMIT 1").fetchall()
+                except sqlite3.OperationalError:
+                    # read-only media: a WAL database cannot make its -shm there; nothing can write
+                    # it either, so it is opened as immutable (no locks, no -shm)
+                    conn.close()
+                    conn = sqlite3.connect(f"file:{quote(str(db_path.resolve()))}?mode=ro&immutable=1", uri=True,
+                                           timeout=timeout, isolation_level=None, check_same_thread=False)
+                    conn.execute("PRAGMA foreign_keys = ON")
         except sqlite3.DatabaseError as e:
             raise StoreError(f"{db_path}: cannot open ({e})") from None
         return conn

@@ -433,3 +433,30 @@ def test_prune_counts_an_old_dropped_blob_once(store):
     r = store.prune(keep_last=1)
     assert r["frames_dropped"] == 3 and r["blobs_dropped"] == 9 and r["unnamed_files"] == 0
     assert store.verify_blobs() == []
+
+
+def test_a_store_on_read_only_media_reads(tmp_path):
+    """A cleanly closed store (no -wal or -shm beside it) on a read-only file system: stats,
+    bank list and prune --dry-run work. Needs a tmpfs mount; skipped where that is not allowed."""
+    import shutil
+    import subprocess
+
+    from adapt.cli import main
+
+    mnt = tmp_path / "media"
+    mnt.mkdir()
+    if shutil.which("mount") is None or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(mnt)],
+                                                       capture_output=True).returncode != 0:
+        pytest.skip("no permission to mount a tmpfs here")
+    try:
+        with Store.open(mnt / "agent") as s:
+            log(s, 0)
+        assert sorted(p.name for p in (mnt / "agent").iterdir() if p.name.startswith("store.db")) == ["store.db"]
+        subprocess.run(["mount", "-o", "remount,ro", str(mnt)], check=True)
+        with Store.open(mnt / "agent", create=False, readonly=True) as s:
+            assert s.stats()["frames"] == 1
+        for argv in (["memory", "stats", str(mnt / "agent")], ["bank", "list", str(mnt / "agent")],
+                     ["memory", "prune", str(mnt / "agent"), "--dry-run", "--keep-last", "1"]):
+            main(argv)  # returns: no error
+    finally:
+        subprocess.run(["umount", str(mnt)], capture_output=True)
