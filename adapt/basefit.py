@@ -85,7 +85,7 @@ def _cap(idx: list[int], scenes: list[str | None], cap: int, seed: int) -> list[
 def model_monitor_config(model: RGBXDetector, config: MonitorConfig | None = None) -> MonitorConfig:
     """``config`` (default MonitorConfig()) with the feature scores reading the model's style
     statistics (L2-normalised) and image statistics (standardised) when it has them and no
-    columns were chosen: they flag weather the last map misses (DESIGN.md 8,
+    columns were chosen: they flag weather the last map misses (docs/design.md,
     docs/results/novelty-style.md)."""
     config = config or MonitorConfig()
     if config.columns is None and config.zscore_columns is None:

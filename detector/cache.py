@@ -1,7 +1,7 @@
 """Frozen-feature cache: the BiFPN maps of both branches, the pooled RGB feature and the effdet
 anchor labels of each sample, computed ONCE, so fusion sets and the classifier train without
 running a backbone (the product's speed lever) and without re-labelling anchors every step
-(about 15 % of a cached step, DESIGN.md 8).
+(a noticeable share of a cached step).
 
 Storage: one stacked array per key, fp16 for features; in memory, or on disk as ``KEY.npy``
 files (memory-mapped on load). ``arrays(i)`` / ``from_arrays`` give one sample as a plain

@@ -70,7 +70,7 @@ class ModelConfig:
     # The frame vector (classifier input, novelty features) appends the per-channel mean and std
     # of the first ``style_maps`` RGB backbone maps to the pooled last map: weather and light
     # change early-layer statistics ("style") far more than the detection-tuned last map, which
-    # left fog, snow and overcast unflagged (DESIGN.md 8). 0 = the last map only (older models).
+    # left fog, snow and overcast unflagged. 0 = the last map only (older models).
     style_maps: int = 0
     # ...and then ``IMAGE_STATS`` statistics of the RGB image itself (detector/frame_stats.py):
     # they flag a fog the backbone never saw, which the style statistics put inside snow.
@@ -115,7 +115,7 @@ PRESETS: dict[str, Preset] = {
         train=TrainConfig(max_epochs=15, patience=3),
         fusion_train=TrainConfig(lr=2e-3, max_epochs=10, patience=3),
     ),
-    # CPU default: the setting measured on this machine (DEVELOPERS.md / DESIGN.md section 8).
+    # CPU default: the setting measured on this machine (docs/design.md).
     # Patience 6: with 4, the RGB detector stopped at validation mAP 0.259 after 14 epochs on a
     # noisy 225-image validation split, and fusion measured on it measured little RGB.
     "demo": Preset("demo", BranchConfig(image_size=128), train=TrainConfig(patience=6),

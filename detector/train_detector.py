@@ -1,7 +1,7 @@
 """Single-modal detector training through effdet's DetBenchTrain (focal + box loss).
 
 Runs until validation mAP@0.5 stops improving (``TrainConfig.patience``), not for a fixed short
-budget: fusion measured on undertrained branches measures an adapter, not fusion (DESIGN.md 8).
+budget: fusion measured on undertrained branches measures an adapter, not fusion.
 Optional DDP: launched under ``torchrun`` (gloo on CPU, nccl on CUDA) each rank trains on every
 world-th batch of the same seeded permutation; rank 0 validates and writes the checkpoint.
 """

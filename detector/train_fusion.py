@@ -3,7 +3,7 @@ product's path) or from full forward passes (the benchmark's baseline; same loss
 
 Per-scene sets train on their scene's cache items, ``agnostic`` on all, and the ``x-adapter``
 control is an agnostic-style set whose RGB input is zeroed (the set's own ``zero_rgb`` flag), so
-it measures what an adapter in front of the head gains without fusion (DESIGN.md 8).
+it measures what an adapter in front of the head gains without fusion.
 """
 from __future__ import annotations
 

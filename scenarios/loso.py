@@ -47,7 +47,7 @@ class LosoPlan:
     job: dict = field(default_factory=dict)  # overrides of the job's other fields (adapt.config.JobConfig)
     unknown_set: str | None = "x-adapter"  # the set for frames the monitor calls unknown (AgentConfig.unknown_set)
     # novelty score of the agent's monitor (adapt.novelty.SCORES); the ranking of scores flips with
-    # the backbone's quality (DESIGN.md section 8), so a plan names the one its evidence supports
+    # the backbone's quality, so a plan names the one its evidence supports
     novelty_score: str = "mahalanobis"
     hysteresis: dict = field(default_factory=dict)  # overrides of the monitor's k/n/m and smoothing
 
@@ -90,7 +90,7 @@ PLANS: dict[str, LosoPlan] = {
     # fires inside the 120-frame hidden segment. A quarter of the stills validate: the job's gate
     # allows a 2-point old-scene classifier drop, which 45 validation frames (one flip = 2.2
     # points) cannot resolve; 90 can. Its detectors are weak (validation mAP@0.5 below
-    # 0.1), and with a weak RGB backbone the feature score beats max-softmax (DESIGN.md section 8);
+    # 0.1), and with a weak RGB backbone the feature score beats max-softmax;
     # its frame scores are noisy, so leaving the unknown state takes 12 known frames in a row.
     # Its jobs keep the job rules before 2026-12-14 (point values, early stopping on the gate's
     # tail): on 20 held-out frames at mAP@0.5 below 0.1 the interval gate rejects night's job (new -
