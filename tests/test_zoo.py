@@ -169,3 +169,19 @@ def test_a_study_takes_a_matching_stack_into_a_fresh_folder_only(packaged, tmp_p
     assert zoo.source_of(tmp_path / "mine") == "trained" and not (tmp_path / "off").exists()
     from_zoo(plan.with_(per_scene=plan.per_scene + 1), hidden, tmp_path / "other", True, lines.append)
     assert not (tmp_path / "other").exists() and "another world or recipe" in lines[-1]
+
+
+def test_every_shipped_file_is_package_data():
+    """A non-editable install gets the zoo: every file under adapt/stacks matches a package-data
+    glob of pyproject.toml (what `pip wheel .` then packs; checked once against a built wheel)."""
+    import fnmatch
+
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
+
+    root = Path(zoo.__file__).resolve().parents[1]
+    globs = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["adapt"]
+    stacks = root / "adapt" / "stacks"
+    files = [p.relative_to(root / "adapt").as_posix() for p in stacks.rglob("*") if p.is_file()]
+    assert files
+    missed = [f for f in files if not any(fnmatch.fnmatchcase(f, g) and f.count("/") == g.count("/") for g in globs)]
+    assert not missed, f"not package data (add a glob to pyproject.toml): {missed}"
