@@ -92,5 +92,5 @@ def main(argv: list[str] | None = None) -> None:
         print("rgbx: terminated", file=sys.stderr)
         sys.exit(143)
     finally:
-        if main_thread:
-            signal.signal(signal.SIGTERM, previous)
+        if main_thread:  # a handler set from C reads back as None
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)

@@ -11,6 +11,7 @@ import typer
 from rich.console import Console
 
 from adapt.cli_common import emit, log_line, progress_bar
+from adapt.exposure_variants import VARIANTS
 
 err = Console(stderr=True)
 DEVICES = ("auto", "cpu", "cuda")
@@ -35,10 +36,11 @@ def loso(
                                  "ships this plan's stacks (a fresh --out takes them from the zoo)"),
     exposure: str = typer.Option(None, "--exposure", show_default=False,
                                  help="the learning curve instead of the study: frames seen in the hidden scene, "
-                                      "e.g. 150,600,2400 (deploy protocol, from the zoo's stack; writes "
-                                      "exposure-SCENE.json, curve-SCENE.png, table-SCENE.md; a rerun keeps finished rows)"),
+                                      "e.g. 150,600,2400 (--plan demo --protocol deploy --hide SCENE, from the zoo's "
+                                      "stack, on the CPU; writes exposure-SCENE.json, curve-SCENE.png, table-SCENE.md; "
+                                      "a rerun keeps finished rows; --labels, --only and --retrain do not apply)"),
     variants: str = typer.Option("set,x-adabn+set,x-bn+set,bn+set", "--variants",
-                                 help="with --exposure: module variants, comma list (see adapt/exposure.py)"),
+                                 help="with --exposure: module variants, comma list, of " + ", ".join(VARIANTS)),
     buffer: int = typer.Option(600, "--buffer", min=10, max=100_000, help="with --exposure: buffered frames at most"),
     split: str = typer.Option("test", "--split", help="with --exposure: stills scored, test | val (val to choose)"),
 ) -> None:

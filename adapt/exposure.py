@@ -53,10 +53,10 @@ from detector.loop import fit
 from detector.train_detector import branch_detections, branch_input
 from detector.train_fusion import train_fusion_set
 from scenarios.drive import drive_from_segments, iter_drive
+from adapt.exposure_variants import VARIANTS
 from scenarios.errors import DataError
 
 DRIVE_FRAMES, VAL_FRACTION, GAP = 150, 0.2, 4
-VARIANTS = ("set", "set-l2", "x-adabn", "x-bn", "x-adapter-fpn", "x-ft", "x-adabn+set", "x-bn+set", "bn", "bn+set")
 ALPHAS = (0.1, 0.3, 1.0)
 
 
@@ -99,7 +99,7 @@ class Adapted(nn.Module):
 def exposure_data(plan, scene: str, n: int, buffer: int, model):
     """(train, val) PreparedSets of exposure n: drives of the hidden scene, time-spread buffer."""
     drives = math.ceil(n / DRIVE_FRAMES)
-    keep_every = max(1, round(n / buffer))
+    keep_every = max(1, math.ceil(n / buffer))  # ceil: the buffer holds at most ``buffer`` frames
     train, val = [], []
     seen = 0
     for k in range(drives):
@@ -264,7 +264,8 @@ def learning_curve(base, world, plan, scene: str, exposures: list[int], variants
         f"x-adapter {ref['map50']['x-adapter'][scene]:.3f}, {fallback} {ref['map50'][fallback][scene]:.3f}; "
         f"stack {stack_params} parameters")
     kept = {(r["exposure"], r["variant"]): r for r in done or []}
-    rows = []
+    # rows of the earlier run that this one does not ask for stay in the file
+    rows = [r for key, r in kept.items() if key[0] not in exposures or key[1] not in variants]
     result = {"scene": scene, "split": split, "buffer": buffer,
               "base": {k: ref["map50"][k][scene] for k in ["x", "rgb", *modes_eval]},
               "stack_params": stack_params, "rows": rows}
@@ -278,6 +279,7 @@ def learning_curve(base, world, plan, scene: str, exposures: list[int], variants
         log(f"exposure {n}: {drives} drives, buffer train {len(train_ps)} + val {len(val_ps)} ({time.perf_counter() - t:.0f} s)")
         for name in todo:
             t = time.perf_counter()
+            torch.manual_seed(0)  # per row: a resumed row is the row an uninterrupted run makes
             m, modes, info = run_variant(name, base, train_ps, val_ps, world, modes_eval, epochs)
             if len(modes) > 1:  # choose the mode on validation, never on the scored stills
                 ev = evaluate(m, world, modes=modes, prepared=val_ps, n_boot=0)

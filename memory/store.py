@@ -137,13 +137,14 @@ class Store:
         src = cls.open(path, create=False, readonly=True, allow_older=True)
         mem = sqlite3.connect(":memory:", isolation_level=None, check_same_thread=False)
         try:
-            src.conn.backup(mem)
-        finally:
-            src.close()
-        migrate(Database(mem))
-        scratch = cls(src.root, mem, False, src.config)
-        scratch._scratch = True
-        try:
+            try:
+                src.conn.backup(mem)
+            finally:
+                src.close()
+            mem.execute("PRAGMA foreign_keys = ON")  # refuse what the real store would refuse
+            migrate(Database(mem))
+            scratch = cls(src.root, mem, False, src.config)
+            scratch._scratch = True
             yield scratch
         finally:
             mem.close()
@@ -250,10 +251,16 @@ class Store:
             if readonly and not os.access(db_path.parent, os.W_OK):
                 try:
                     conn.execute("SELECT 1 FROM sqlite_master LIMIT 1").fetchall()
-                except sqlite3.OperationalError:
+                except sqlite3.OperationalError as e:
+                    if "unable to open" not in str(e) and "readonly" not in str(e):
+                        raise
+                    conn.close()
+                    wal = db_path.with_name(db_path.name + "-wal")
+                    if wal.is_file() and wal.stat().st_size > 0:  # immutable would skip its commits
+                        raise StoreError(f"{db_path}: on read-only media but not cleanly closed (its -wal holds "
+                                         "commits): copy the store to writable storage to read it") from None
                     # read-only media: a WAL database cannot make its -shm there; nothing can write
                     # it either, so it is opened as immutable (no locks, no -shm)
-                    conn.close()
                     conn = sqlite3.connect(f"file:{quote(str(db_path.resolve()))}?mode=ro&immutable=1", uri=True,
                                            timeout=timeout, isolation_level=None, check_same_thread=False)
                     conn.execute("PRAGMA foreign_keys = ON")

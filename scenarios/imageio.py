@@ -2,6 +2,8 @@
 channel order and channel count the same way (OpenCV decodes; IMREAD_UNCHANGED keeps 16 bits)."""
 from __future__ import annotations
 
+import os
+
 from pathlib import Path
 
 import cv2
@@ -98,7 +100,11 @@ def inside(base: Path, rel: str, source: Path, root: Path | None = None) -> Path
     root = Path(root or base)
     if not rel or Path(rel).is_absolute():
         raise DataError(f"{source}: image file name {rel[:80]!r} must be a path relative to {base}")
-    if "\0" in rel or any(len(part.encode()) > 255 for part in Path(rel).parts):  # what no file system names
+    try:
+        unusable = "\0" in rel or any(len(os.fsencode(part)) > 255 for part in Path(rel).parts)
+    except UnicodeError:  # a lone surrogate: valid JSON, no file name
+        unusable = True
+    if unusable:  # what no file system names
         raise DataError(f"{source}: image file name {rel[:80]!r} is not a usable file name")
     full = Path(base) / rel
     try:

@@ -175,8 +175,8 @@ def _whole(v: Any) -> bool:
 
 def _coco_shape(coco: Any, ann_path: Path) -> tuple[list[dict], list[dict], list[dict]]:
     """(categories sorted by id, images, annotations) once the file's structure is checked: every
-    section a list of objects, every category an id and a name, no id twice (a duplicated image
-    id would pool two images' boxes)."""
+    section a list of objects, every category an id and a name, no image or category id twice (a
+    duplicated image id would pool two images' boxes)."""
     if not isinstance(coco, dict):
         raise DataError(f"{ann_path}: not a COCO file (the top level is {type(coco).__name__}, not an object)")
     sections = {}
@@ -192,7 +192,7 @@ def _coco_shape(coco: Any, ann_path: Path) -> tuple[list[dict], list[dict], list
             raise DataError(f"{ann_path}: category {_short(c)} needs an id and a non-empty name")
         if not _whole(c["id"]):
             raise DataError(f"{ann_path}: category id {_short(c['id'])} is not a whole number")
-    for key, what in (("categories", "category"), ("images", "image"), ("annotations", "annotation")):
+    for key, what in (("categories", "category"), ("images", "image")):  # annotation ids key nothing
         ids = [e.get("id") for e in sections[key] if e.get("id") is not None]
         if any(isinstance(i, (dict, list)) for i in ids):
             raise DataError(f"{ann_path}: a {what} id is not a number or a string")

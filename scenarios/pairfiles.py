@@ -90,7 +90,8 @@ class FilePairDataset(SkipBadIteration, PairDataset):
     @property
     def unmatched_scene_rows(self) -> list[str]:
         """scenes.csv names that match no pair read (a typo, or an image that is gone)."""
-        return sorted(set(getattr(self, "scene_rows", {})) - {e.info.name for e in self.entries})
+        indexed = {e.info.name for e in self.entries} | {name for name, _ in self.skipped}
+        return sorted(set(getattr(self, "scene_rows", {})) - indexed)
 
     # -- decoding -------------------------------------------------------------------------
     def load(self, i: int) -> Sample:

@@ -201,15 +201,22 @@ def test_set_names_refuse_a_trailing_newline():
 def test_a_render_stopped_by_a_signal_says_so_and_leaves_no_temp_folder(sig, code, line, tmp_path):
     spec = spec_file(tmp_path, segments=[{"scene": "day", "frames": 5000}])
     before = listing(tmp_path)
+    # the child's SIGINT at its default even where this test runs with it ignored (a background job)
     p = subprocess.Popen([sys.executable, "-m", "adapt", "render", "--drive", str(spec), "--out", str(tmp_path / "o")],
-                         stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while not list(tmp_path.glob(".o.tmp-*")) and time.monotonic() < deadline:  # rendering has begun
-        time.sleep(0.1)
-    assert list(tmp_path.glob(".o.tmp-*")), "the render never started"
-    time.sleep(1.0)
-    p.send_signal(sig)
-    _, err = p.communicate(timeout=60)
+                         stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.default_int_handler))
+    try:
+        deadline = time.monotonic() + 120
+        while not list(tmp_path.glob(".o.tmp-*")) and time.monotonic() < deadline:  # rendering has begun
+            time.sleep(0.1)
+        assert list(tmp_path.glob(".o.tmp-*")), "the render never started"
+        time.sleep(1.0)
+        p.send_signal(sig)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
     assert p.returncode == code, err
     assert err.strip().splitlines()[-1] == line, err
     assert listing(tmp_path) == before

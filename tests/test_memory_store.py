@@ -459,4 +459,4 @@ def test_a_store_on_read_only_media_reads(tmp_path):
                      ["memory", "prune", str(mnt / "agent"), "--dry-run", "--keep-last", "1"]):
             main(argv)  # returns: no error
     finally:
-        subprocess.run(["umount", str(mnt)], capture_output=True)
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)  # lazy: never left mounted under tmp
