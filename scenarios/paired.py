@@ -112,7 +112,7 @@ def write_paired(out: str | Path, samples: Iterable[Sample], class_names: Sequen
             split = next(split_iter) if split_iter is not None else None
             file_name = f"{s.name}.png"
             if file_name in seen:
-                raise DataError(f"{out}: duplicate sample name {_short(s.name)}")
+                raise DataError(f"{out}: duplicate sample name {reprlib.repr(s.name)}")
             seen.add(file_name)
             if s.x.ndim != 2 or s.rgb.shape[:2] != s.x.shape:
                 raise DataError(f"{s.name}: rgb {s.rgb.shape} and x {s.x.shape} do not pair")
@@ -165,10 +165,6 @@ def _read_image(path: Path, grey: bool) -> np.ndarray:
 MAX_SIDE = 16384  # pixels; a larger entry is a typo or an attack, and cv2 refuses such images anyway
 
 
-def _short(value: Any) -> str:
-    return reprlib.repr(value)
-
-
 def _whole(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) or isinstance(v, float) and v.is_integer()
 
@@ -189,19 +185,19 @@ def _coco_shape(coco: Any, ann_path: Path) -> tuple[list[dict], list[dict], list
         sections[key] = part
     for c in sections["categories"]:
         if "id" not in c or not isinstance(c.get("name"), str) or not c["name"]:
-            raise DataError(f"{ann_path}: category {_short(c)} needs an id and a non-empty name")
+            raise DataError(f"{ann_path}: category {reprlib.repr(c)} needs an id and a non-empty name")
         if not _whole(c["id"]):
-            raise DataError(f"{ann_path}: category id {_short(c['id'])} is not a whole number")
+            raise DataError(f"{ann_path}: category id {reprlib.repr(c['id'])} is not a whole number")
     for key, what in (("categories", "category"), ("images", "image")):  # annotation ids key nothing
         ids = [e.get("id") for e in sections[key] if e.get("id") is not None]
         if any(isinstance(i, (dict, list)) for i in ids):
             raise DataError(f"{ann_path}: a {what} id is not a number or a string")
         dup = next((i for i, n in collections.Counter(ids).items() if n > 1), None)
         if dup is not None:
-            raise DataError(f"{ann_path}: {what} id {_short(dup)} is used twice")
+            raise DataError(f"{ann_path}: {what} id {reprlib.repr(dup)} is used twice")
     for a in sections["annotations"]:
         if any(isinstance(a.get(k), (dict, list)) for k in ("image_id", "category_id", "track_id")):
-            raise DataError(f"{ann_path}: annotation {_short(a.get('id'))} has an image, category or track id "
+            raise DataError(f"{ann_path}: annotation {reprlib.repr(a.get('id'))} has an image, category or track id "
                             "that is not a number")
     cats = sorted(sections["categories"], key=lambda c: c["id"])
     return cats, sections["images"], sections["annotations"]
@@ -259,12 +255,12 @@ class PairedDataset(PairDataset):
         try:
             file_name, w, h = str(img["file_name"]), int(img["width"]), int(img["height"])
         except KeyError as e:
-            raise DataError(f"{ann_path}: image entry {_short(img.get('id'))} lacks {e}") from None
+            raise DataError(f"{ann_path}: image entry {reprlib.repr(img.get('id'))} lacks {e}") from None
         except (TypeError, ValueError, OverflowError):
-            raise DataError(f"{ann_path}: image entry {_short(img.get('id'))} has a width or height that is "
+            raise DataError(f"{ann_path}: image entry {reprlib.repr(img.get('id'))} has a width or height that is "
                             "not a whole number") from None
         if not (0 < w <= MAX_SIDE and 0 < h <= MAX_SIDE):
-            raise DataError(f"{ann_path}: image entry {_short(img.get('id'))} is {w}x{h}; sides must be 1..{MAX_SIDE}")
+            raise DataError(f"{ann_path}: image entry {reprlib.repr(img.get('id'))} is {w}x{h}; sides must be 1..{MAX_SIDE}")
         for sub in ("rgb", "x"):
             p = inside(self.root / sub, file_name, ann_path, self.root)
             if not p.is_file():
@@ -274,7 +270,7 @@ class PairedDataset(PairDataset):
             cid = a.get("category_id")
             if cid not in cat_index:
                 raise DataError(f"{ann_path}: annotation {a.get('id')} of {file_name} has "
-                                f"unknown category id {_short(cid)}")
+                                f"unknown category id {reprlib.repr(cid)}")
             try:
                 x, y, bw, bh = (float(v) for v in a["bbox"])
             except (KeyError, TypeError, ValueError):
@@ -291,7 +287,7 @@ class PairedDataset(PairDataset):
             tracks.append(a.get("track_id"))
         fi = img.get("frame_index")
         if fi is not None and not _whole(fi):
-            raise DataError(f"{ann_path}: image {file_name} has frame_index {_short(fi)}, not a whole number")
+            raise DataError(f"{ann_path}: image {file_name} has frame_index {reprlib.repr(fi)}, not a whole number")
         if not all(t is None or _whole(t) for t in tracks):
             raise DataError(f"{ann_path}: an annotation of {file_name} has a track_id that is not a whole number")
         has_tracks = bool(tracks) and all(t is not None for t in tracks)
