@@ -4,11 +4,14 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+from adapt.errors import ConfigError, strict_kwargs
+
 LABEL_SOURCES = ("gt", "pseudo", "import", "none")
-# Default novelty score, chosen from `rgbx monitor eval` evidence (README, "Novelty"): Mahalanobis
+# Default novelty score, chosen from `rgbx monitor eval` evidence (docs/results/README.md, "Novelty"): Mahalanobis
 # on the frame vector's style statistics beat msp/energy on every tiny and demo model measured.
 DEFAULT_SCORE = "mahalanobis"
 ADAPT_MODES = ("inline", "worker", "off")
+META_KEY = "agent_config"  # where an agent's config lives in its store's meta table
 JOB_MODULES = ("set", "xnorm")
 
 
@@ -17,22 +20,18 @@ class JobConfig:
     """How an adaptation job labels, trains and gates a new fusion set."""
 
     labels: str = "gt"  # gt | pseudo | import | none (none: buffer only, never train)
-    # Pseudo-labels: detections of the fallback set above this score. Unbiased-teacher style
-    # detectors use about 0.7; measured on the buffered frames of the demo-size LOSO (night and day
-    # hidden, against the drive's ground truth, docs/results/loso.md) 0.3 gave the best F1
-    # (night: precision 0.76 / recall 0.50; at 0.5 it was 0.98 / 0.21, and a set trained on so few
-    # boxes learns to miss the rest).
+    # Pseudo-labels: detections of the fallback set above this score; 0.3 gave the best F1 against
+    # the drives' ground truth (a higher one keeps so few boxes that a set learns to miss the rest;
+    # docs/results/loso.md).
     pseudo_threshold: float = 0.3
     pseudo_stable: bool = True  # keep a pseudo box only if a same-class box overlaps in a neighbour frame
     pseudo_iou: float = 0.5
     holdout_fraction: float = 0.25  # last part of the candidate in time: the gate's frames
     # Early stopping on a block of its own before the gate's, with holdout_gap frames dropped between
     # train, that block and the gate's: a drive's neighbouring frames are near copies, and a set
-    # chosen on the gate's own frames enters the gate with a head start (deploy-snow LOSO: chosen on
-    # the tail it led x-adapter there by +0.065 and lost 0.074 to it on the test stills; with this
-    # split +0.009 and -0.035, docs/results/gate.md). A buffer too short to keep a third of its
-    # frames for training after the blocks and gaps uses the tail for both (logged; val_fraction 0:
-    # always).
+    # chosen on the gate's own frames enters the gate with a head start (docs/results/gate.md). A
+    # buffer too short to keep a third of its frames for training after the blocks and gaps uses
+    # the tail for both (logged; val_fraction 0: always).
     val_fraction: float = 0.15
     holdout_gap: int = 8
     # the new set must beat the held-out mAP@0.5 of the fallback and of the unknown-scene set by more than:
@@ -40,9 +39,9 @@ class JobConfig:
     # A win must hold over the held-out frames, not only on their sum: the lower end of the paired
     # bootstrap interval (this level, ``gate_draws`` resamples of the held-out frames, seeded) of
     # new - rival must exceed gate_margin; a gap inside the interval is a tie and a tie keeps what
-    # the agent has (the same rule as every report's "tie"). None compares point values, the rule of
-    # every job before 2026-12-14: on the deploy-snow LOSO it landed a set that won the tail by
-    # +0.065 [-0.001, +0.13] over x-adapter and lost 0.065 on the test stills (docs/results/gate.md).
+    # the agent has (the same rule as every report's "tie"). None compares point values, the older
+    # rule, which landed sets that won the tail inside its noise and lost on the test stills
+    # (docs/results/gate.md).
     gate_level: float | None = 0.95
     gate_draws: int = 200
     gate_max_cls_drop: float = 0.02  # old-scene classifier top-1 may drop at most this much
@@ -63,25 +62,30 @@ class JobConfig:
 
     def __post_init__(self) -> None:  # a bad value fails here, not as a cryptic error deep in a job
         if self.module not in JOB_MODULES:
-            raise ValueError(f"job module must be one of {', '.join(JOB_MODULES)}, got {self.module!r}")
+            raise ConfigError(f"job module must be one of {', '.join(JOB_MODULES)}, got {self.module!r}")
         if self.labels not in LABEL_SOURCES:
-            raise ValueError(f"label source must be one of {', '.join(LABEL_SOURCES)}, got {self.labels!r}")
+            raise ConfigError(f"label source must be one of {', '.join(LABEL_SOURCES)}, got {self.labels!r}")
         if self.epochs is not None and self.epochs < 1:
-            raise ValueError(f"job epochs must be >= 1 (or None for the preset's), got {self.epochs}")
+            raise ConfigError(f"job epochs must be >= 1 (or None for the preset's), got {self.epochs}")
         if not 0.0 < self.holdout_fraction < 1.0:
-            raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
+            raise ConfigError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
         if not 0.0 <= self.val_fraction < 1.0 - self.holdout_fraction:
-            raise ValueError(f"val_fraction must be in [0, 1 - holdout_fraction), got {self.val_fraction}")
+            raise ConfigError(f"val_fraction must be in [0, 1 - holdout_fraction), got {self.val_fraction}")
         if self.holdout_gap < 0:
-            raise ValueError(f"holdout_gap must be >= 0 frames, got {self.holdout_gap}")
+            raise ConfigError(f"holdout_gap must be >= 0 frames, got {self.holdout_gap}")
         if not isinstance(self.init_from, str) or not self.init_from:
-            raise ValueError(f"init_from must be 'nearest', 'fallback' or a set name, got {self.init_from!r}")
+            raise ConfigError(f"init_from must be 'nearest', 'fallback' or a set name, got {self.init_from!r}")
         if self.gate_level is not None and not 0.0 < self.gate_level < 1.0:
-            raise ValueError(f"gate_level must be in (0, 1) or None (point values), got {self.gate_level}")
+            raise ConfigError(f"gate_level must be in (0, 1) or None (point values), got {self.gate_level}")
         if self.gate_draws < 1:
-            raise ValueError(f"gate_draws must be >= 1, got {self.gate_draws}")
+            raise ConfigError(f"gate_draws must be >= 1, got {self.gate_draws}")
         if not 0.0 <= self.pseudo_threshold <= 1.0:
-            raise ValueError(f"pseudo_threshold must be in [0, 1], got {self.pseudo_threshold}")
+            raise ConfigError(f"pseudo_threshold must be in [0, 1], got {self.pseudo_threshold}")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "JobConfig":
+        """A job's saved parameters; unknown keys are refused."""
+        return cls(**strict_kwargs(cls, d, "job config"))
 
 
 @dataclass
@@ -92,8 +96,8 @@ class AgentConfig:
     fallback: str = "agnostic"  # the set used while a frame is unknown or the classifier unsure
     # The set for frames the monitor calls unknown. "x-adapter" (the fusion block trained with the
     # RGB input zeroed, in every base stack) keeps an RGB branch that may never have seen the scene
-    # out of the detections: on the road it lifted unseen night by +0.045 and unseen fog by +0.118
-    # mAP@0.5 over the fused fallback (docs/results/unknown-set.md). None = the fallback.
+    # out of the detections; on the road it beat the fused fallback on unseen night and fog
+    # (docs/results/unknown-set.md). None = the fallback.
     unknown_set: str | None = "x-adapter"
     min_confidence: float = 0.8  # route to a scene's set only this confident (misrouting is costly)
     trigger_frames: int = 150  # buffered frames that enqueue an adaptation job
@@ -116,7 +120,16 @@ class AgentConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "AgentConfig":
-        d = dict(d)
-        job = JobConfig(**(d.pop("job", {}) or {}))
-        known = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in known}, job=job)
+        """A saved agent config; unknown keys are refused (strict, as every rgbx config)."""
+        d = strict_kwargs(cls, d, "agent config")
+        job = JobConfig.from_dict(d.pop("job", None) or {})
+        return cls(**d, job=job)
+
+    @classmethod
+    def saved_in(cls, store) -> "AgentConfig | None":
+        """The config an agent saved in its store (memory.store.Store), None when none was."""
+        saved = store.meta_get(META_KEY)
+        return cls.from_dict(saved) if saved else None
+
+    def save_in(self, store) -> None:
+        store.meta_set(META_KEY, self.to_dict())

@@ -201,8 +201,8 @@ def _copy_halved(src: Path, dst: Path) -> None:
 
 def evaluate_stack(models: Path, plan: LosoPlan, ds, splits=EVAL_SPLITS, progress=None) -> dict:
     """mAP@0.5 per mode and scene (with ``all``) on each split, as the manifest records it."""
-    from adapt.experiment import agent_config
-    from adapt.loso import BASE_MODES
+    from adapt.study.stages import agent_config
+    from adapt.study.loso import BASE_MODES
     from detector.checkpoint import load_models
     from detector.evaluate import evaluate
     from detector.model import LATE
@@ -255,7 +255,7 @@ def package(models: Path, name: str, ds, seconds: float | None, into: Path | Non
 def train(name: str, work: Path, device: str = "auto", log: Log | None = None, progress=None,
           into: Path | None = None) -> Path:
     """Train stack ``name`` from nothing in ``work`` (a rerun resumes it) and package it."""
-    from adapt.experiment import ensure_base, plan_world
+    from adapt.study.stages import ensure_base, plan_world
 
     log = log or (lambda line: None)
     plan, hidden = parse_name(name)

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import time
 from pathlib import Path
 
@@ -34,25 +33,13 @@ from detector.config import FusionConfig, ModelConfig, from_dict, to_dict
 from detector.errors import ModelError
 from detector.fusion import FusionSet
 from detector.model import RGBXDetector, resolve_device
+from detector.files import atomic_write  # noqa: F401 - re-exported for callers of this module
 
 FORMAT_VERSION = 1
 PARTS = ("rgb", "x", "head", "classifier")  # model attribute == file stem
 
 
 # ---- low-level helpers ------------------------------------------------------------------------
-def atomic_write(path: str | Path, write) -> Path:
-    """``write(tmp)`` then rename tmp onto ``path`` (folder made when missing): readers never see
-    a half-written file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
 
 
 def _write_json(path: Path, obj: dict) -> None:

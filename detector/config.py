@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from detector.errors import ModelError
+from detector.files import write_json
 
 CONFIG_VERSION = 1
 
@@ -64,8 +65,8 @@ class ModelConfig:
     fusion: FusionConfig
     class_names: list[str]
     fallback: str = "agnostic"  # the set used when the classifier is not confident
-    # Top-k candidates before NMS. effdet's default 5000 made NMS 6-9 ms/frame on one CPU thread
-    # at 128 px (more than the whole fused network); 1000 took 1.5 ms (torchvision RetinaNet's k).
+    # Top-k candidates before NMS: effdet's default 5000 made NMS cost more than the whole fused
+    # network on one CPU thread at 128 px; 1000 is torchvision RetinaNet's k.
     max_detection_points: int = 1000
     # The frame vector (classifier input, novelty features) appends the per-channel mean and std
     # of the first ``style_maps`` RGB backbone maps to the pooled last map: weather and light
@@ -116,8 +117,8 @@ PRESETS: dict[str, Preset] = {
         fusion_train=TrainConfig(lr=2e-3, max_epochs=10, patience=3),
     ),
     # CPU default: the setting measured on this machine (docs/design.md).
-    # Patience 6: with 4, the RGB detector stopped at validation mAP 0.259 after 14 epochs on a
-    # noisy 225-image validation split, and fusion measured on it measured little RGB.
+    # Patience 6: with 4 the RGB detector stopped early on the noisy 225-image validation split,
+    # and fusion measured on it measured little RGB.
     "demo": Preset("demo", BranchConfig(image_size=128), train=TrainConfig(patience=6),
                    fusion_train=TrainConfig(lr=1e-3, max_epochs=40, patience=8)),
     # The paper's code: EfficientDet v2 dt at 768 px (GPU).
@@ -189,9 +190,7 @@ def save_json(obj: Any, path: str | Path, kind: str) -> None:
     """Write a config as JSON with a kind and version tag, atomically (temp file + rename)."""
     path = Path(path)
     payload = {"kind": kind, "version": CONFIG_VERSION, "config": to_dict(obj) if dataclasses.is_dataclass(obj) else obj}
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=2, sort_keys=True))
-    tmp.replace(path)
+    write_json(path, payload, indent=2, sort_keys=True)
 
 
 def load_json(path: str | Path, kind: str, cls: type | None = None) -> Any:

@@ -7,8 +7,6 @@ in which maps reach which head), so evaluating five modes costs little more than
 """
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
 from typing import Sequence
 
@@ -21,6 +19,7 @@ from detector.errors import ModelError
 from detector.loop import Progress
 from detector.late import late_fusion
 from detector.model import LATE, Features, RGBXDetector
+from detector.files import write_json
 
 DEFAULT_MODES = ("rgb", "x", "late", "agnostic", "adaptive", "x-adapter")
 ALL = "all"
@@ -200,12 +199,7 @@ def _count(names) -> dict:
 
 def write_detections(path: str | Path, image_ids: Sequence[int], dets) -> Path:
     """Detections as a COCO results JSON list (image ids as in the dataset), written atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(results_list(image_ids, dets)))
-    tmp.replace(path)
-    return path
+    return write_json(path, results_list(image_ids, dets))
 
 
 def format_table(res: dict, key: str = "map50") -> str:

@@ -19,6 +19,7 @@ import torch.distributed as dist
 
 from detector.config import TrainConfig
 from detector.errors import ModelError
+from detector.files import atomic_write
 
 Progress = Callable[[int, int, str], None]
 CKPT_VERSION = 2  # 2: safetensors + JSON header (1 was a torch pickle)
@@ -96,9 +97,7 @@ def _save_atomic(obj: dict, path: Path) -> None:
 
     tensors: dict[str, torch.Tensor] = {}
     tree = _flatten(obj, tensors)
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(tmp), metadata={_META_KEY: json.dumps(tree)})
-    tmp.replace(path)
+    atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata={_META_KEY: json.dumps(tree)}))
 
 
 def _load_checkpoint(path: Path, label: str) -> dict:
@@ -115,6 +114,23 @@ def _load_checkpoint(path: Path, label: str) -> dict:
     if ck.get("version") != CKPT_VERSION or ck.get("label") != label:
         raise ModelError(f"{path}: not a {label!r} checkpoint of this rgbx")
     return ck
+
+
+def _train_epoch(batches: list, opt, sched, params: list, step_loss: Callable[[object], torch.Tensor], label: str,
+                 epoch: int) -> list[float]:
+    """One pass over ``batches``: the losses; a non-finite loss stops the run with the step named."""
+    losses = []
+    for k, batch in enumerate(batches):
+        opt.zero_grad(set_to_none=True)
+        loss = step_loss(batch)
+        if not torch.isfinite(loss):
+            raise ModelError(f"{label}: loss became {loss.item()} at epoch {epoch} step {k}")
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 10.0)
+        opt.step()
+        sched.step()
+        losses.append(float(loss.detach()))
+    return losses
 
 
 def fit(*, module: torch.nn.Module, params: Iterable[torch.nn.Parameter],
@@ -160,19 +176,8 @@ def fit(*, module: torch.nn.Module, params: Iterable[torch.nn.Parameter],
     stopped = "max_epochs"
     for epoch in range(start, cfg.max_epochs):
         module.train()
-        losses = []
-        batches = epoch_batches(epoch)[:steps_per_epoch]
         te = time.perf_counter()
-        for k, batch in enumerate(batches):
-            opt.zero_grad(set_to_none=True)
-            loss = step_loss(batch)
-            if not torch.isfinite(loss):
-                raise ModelError(f"{label}: loss became {loss.item()} at epoch {epoch} step {k}")
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, 10.0)
-            opt.step()
-            sched.step()
-            losses.append(float(loss.detach()))
+        losses = _train_epoch(epoch_batches(epoch)[:steps_per_epoch], opt, sched, params, step_loss, label, epoch)
         epoch_s = time.perf_counter() - te
         value = torch.tensor([score() if rank == 0 else 0.0], dtype=torch.float64)
         if world > 1:

@@ -10,7 +10,6 @@ formats itself; ``rgbx train base`` opens ``--data`` with the readers.
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -33,20 +32,18 @@ from detector.model import HEAD_SOURCES, RGBXDetector, resolve_device
 from detector.train_classifier import train_classifier
 from detector.train_detector import train_detector
 from detector.train_fusion import holdout_split, scene_split, train_fusion_set
+from detector.files import atomic_write, write_json
 
 Stage = Callable[[str, str], None]  # (stage name, "start" | "done" | "cached")
 
 
 def _json_write(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str))
-    tmp.replace(path)
+    write_json(path, obj, indent=2, sort_keys=True, default=str)
 
 
 def _save_part(module: torch.nn.Module, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    save_file({k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}, str(tmp))
-    tmp.replace(path)
+    state = {k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}
+    atomic_write(path, lambda tmp: save_file(state, str(tmp)))
 
 
 def _load_part(module: torch.nn.Module, path: Path) -> None:
@@ -78,6 +75,127 @@ def split_indices(dataset, scenes: set[str], seed: int, val_fraction: float = 0.
     return train, val
 
 
+def _cached_stage(summary: dict, note: Stage, key: str, label: str, done: Path, weights: Path,
+                  load: Callable[[], None], train: Callable[[], dict]) -> None:
+    """Load stage ``key`` when its files are complete, else train it (``train`` saves its
+    weights) and write its metrics last, so a crash mid-stage retrains only that stage."""
+    if done.is_file() and weights.is_file():
+        load()
+        summary["stages"][key] = json.loads(done.read_text())
+        note(label, "cached")
+        return
+    note(label, "start")
+    metrics = train()
+    _json_write(done, metrics)
+    summary["stages"][key] = metrics
+    note(label, "done")
+
+
+def _scenes_of(data, exclude_scene: str | None) -> list[str]:
+    """The scenes the stack trains on, checked before anything is written."""
+    all_scenes = list(data.scenes)
+    if not all_scenes:
+        raise ModelError("dataset has no scene labels: the scene classifier and per-scene sets need them")
+    if exclude_scene is not None and exclude_scene not in all_scenes:
+        raise ModelError(f"--exclude-scene {exclude_scene!r} is not a scene of the dataset ({', '.join(all_scenes)})")
+    scenes = [s for s in all_scenes if s != exclude_scene]
+    if not scenes:
+        raise ModelError("no scene left to train on after --exclude-scene")
+    return scenes
+
+
+def _check_settings(out: Path, settings_path: Path, settings: dict) -> None:
+    """A rerun must be the same run: other settings, or a finished model directory, are refused."""
+    if settings_path.is_file():
+        old = json.loads(settings_path.read_text())
+        if old != settings:
+            diff = sorted(k for k in settings if old.get(k) != settings[k])
+            raise ModelError(f"{out}: holds a base run with other settings ({', '.join(diff)}); use another --out")
+    elif (out / "model.json").exists():
+        raise ModelError(f"{out}: already holds a model directory; use another --out")
+
+
+def _train_detectors(model, prepared: dict, stages: Path, det_cfg, dev, prog, cached) -> None:
+    """Stages 1 and 2: the single-modal detectors on the decoded images."""
+    for modality in ("rgb", "x"):
+        weights, branch = stages / f"{modality}.safetensors", getattr(model, modality)
+
+        def fit_detector(modality=modality, branch=branch, weights=weights) -> dict:
+            metrics = train_detector(model, modality, prepared["train"], prepared["val"], det_cfg, out_dir=stages,
+                                     device=str(dev), progress=prog)
+            _save_part(branch, weights)
+            return metrics
+
+        cached(modality, f"{modality} detector", stages / f"{modality}.json", weights,
+               lambda branch=branch, weights=weights: _load_part(branch, weights), fit_detector)
+
+
+def _feature_caches(model, prepared: dict, stages: Path, note: Stage, prog) -> dict:
+    """The frozen features of both splits (derived from the final branches), cached on disk."""
+    caches = {}
+    for split, ps in prepared.items():
+        path = stages / f"cache_{split}"
+        if (path / "cache.json").is_file():
+            caches[split] = FeatureCache.load(path, mmap=False)
+        if split in caches and caches[split].data["pooled"].shape[1] != model.pooled_dim:
+            note(f"cache {split}", "stale (other frame vector), rebuilding")
+            del caches[split]
+        if split not in caches:
+            note(f"cache {split}", "start")
+            caches[split] = FeatureCache.build(model, ps, progress=prog)
+            caches[split].save(path)
+    return caches
+
+
+def _train_sets(model, caches: dict, scenes: list[str], stages: Path, set_cfg, seed: int, prog, cached) -> None:
+    """Stages 3..: agnostic, the x-adapter control and one set per scene (from agnostic)."""
+    plan = [(AGNOSTIC, None, None), (X_ADAPTER, None, None)] + [(s, s, AGNOSTIC) for s in scenes]
+    for name, scene, init in plan:
+        weights = stages / "sets" / f"{name}.safetensors"
+        head_file = stages / "sets" / f"{name}.head.safetensors"  # a trained head moves with its set
+
+        def load_set(name=name, weights=weights, head_file=head_file) -> None:
+            add_set_file(model, weights, name=name, replace=name in model.sets)
+            if head_file.is_file():
+                _load_part(model.head, head_file)
+
+        def fit_set(name=name, scene=scene, init=init, weights=weights, head_file=head_file) -> dict:
+            tr = caches["train"] if scene is None else scene_split(caches["train"], scene)
+            va_idx = caches["val"].indices({scene}) if scene is not None else list(range(len(caches["val"])))
+            if va_idx:
+                va = caches["val"].subset(va_idx)
+            else:  # a scene absent from validation: hold part of its training items out
+                a, b = holdout_split(len(tr), 0.2, seed)
+                tr, va = tr.subset(a), tr.subset(b)
+            (stages / "sets").mkdir(exist_ok=True)
+            metrics = train_fusion_set(model, name, tr, va, init_from=init, cfg=set_cfg, progress=prog,
+                                       checkpoint=stages / "sets" / f"{name}.ckpt")
+            model.bank.meta[name] = {"scene": scene, "version": 1, "parent": init,
+                                     "metrics": {"val_map50": metrics["best_map50"]}}
+            save_set(model, name, weights)
+            if metrics.get("trained_head"):
+                _save_part(model.head, head_file)
+            return metrics
+
+        cached(f"set:{name}", f"set {name}", stages / "sets" / f"{name}.done.json", weights, load_set, fit_set)
+
+
+def _train_classifier_stage(model, caches: dict, stages: Path, cls_cfg, prog, note: Stage, cached) -> None:
+    """The scene classifier on the cached pooled RGB features (retrained when their width changed)."""
+    weights, done = stages / "classifier.safetensors", stages / "classifier.json"
+    if done.is_file() and weights.is_file() and _width(weights, "linear.weight") != model.pooled_dim:
+        note("classifier", "stale (other frame vector), retraining")
+        done.unlink()
+
+    def fit_classifier() -> dict:
+        metrics = train_classifier(model, caches["train"].pooled(), caches["train"].scenes, cls_cfg,
+                                   val_pooled=caches["val"].pooled(), val_labels=caches["val"].scenes, progress=prog)
+        _save_part(model.classifier, weights)
+        return metrics
+
+    cached("classifier", "classifier", done, weights, lambda: _load_part(model.classifier, weights), fit_classifier)
+
+
 def train_base(data, out: str | Path, preset: str = "tiny", exclude_scene: str | None = None,
                fusion: str = "cbam", head: str = "x", device: str = "auto",
                progress: Progress | None = None, stage: Stage | None = None,
@@ -95,14 +213,7 @@ def train_base(data, out: str | Path, preset: str = "tiny", exclude_scene: str |
         raise ModelError(f"unknown fusion block {fusion!r}; known: {', '.join(BLOCKS)}")
     if head not in HEAD_SOURCES:
         raise ModelError(f"unknown head choice {head!r}; known: {', '.join(HEAD_SOURCES)}")
-    all_scenes = list(data.scenes)
-    if not all_scenes:
-        raise ModelError("dataset has no scene labels: the scene classifier and per-scene sets need them")
-    if exclude_scene is not None and exclude_scene not in all_scenes:
-        raise ModelError(f"--exclude-scene {exclude_scene!r} is not a scene of the dataset ({', '.join(all_scenes)})")
-    scenes = [s for s in all_scenes if s != exclude_scene]
-    if not scenes:
-        raise ModelError("no scene left to train on after --exclude-scene")
+    scenes = _scenes_of(data, exclude_scene)
     dev = resolve_device(device)
     train_idx, val_idx = split_indices(data, set(scenes), seed)
     caps = {} if max_epochs is None else {"max_epochs": max_epochs}
@@ -116,16 +227,9 @@ def train_base(data, out: str | Path, preset: str = "tiny", exclude_scene: str |
     out = Path(out)
     stages = out / "stages"
     settings_path = stages / "settings.json"
-    if settings_path.is_file():
-        old = json.loads(settings_path.read_text())
-        if old != settings:
-            diff = sorted(k for k in settings if old.get(k) != settings[k])
-            raise ModelError(f"{out}: holds a base run with other settings ({', '.join(diff)}); use another --out")
-    elif (out / "model.json").exists():
-        raise ModelError(f"{out}: already holds a model directory; use another --out")
+    _check_settings(out, settings_path, settings)
     # decoding every image first also validates them: a corrupt pair fails before any write
-    train_ps = prepare(data, train_idx, p.branch.image_size)
-    val_ps = prepare(data, val_idx, p.branch.image_size)
+    prepared = {"train": prepare(data, train_idx, p.branch.image_size), "val": prepare(data, val_idx, p.branch.image_size)}
     stages.mkdir(parents=True, exist_ok=True)
     _json_write(settings_path, settings)
 
@@ -140,89 +244,23 @@ def train_base(data, out: str | Path, preset: str = "tiny", exclude_scene: str |
     summary: dict = {"settings": settings, "stages": {}}
     prog = progress
 
+    def cached(*args) -> None:
+        _cached_stage(summary, note, *args)
+
     # ---- 1, 2: single-modal detectors
-    for modality in ("rgb", "x"):
-        weights, done = stages / f"{modality}.safetensors", stages / f"{modality}.json"
-        branch = getattr(model, modality)
-        if done.is_file() and weights.is_file():
-            _load_part(branch, weights)
-            summary["stages"][modality] = json.loads(done.read_text())
-            note(f"{modality} detector", "cached")
-            continue
-        note(f"{modality} detector", "start")
-        metrics = train_detector(model, modality, train_ps, val_ps, det_cfg, out_dir=stages, device=str(dev),
-                                 progress=prog)
-        _save_part(branch, weights)
-        _json_write(done, metrics)
-        summary["stages"][modality] = metrics
-        note(f"{modality} detector", "done")
+    _train_detectors(model, prepared, stages, det_cfg, dev, prog, cached)
     model.sync_head()
     model.to(dev)
 
     # ---- caches of frozen features (derived from the final branches)
-    caches = {}
-    for split, ps in (("train", train_ps), ("val", val_ps)):
-        path = stages / f"cache_{split}"
-        if (path / "cache.json").is_file():
-            caches[split] = FeatureCache.load(path, mmap=False)
-        if split in caches and caches[split].data["pooled"].shape[1] != model.pooled_dim:
-            note(f"cache {split}", "stale (other frame vector), rebuilding")
-            del caches[split]
-        if split not in caches:
-            note(f"cache {split}", "start")
-            caches[split] = FeatureCache.build(model, ps, progress=prog)
-            caches[split].save(path)
-    del train_ps, val_ps
+    caches = _feature_caches(model, prepared, stages, note, prog)
+    prepared.clear()  # the decoded images: the sets and the classifier train on the caches
 
     # ---- 3..: fusion sets: agnostic, x-adapter control, one per scene (init from agnostic)
-    plan = [(AGNOSTIC, None, None), (X_ADAPTER, None, None)] + [(s, s, AGNOSTIC) for s in scenes]
-    for name, scene, init in plan:
-        weights, done = stages / "sets" / f"{name}.safetensors", stages / "sets" / f"{name}.done.json"
-        head_file = stages / "sets" / f"{name}.head.safetensors"  # a trained head moves with its set
-        if done.is_file() and weights.is_file():
-            add_set_file(model, weights, name=name, replace=name in model.sets)
-            if head_file.is_file():
-                _load_part(model.head, head_file)
-            summary["stages"][f"set:{name}"] = json.loads(done.read_text())
-            note(f"set {name}", "cached")
-            continue
-        note(f"set {name}", "start")
-        tr = caches["train"] if scene is None else scene_split(caches["train"], scene)
-        va_idx = caches["val"].indices({scene}) if scene is not None else list(range(len(caches["val"])))
-        if va_idx:
-            va = caches["val"].subset(va_idx)
-        else:  # a scene absent from validation: hold part of its training items out
-            a, b = holdout_split(len(tr), 0.2, seed)
-            tr, va = tr.subset(a), tr.subset(b)
-        (stages / "sets").mkdir(exist_ok=True)
-        metrics = train_fusion_set(model, name, tr, va, init_from=init, cfg=set_cfg, progress=prog,
-                                   checkpoint=stages / "sets" / f"{name}.ckpt")
-        model.bank.meta[name] = {"scene": scene, "version": 1, "parent": init,
-                                 "metrics": {"val_map50": metrics["best_map50"]}}
-        save_set(model, name, weights)
-        if metrics.get("trained_head"):
-            _save_part(model.head, head_file)
-        _json_write(done, metrics)
-        summary["stages"][f"set:{name}"] = metrics
-        note(f"set {name}", "done")
+    _train_sets(model, caches, scenes, stages, set_cfg, seed, prog, cached)
 
     # ---- classifier on cached pooled RGB features
-    weights, done = stages / "classifier.safetensors", stages / "classifier.json"
-    if done.is_file() and weights.is_file() and _width(weights, "linear.weight") != model.pooled_dim:
-        note("classifier", "stale (other frame vector), retraining")
-        done.unlink()
-    if done.is_file() and weights.is_file():
-        _load_part(model.classifier, weights)
-        summary["stages"]["classifier"] = json.loads(done.read_text())
-        note("classifier", "cached")
-    else:
-        note("classifier", "start")
-        metrics = train_classifier(model, caches["train"].pooled(), caches["train"].scenes, cls_cfg,
-                                   val_pooled=caches["val"].pooled(), val_labels=caches["val"].scenes, progress=prog)
-        _save_part(model.classifier, weights)
-        _json_write(done, metrics)
-        summary["stages"]["classifier"] = metrics
-        note("classifier", "done")
+    _train_classifier_stage(model, caches, stages, cls_cfg, prog, note, cached)
 
     model.set_trainable("none")
     save_models(model.cpu(), out)

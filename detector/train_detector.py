@@ -117,19 +117,61 @@ def train_detector(model: RGBXDetector, modality: str, train: PreparedSet, val: 
                                "world_size": world, "device": str(dev)}
 
 
-class _FrozenStats(torch.nn.Module):
+def bn_layers(module: torch.nn.Module) -> list[torch.nn.modules.batchnorm._BatchNorm]:
+    """Every BatchNorm layer of ``module``, in module order."""
+    return [m for m in module.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+
+
+class FrozenStats(torch.nn.Module):
     """A branch that trains with its BatchNorm layers in eval mode (running statistics frozen)."""
 
     def __init__(self, branch: torch.nn.Module):
         super().__init__()
         self.branch = branch
 
-    def train(self, mode: bool = True) -> "_FrozenStats":
+    def train(self, mode: bool = True) -> "FrozenStats":
         super().train(mode)
-        for m in self.branch.modules():
-            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
-                m.eval()
+        for m in bn_layers(self.branch):
+            m.eval()
         return self
+
+
+def fit_branch_params(model: RGBXDetector, branch: str, params: list[torch.nn.Parameter], train: PreparedSet,
+                      val: PreparedSet, cfg: TrainConfig, module: torch.nn.Module | None = None, l2: float = 0.0,
+                      progress: Progress | None = None, label: str | None = None):
+    """Train ``params`` of ``model`` (everything else frozen) with ``branch``'s own detector loss on
+    ``train``, early stopping on ``branch``'s validation mAP@0.5; ``l2`` pulls them toward their
+    start. ``module`` is what the fit loop trains and restores (default: the branch). Returns
+    the fit result; afterwards nothing in ``model`` requires grad."""
+    for p in model.parameters():
+        p.requires_grad_(False)
+    for p in params:
+        p.requires_grad_(True)
+    bench = DetBenchTrain(getattr(model, branch))
+    start = [(p, p.detach().clone()) for p in params] if l2 else []
+
+    def batches(epoch: int):
+        return [(epoch, k, idx) for k, idx in enumerate(epoch_order(len(train), cfg.batch_size, cfg.seed, epoch))]
+
+    def step_loss(item):
+        epoch, k, idx = item
+        b = make_batch(train, idx, rng=np.random.default_rng([cfg.seed, epoch, k])).to(model.device)
+        loss = bench(branch_input(model, branch, b), b.target)["loss"]
+        if start:
+            loss = loss + l2 * sum(((p - p0) ** 2).sum() for p, p0 in start)
+        return loss
+
+    def score() -> float:
+        v = score_prepared(val, branch_detections(model, val, branch)).stats()["map50"]
+        return 0.0 if v is None else v
+
+    try:
+        return fit(module=module if module is not None else getattr(model, branch), params=params,
+                   step_loss=step_loss, epoch_batches=batches, score=score, cfg=cfg, progress=progress,
+                   label=label or f"{branch} parameters")
+    finally:
+        for p in params:
+            p.requires_grad_(False)
 
 
 def train_x_norm(model: RGBXDetector, train: PreparedSet, val: PreparedSet, cfg: TrainConfig,
@@ -144,27 +186,10 @@ def train_x_norm(model: RGBXDetector, train: PreparedSet, val: PreparedSet, cfg:
         raise ModelError("X normalisation: empty train or validation set")
     work = copy.deepcopy(model)
     work.set_trainable("none")
-    params = [p for m in work.x.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)
-              for p in (m.weight, m.bias)]
-    for p in params:
-        p.requires_grad_(True)
+    params = [p for m in bn_layers(work.x) for p in (m.weight, m.bias)]
     torch.manual_seed(cfg.seed)
-    bench = DetBenchTrain(work.x)
-
-    def batches(epoch: int):
-        return [(epoch, k, idx) for k, idx in enumerate(epoch_order(len(train), cfg.batch_size, cfg.seed, epoch))]
-
-    def step_loss(item):
-        epoch, k, idx = item
-        b = make_batch(train, idx, rng=np.random.default_rng([cfg.seed, epoch, k])).to(work.device)
-        return bench(branch_input(work, "x", b), b.target)["loss"]
-
-    def score() -> float:
-        v = score_prepared(val, branch_detections(work, val, "x")).stats()["map50"]
-        return 0.0 if v is None else v
-
-    result = fit(module=_FrozenStats(work.x), params=params, step_loss=step_loss, epoch_batches=batches,
-                 score=score, cfg=cfg, progress=progress, label="x normalisation")
+    result = fit_branch_params(work, "x", params, train, val, cfg, module=FrozenStats(work.x), progress=progress,
+                               label="x normalisation")
     work.eval()
     return work.x_norm_pairs(), result.as_dict() | {"parameters": sum(p.numel() for p in params),
                                                     "train_images": len(train), "val_images": len(val)}

@@ -89,8 +89,13 @@ class StoreConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "StoreConfig":
-        known = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in known})
+        """The store's saved config; unknown keys are refused (a store of another version)."""
+        if not isinstance(d, dict):
+            raise StoreError("store config: not an object")
+        unknown = sorted(set(d) - {f.name for f in fields(cls)})
+        if unknown:
+            raise StoreError(f"store config: unknown keys {unknown} (written by another version of rgbx?)")
+        return cls(**d)
 
 
 def _busy(e: Exception) -> bool:

@@ -1,5 +1,5 @@
 """Leave-one-scene-out experiment definitions: which scenes, which is hidden, how much data, which
-seeds. Data only; ``adapt.loso`` runs them.
+seeds. Data only; ``adapt.study.loso`` runs them.
 
 Stills (train/val/test) and the drive are rendered from different seeds, so the frames the agent
 adapts on are never the frames it is tested on.
@@ -46,7 +46,7 @@ class LosoPlan:
     job_init_from: str = "nearest"  # where the new set starts (adapt.config.JobConfig.init_from)
     job: dict = field(default_factory=dict)  # overrides of the job's other fields (adapt.config.JobConfig)
     unknown_set: str | None = "x-adapter"  # the set for frames the monitor calls unknown (AgentConfig.unknown_set)
-    # novelty score of the agent's monitor (adapt.novelty.SCORES); the ranking of scores flips with
+    # novelty score of the agent's monitor (adapt.novelty.monitor.SCORES); the ranking of scores flips with
     # the backbone's quality, so a plan names the one its evidence supports
     novelty_score: str = "mahalanobis"
     hysteresis: dict = field(default_factory=dict)  # overrides of the monitor's k/n/m and smoothing
@@ -85,31 +85,28 @@ class LosoPlan:
 
 
 PLANS: dict[str, LosoPlan] = {
-    # Inside the test suite (tests/test_loso.py): small, seeded, a few minutes on 2 cores. Detector
-    # epochs capped at 8 (about 5 s each on one idle core at 288 training stills); the trigger
-    # fires inside the 120-frame hidden segment. A quarter of the stills validate: the job's gate
-    # allows a 2-point old-scene classifier drop, which 45 validation frames (one flip = 2.2
-    # points) cannot resolve; 90 can. Its detectors are weak (validation mAP@0.5 below
-    # 0.1), and with a weak RGB backbone the feature score beats max-softmax;
-    # its frame scores are noisy, so leaving the unknown state takes 12 known frames in a row.
-    # Its jobs keep the job rules before 2026-12-14 (point values, early stopping on the gate's
-    # tail): on 20 held-out frames at mAP@0.5 below 0.1 the interval gate rejects night's job (new -
-    # x-adapter +0.006, interval -0.033 .. +0.093; day's passes; docs/results/gate/regate.py), and
-    # the tests of what a landed set does would test nothing. tests/test_job.py tests those rules.
+    # Inside the test suite (tests/test_loso.py): small, seeded, a few minutes on 2 cores; a
+    # plumbing test, its detectors are too weak for any mAP claim. Detector epochs capped at 8; the
+    # trigger fires inside the 120-frame hidden segment. A quarter of the stills validate: the
+    # gate's 2-point old-scene classifier limit needs 90 validation frames to resolve (one flip of
+    # 45 is 2.2 points). With a weak RGB backbone the feature score beats max-softmax; its frame
+    # scores are noisy, so leaving the unknown state takes 12 known frames in a row. Its jobs keep
+    # the older job rules (point values, early stopping on the gate's tail): at this size the
+    # interval gate rejects night's job inside its noise (docs/results/gate/regate.py), and the
+    # tests of what a landed set does would test nothing. tests/test_job.py tests those rules.
     "tiny": LosoPlan("tiny", "tiny", scenes=("day", "night", "fog", "snow"), per_scene=120, known_frames=30,
                      splits={"train": 0.6, "val": 0.25, "test": 0.15},
                      hidden_frames=120, protocol="paper", max_epochs=8, trigger_frames=80, min_frames=40,
                      novelty_score="mahalanobis", hysteresis={"k": 6, "n": 10, "m": 12},
                      job={"gate_level": None, "val_fraction": 0.0, "holdout_gap": 0}),
     # The committed full run (docs/results/loso.md).
-    # Novelty score from evidence on its own models (`rgbx monitor eval`, README): Mahalanobis on
+    # Novelty score from evidence on its own models (`rgbx monitor eval`, docs/results/README.md): Mahalanobis on
     # the frame vector's style statistics separates every held-out scene on validation stills
     # (docs/results/novelty-style.md) where max-softmax does not.
     # Drive at 2.5 fps (4 m of road per frame) and start the new set from the fallback: chosen on
-    # the night VALIDATION stills among six variants of the night-hidden demo (fps 10 / 2.5, start
-    # nearest / fallback, 220 / 400 hidden frames): only this one gained with its paired interval
-    # above 0 (+0.016 [+0.001, +0.025]); from the nearest set at 10 fps the new set lost -0.016.
-    # One drive's consecutive frames are too alike to train on; docs/results/demo-variants.md.
+    # the night VALIDATION stills among six variants of the night-hidden demo (fps, start set,
+    # hidden frames), the only one whose gain's interval was above 0. One drive's consecutive
+    # frames are too alike to train on; docs/results/demo-variants.md.
     # Its jobs train the X normalisation and a set on it (JobConfig.module "xnorm"): on the night
     # learning curve that module beat the fallback beyond its interval from one drive's 150
     # frames, where a set alone did not (docs/results/exposure.md).

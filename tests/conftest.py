@@ -67,8 +67,8 @@ def agent_world(tmp_path_factory) -> AgentWorld:
     """Untrained tiny detector (quality does not matter for agent plumbing tests) + a
     Mahalanobis monitor: with a random backbone it separates fog from day/night frames (fog
     drive frames score about 3x the calibrated threshold), where max-softmax does not."""
-    from adapt.basefit import fit_base_monitor
-    from adapt.novelty import MonitorConfig
+    from adapt.novelty.base_fit import fit_base_monitor
+    from adapt.novelty.monitor import MonitorConfig
     from detector.checkpoint import save_models
     from detector.model import RGBXDetector
     from scenarios.paired import PairedDataset
@@ -120,8 +120,8 @@ class DrivenAgent:
 @pytest.fixture(scope="session")
 def queued_agent(agent_world, drive_frames, tmp_path_factory) -> DrivenAgent:
     """The drive streamed through an Agent in worker mode: its jobs are queued, never run."""
-    from adapt.agent import Agent
-    from adapt.sources import Source
+    from adapt.agent.runtime import Agent
+    from adapt.agent.sources import Source
 
     d = tmp_path_factory.mktemp("queued") / "agent"
     ag = Agent(agent_world.models, d, agent_config(), adapt="worker", device="cpu")

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import adapt.job
-from adapt.agent import JOB_KIND, Agent
-from adapt.bankfiles import SET_KIND
+import adapt.job.run
+from adapt.agent.runtime import JOB_KIND, Agent
+from adapt.bank_files import SET_KIND
 from conftest import DRIVE_SEGMENTS, SIZE, agent_config
 from memory.store import Store
 from scenarios.world import render_sample
@@ -99,14 +99,12 @@ def test_labels_none_closes_the_candidate_awaiting_labels(agent_world, drive_fra
         ag.close()
 
 
-def test_inline_crash_leaves_the_running_model_and_bank_alone(agent_world, agent_copy, drive_frames, monkeypatch):
+def test_inline_crash_leaves_the_running_model_and_bank_alone(agent_world, agent_copy, drive_frames):
     def boom(step):
         if step == "register":
             raise RuntimeError("injected before register")
 
-    monkeypatch.setattr(adapt.job, "BEFORE_STEP", boom)
-    ag = Agent(agent_world.models, agent_copy, None, adapt="inline", device="cpu")
-    try:
+    with Agent(agent_world.models, agent_copy, None, adapt="inline", device="cpu", before_step=boom) as ag:
         (job,) = ag.store.jobs()
         ag.run_job_inline(job.id)
         job = ag.store.job(job.id)
@@ -116,8 +114,8 @@ def test_inline_crash_leaves_the_running_model_and_bank_alone(agent_world, agent
         assert list(ag.model.scenes) == ["day", "night"]  # the job grew a copy, not the driving model
         r = ag.step(drive_frames[0])  # and the agent drives on
         assert r.set_name in ag.model.sets
-    finally:
-        ag.close()
+    with pytest.raises(Exception, match="closed"):  # closed on leaving the block
+        ag.store.jobs()
 
 
 # Another process registers a bank entry the way a job's last step does: the files are copied
@@ -160,8 +158,8 @@ def _entry_files(agent_world, ag, out: Path, scene: str = "fog") -> Path:
     import copy
     import shutil
 
-    from adapt.bankfiles import save_classifier
-    from adapt.novelty import NoveltyMonitor
+    from adapt.bank_files import save_classifier
+    from adapt.novelty.monitor import NoveltyMonitor
 
     out.mkdir()
     for ext in ("safetensors", "json"):  # a set file and its sidecar
@@ -211,7 +209,7 @@ def test_inline_job_adapts_and_reloads(agent_world, drive_frames, tmp_path):
         job = ag.store.job(jid)
         assert job.status == "done", job.error
         assert job.metrics["bank_entry"] == "new-1@1" and job.metrics["gate"]["accepted"]
-        assert set(job.metrics["seconds"]) == set(adapt.job.STEPS)
+        assert set(job.metrics["seconds"]) == set(adapt.job.run.STEPS)
         assert "new-1" in ag.model.sets and "new-1" in ag.model.scenes
         probs = np.asarray(list(ag.store.frame(r.frame_id).probs.values()))
         assert len(probs) == 3 and abs(probs.sum() - 1) < 5e-3  # stored rounded
@@ -226,7 +224,7 @@ def test_bad_adapt_mode(agent_world, tmp_path):
 
 
 def test_a_buffer_of_two_new_conditions_is_split_into_two_jobs(agent_world, tmp_path):
-    from adapt.sources import spec_source
+    from adapt.agent.sources import spec_source
     from scenarios.drive import drive_from_segments
 
     cfg = agent_config()
@@ -252,7 +250,7 @@ def test_a_buffer_of_two_new_conditions_is_split_into_two_jobs(agent_world, tmp_
 
 @pytest.mark.parametrize("fog_frames, status", [(25, "queued"), (8, "discarded")])
 def test_a_stream_that_ends_while_unknown_judges_its_candidate(agent_world, drive_frames, tmp_path, fog_frames, status):
-    from adapt.sources import Source
+    from adapt.agent.sources import Source
 
     frames = drive_frames[25:30 + fog_frames]  # 5 day frames, then fog to the end of the stream
     ag = Agent(agent_world.models, tmp_path / "agent", agent_config(), adapt="worker", device="cpu")
@@ -322,7 +320,7 @@ def test_the_fallback_set_routes_unknown_and_unsure_frames(agent_world, drive_fr
 
 
 def test_a_renamed_set_is_still_routed_to(agent_world, agent_copy, drive_frames):
-    from adapt.worker import work
+    from adapt.agent.worker import work
 
     assert work(agent_copy, once=True, device="cpu") == [{"id": 1, "status": "done"}]
     with Store.open(agent_copy, create=False) as st:
@@ -362,7 +360,7 @@ def test_unknown_frames_take_the_unknown_set_and_unsure_known_frames_the_fallbac
 def _adapted_in_fog_then_flagged(ag: Agent, drive_frames, monkeypatch):
     """Drive ``ag`` into the fog until its first inline job made new-1; returns the rest of the fog
     as an iterator, every frame of it forced unknown from now on."""
-    from adapt.novelty import NoveltyMonitor
+    from adapt.novelty.monitor import NoveltyMonitor
 
     fog = iter(drive_frames[25:FOG[-1] + 1])
     for s in fog:
@@ -400,7 +398,7 @@ def test_a_reopened_stretch_too_short_to_refine_goes_back_to_backing_its_scene(a
     """A refinement needs min_frames new frames: when the stream ends sooner, new-1 stays as it
     is and its candidate backs it again, the reopening marks dropped and the new frames kept for
     the next refinement (the same way back as a done or rejected refinement)."""
-    from adapt.job import REOPEN_KEYS
+    from adapt.job.run import REOPEN_KEYS
 
     cfg = agent_config()
     cfg.trigger_frames, cfg.min_frames = 12, 8

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from adapt.agent import Agent
+from adapt.agent.runtime import Agent
 from adapt.cli import main
 from conftest import DRIVE_SEGMENTS, SIZE, agent_config
 from memory.store import Store

@@ -1,7 +1,7 @@
 """Progress off a terminal: plain lines a log file can be read by (one per epoch, one per tenth)."""
 from __future__ import annotations
 
-from adapt.cli_common import _Lines, progress_bar
+from adapt.cli._common import _Lines, progress_bar
 
 
 def test_progress_in_a_log_is_a_line_per_epoch_and_per_tenth(capsys):

@@ -1,7 +1,7 @@
 """mAP of logged drive detections: the scorer sees what the agent detected, per group."""
 import numpy as np
 
-from adapt.drive_eval import drive_map50
+from adapt.study.drive_eval import drive_map50
 from memory.frames import Frame
 
 BOXES = [[10, 10, 40, 40], [50, 50, 90, 80]]

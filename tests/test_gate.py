@@ -1,9 +1,9 @@
-"""The gate's rules, table-driven on made-up scores (no job, no model): adapt.gate.decide."""
+"""The gate's rules, table-driven on made-up scores (no job, no model): adapt.job.gate.decide."""
 from __future__ import annotations
 
 import pytest
 
-from adapt.gate import GateRules, GateScores, decide
+from adapt.job.gate import GateRules, GateScores, decide
 
 
 def scored(value: float, spread: float = 0.0, n: int = 50) -> tuple[float, list]:

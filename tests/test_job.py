@@ -8,11 +8,11 @@ from pathlib import Path
 
 import pytest
 
-import adapt.job
-from adapt.agent import JOB_KIND
+import adapt.job.run
+from adapt.agent.runtime import JOB_KIND
 from adapt.config import JobConfig
-from adapt.job import STEPS
-from adapt.worker import work
+from adapt.job.run import STEPS
+from adapt.agent.worker import work
 from memory.store import Store
 
 # what each step leaves in the job's folder (register leaves the bank entry instead)
@@ -35,7 +35,7 @@ def fixed_scores(monkeypatch, held: dict, spread: dict | None = None) -> None:
     def score(model, name, cache, draws=0, seed=0):
         d = (spread or {}).get(name, 0.0)
         return held[name], [held[name] + (d if k % 2 else -d) for k in range(draws)]
-    monkeypatch.setattr(adapt.job, "score_set_on_cache", score)
+    monkeypatch.setattr(adapt.job.run, "score_set_on_cache", score)
 
 
 def crash_at(step: str):
@@ -49,15 +49,14 @@ def bank_files(st: Store) -> list[Path]:
     return sorted(p for p in st.bank_dir.rglob("*") if p.is_file()) if st.bank_dir.exists() else []
 
 
-def test_crash_in_each_step_leaves_the_bank_and_resumes(agent_copy, monkeypatch):
+def test_crash_in_each_step_leaves_the_bank_and_resumes(agent_copy):
     """One job crashed before every step in turn, retried after each crash: the bank never
     changes until the last run, and every artefact written once is reused (same mtime)."""
     jid = 1
     folder = agent_copy / "jobs" / str(jid)
     mtimes: dict[str, int] = {}
     for k, step in enumerate(STEPS):
-        monkeypatch.setattr(adapt.job, "BEFORE_STEP", crash_at(step))
-        assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "failed"}]
+        assert work(agent_copy, once=True, device="cpu", before_step=crash_at(step)) == [{"id": jid, "status": "failed"}]
         with Store.open(agent_copy, create=False) as st:
             job = st.job(jid)
             assert job.status == "failed" and f"injected before {step}" in job.error
@@ -71,7 +70,6 @@ def test_crash_in_each_step_leaves_the_bank_and_resumes(agent_copy, monkeypatch)
                 assert mtimes.setdefault(done, m) == m, f"{done} redone after a crash at {step}"
         for todo in STEPS[k:]:
             assert todo not in ARTEFACTS or not (folder / ARTEFACTS[todo]).exists()
-    monkeypatch.setattr(adapt.job, "BEFORE_STEP", None)
     assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "done"}]
     with Store.open(agent_copy, create=False) as st:
         job = st.job(jid)
@@ -120,15 +118,15 @@ def test_gate_keeps_a_copy_of_the_unknown_set_when_it_wins(agent_copy, queued_ag
     jid = requeue_with(agent_copy, gate_margin=0.0)
     held = {"new-2": 0.20, "agnostic": 0.30, "x-adapter": 0.50}
     fixed_scores(monkeypatch, held)
-    real_save = adapt.job.save_set
+    real_save = adapt.job.run.save_set
 
     def crash_on_copy(model, name, path, meta=None, **kw):
         if meta and "copied_from" in meta:
-            monkeypatch.setattr(adapt.job, "save_set", real_save)  # once
+            monkeypatch.setattr(adapt.job.run, "save_set", real_save)  # once
             raise RuntimeError("injected during the copy")
         return real_save(model, name, path, meta, **kw)
 
-    monkeypatch.setattr(adapt.job, "save_set", crash_on_copy)
+    monkeypatch.setattr(adapt.job.run, "save_set", crash_on_copy)
     assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "failed"}]
     folder = agent_copy / "jobs" / str(jid)
     with Store.open(agent_copy, create=False) as st:
@@ -163,10 +161,10 @@ def test_a_trained_set_that_ties_the_fallback_is_not_saved_by_the_unknown_set(ag
 
 
 def test_pseudo_labels_never_adopt_the_unknown_set_that_made_them(agent_copy, monkeypatch):
-    from adapt.labels import ground_truth
+    from adapt.job.labels import ground_truth
 
     jid = requeue_with(agent_copy, gate_margin=0.0, labels="pseudo")
-    monkeypatch.setattr(adapt.job, "pseudo_labels", lambda frames, *a: [ground_truth(f) for f in frames])
+    monkeypatch.setattr(adapt.job.run, "pseudo_labels", lambda frames, *a: [ground_truth(f) for f in frames])
     held = {f"new-{jid}": 0.20, "agnostic": 0.30, "x-adapter": 0.50}
     fixed_scores(monkeypatch, held)
     assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "rejected"}]
@@ -286,7 +284,7 @@ def test_early_stopping_has_its_own_block_apart_from_the_gate_frames(agent_copy,
     """train | gap | early-stopping block | gap | gate's tail, in time order; a buffer too short for
     that (gap 50) stops early on the tail, as jobs did before the split, and says so."""
     seen = {}
-    real_train, real_score = adapt.job.train_fusion_set, adapt.job.score_set_on_cache
+    real_train, real_score = adapt.job.run.train_fusion_set, adapt.job.run.score_set_on_cache
 
     def train(model, name, train_cache, val_cache, **kw):
         seen["train"], seen["val"] = (c.data["image_id"].tolist() for c in (train_cache, val_cache))
@@ -296,8 +294,8 @@ def test_early_stopping_has_its_own_block_apart_from_the_gate_frames(agent_copy,
         seen["held"] = cache.data["image_id"].tolist()
         return real_score(model, name, cache, *a, **kw)
 
-    monkeypatch.setattr(adapt.job, "train_fusion_set", train)
-    monkeypatch.setattr(adapt.job, "score_set_on_cache", score)
+    monkeypatch.setattr(adapt.job.run, "train_fusion_set", train)
+    monkeypatch.setattr(adapt.job.run, "score_set_on_cache", score)
     jid = requeue_with(agent_copy, val_fraction=0.2, holdout_gap=gap)
     work(agent_copy, once=True, device="cpu")
     folder = agent_copy / "jobs" / str(jid)
@@ -327,14 +325,14 @@ def test_worker_on_a_missing_agent_dir(tmp_path):
 def test_a_failure_after_the_registry_write_ends_the_job_done(agent_copy, monkeypatch):
     """The entry is the job's one atomic write; once it is in, a later error (here: the log line
     after it) must not leave a 'failed' job whose set the agents already load."""
-    real = adapt.job.AdaptationJob.log
+    real = adapt.job.run.AdaptationJob.log
 
     def log(self, line):
         if line.startswith("registered"):
             raise RuntimeError("injected after register")
         real(self, line)
 
-    monkeypatch.setattr(adapt.job.AdaptationJob, "log", log)
+    monkeypatch.setattr(adapt.job.run.AdaptationJob, "log", log)
     assert work(agent_copy, once=True, device="cpu") == [{"id": 1, "status": "done"}]
     with Store.open(agent_copy, create=False) as st:
         job = st.job(1)
@@ -342,7 +340,7 @@ def test_a_failure_after_the_registry_write_ends_the_job_done(agent_copy, monkey
         assert [e.ref for e in st.active_sets()] == ["new-1@1"]
 
 
-def test_a_classifier_registered_meanwhile_makes_the_job_regrow(agent_copy, monkeypatch):
+def test_a_classifier_registered_meanwhile_makes_the_job_regrow(agent_copy):
     """Two workers: another job's grown classifier lands while this one runs. Registering ours
     would drop the other's scene, so the job goes back to pending, and its retry grows the
     classifier on top of the other's (both new scenes kept)."""
@@ -350,15 +348,17 @@ def test_a_classifier_registered_meanwhile_makes_the_job_regrow(agent_copy, monk
 
     from safetensors import safe_open
 
-    from adapt.bankfiles import load_classifier, save_classifier
+    from adapt.bank_files import load_classifier, save_classifier
     from detector.checkpoint import file_sha256
 
     folder = agent_copy / "jobs" / "1"
 
+    landed = []
+
     def other_job_lands(step: str) -> None:
-        if step != "register":
+        if step != "register" or landed:
             return
-        monkeypatch.setattr(adapt.job, "BEFORE_STEP", None)  # once
+        landed.append(step)  # once
         with Store.open(agent_copy, create=False) as st:
             dest = st.bank_dir / "other"
             dest.mkdir(parents=True)
@@ -378,8 +378,8 @@ def test_a_classifier_registered_meanwhile_makes_the_job_regrow(agent_copy, monk
                 "classifier_sha256": file_sha256(dest / "classifier.safetensors"),
                 "monitor_file": rel(dest / "monitor.json"), "monitor_sha256": file_sha256(dest / "monitor.json")})
 
-    monkeypatch.setattr(adapt.job, "BEFORE_STEP", other_job_lands)
-    assert work(agent_copy, once=True, max_jobs=1, device="cpu") == [{"id": 1, "status": "pending"}]
+    assert work(agent_copy, once=True, max_jobs=1, device="cpu", before_step=other_job_lands) == [
+        {"id": 1, "status": "pending"}]
     with Store.open(agent_copy, create=False) as st:
         assert [e.name for e in st.active_sets()] == ["new-99"]  # ours did not land
         assert "classifier changed" in st.job(1).error

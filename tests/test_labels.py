@@ -6,8 +6,8 @@ import json
 
 import numpy as np
 
-from adapt.labels import ground_truth, match_counts, pseudo_labels, pseudo_quality
-from adapt.worker import work
+from adapt.job.labels import ground_truth, match_counts, pseudo_labels, pseudo_quality
+from adapt.agent.worker import work
 from memory.frames import Frame
 from memory.store import Store
 from test_job import requeue_with

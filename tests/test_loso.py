@@ -20,8 +20,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from adapt.loso import arm_recovery, recovery, resolve_hidden, run_loso
-from adapt.loso_report import compare
+from adapt.study.loso import arm_recovery, recovery, resolve_hidden, run_loso
+from adapt.study.loso_report import compare
 from scenarios.errors import DataError
 from scenarios.loso import get_plan
 

@@ -10,10 +10,10 @@ import json
 import numpy as np
 import pytest
 
-from adapt.conditions import find_conditions, split_conditions
-from adapt.hysteresis import ENTER, EXIT, Hysteresis, HysteresisConfig, segments
-from adapt.novelty import SCORES, MonitorConfig, NoveltyMonitor, compare_scores
-from adapt.ood_metrics import auroc, detect_at_known_tpr, evaluate_scores, fpr_at_tpr, threshold_at_tpr
+from adapt.agent.conditions import find_conditions, split_conditions
+from adapt.novelty.hysteresis import ENTER, EXIT, Hysteresis, HysteresisConfig, segments
+from adapt.novelty.monitor import SCORES, MonitorConfig, NoveltyMonitor, compare_scores
+from adapt.novelty.metrics import auroc, detect_at_known_tpr, evaluate_scores, fpr_at_tpr, threshold_at_tpr
 from detector.errors import ModelError
 
 D, C = 16, 3

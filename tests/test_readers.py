@@ -459,7 +459,7 @@ def test_a_non_finite_box_is_refused_in_paired_coco_and_flir(tmp_path, bad):
 
 
 def test_splits_must_be_finite():
-    from adapt.cli_render import parse_splits
+    from adapt.cli.render import parse_splits
 
     for text in ("nan,0.5", "0.7,inf", "-inf"):
         with pytest.raises(DataError, match="--splits must be numbers"):

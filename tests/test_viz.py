@@ -1,4 +1,4 @@
-"""rgbx viz and adapt.viz: attention profiles (shape, normalisation, share), the attention plot
+"""rgbx viz and adapt.study.viz: attention profiles (shape, normalisation, share), the attention plot
 (paper colours), detections drawn on RGB | X, the detection grid, and the CLI's exit codes.
 
 An untrained tiny model (64 px) and 4 rendered stills per scene keep this fast; the numbers
@@ -52,7 +52,7 @@ def _has_colour(img: np.ndarray, rgb, tol: int = 12) -> int:
 
 # ---------------------------------------------------------------------------------- attention
 def test_attention_profile_normalised_and_share_invariant(world):
-    from adapt.viz import attention_profile, attention_share, attention_weights
+    from adapt.study.viz import attention_profile, attention_share, attention_weights
     from detector.data import prepare
 
     model, ds = world["model"], world["ds"]
@@ -78,7 +78,7 @@ def test_attention_profile_normalised_and_share_invariant(world):
 def test_attention_share_sees_a_set_leaning_on_x(world):
     """A set whose channel MLP favours X channels (bias +1 on X, -1 on RGB logits) reads as
     X-heavy through the whole pipeline: the check the demo's night/fog-vs-day claim relies on."""
-    from adapt.viz import attention_profile, attention_share
+    from adapt.study.viz import attention_profile, attention_share
 
     model, ds = world["model"], world["ds"]
     idx = ds.indices({"night"}, "test")
@@ -96,7 +96,7 @@ def test_attention_share_sees_a_set_leaning_on_x(world):
 
 
 def test_attention_share_values():
-    from adapt.viz import attention_share
+    from adapt.study.viz import attention_share
 
     assert attention_share(np.r_[np.ones(4), 3 * np.ones(4)]) == pytest.approx(0.75)
     assert attention_share(np.r_[2 * np.ones(4), 2 * np.ones(4)]) == pytest.approx(0.5)
@@ -104,7 +104,7 @@ def test_attention_share_values():
 
 
 def test_plot_attention_paper_colours(tmp_path):
-    from adapt.viz import plot_attention
+    from adapt.study.viz import plot_attention
 
     c = 16
     rgb_heavy = np.r_[np.ones(c), 0.2 * np.ones(c)]
@@ -121,7 +121,7 @@ def test_plot_attention_paper_colours(tmp_path):
 
 # --------------------------------------------------------------------------------- detections
 def test_draw_detections_boxes_on_both_halves():
-    from adapt.viz import GT_COLOUR, class_colours, draw_detections
+    from adapt.study.viz import GT_COLOUR, class_colours, draw_detections
     from detector.model import Detections
 
     rgb = np.full((64, 64, 3), 90, np.uint8)
@@ -145,7 +145,7 @@ def test_draw_detections_boxes_on_both_halves():
 
 
 def test_detection_grid_png(world, tmp_path):
-    from adapt.viz import detection_grid
+    from adapt.study.viz import detection_grid
 
     ds = world["ds"]
     idx = ds.indices({"day"}, "test")[:1] + ds.indices({"fog"}, "test")[:1]

@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from adapt.agent import JOB_KIND
+from adapt.agent.runtime import JOB_KIND
 from adapt.config import JobConfig
-from adapt.worker import work
+from adapt.agent.worker import work
 from detector.checkpoint import add_set_file, load_set, save_set
 from detector.errors import ModelError
 from detector.model import RGBXDetector

@@ -23,8 +23,8 @@ TOLERANCE = 0.005  # the issue's bound: a moved figure means the renderer, model
 @pytest.fixture(scope="module")
 def source(agent_world, tmp_path_factory) -> Path:
     """An untrained tiny stack at the preset's own image size, with a fitted monitor."""
-    from adapt.basefit import fit_base_monitor
-    from adapt.novelty import MonitorConfig
+    from adapt.novelty.base_fit import fit_base_monitor
+    from adapt.novelty.monitor import MonitorConfig
     from detector.checkpoint import save_models
     from detector.model import RGBXDetector
     from scenarios.paired import PairedDataset
@@ -126,7 +126,7 @@ def test_cli_lists_shows_and_verifies(packaged, capsys):
 @pytest.fixture(scope="module")
 def fresh_worlds(tmp_path_factory):
     """Each plan's world, rendered anew here (not read from any work folder)."""
-    from adapt.experiment import plan_world
+    from adapt.study.stages import plan_world
 
     cache: dict = {}
 
@@ -157,7 +157,7 @@ def test_the_zoo_ships_the_demo_stack():
 
 
 def test_a_study_takes_a_matching_stack_into_a_fresh_folder_only(packaged, tmp_path):
-    from adapt.loso import from_zoo
+    from adapt.study.loso import from_zoo
 
     plan, hidden = zoo.parse_name(NAME)
     lines: list[str] = []

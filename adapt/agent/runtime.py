@@ -8,18 +8,20 @@ import os
 import socket
 import time as _time
 from collections import Counter, deque
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
 
-from adapt.bankfiles import SET_KIND, BankSync
-from adapt.basefit import load_base_monitor
-from adapt.conditions import find_conditions
+from adapt.bank_files import SET_KIND, BankSync
+from adapt.novelty.base_fit import load_base_monitor
+from adapt.agent.conditions import find_conditions
 from adapt.config import ADAPT_MODES, AgentConfig
-from adapt.sources import Source
+from adapt.errors import ConfigError
+from adapt.agent.sources import Source
+from adapt.job.params import JOB_KIND, JobParams, enqueue
 from detector.checkpoint import load_models
 from detector.data import prepare_samples, to_unit
 from detector.errors import ModelError
@@ -28,7 +30,6 @@ from memory.errors import StoreError
 from memory.store import Store
 from scenarios.sample import Sample
 
-JOB_KIND = "adapt"
 
 
 @dataclass
@@ -63,7 +64,8 @@ class Agent:
     """One agent = a base models directory + an agent directory (its replay store and bank)."""
 
     def __init__(self, models_dir: str | Path, agent_dir: str | Path, config: AgentConfig | None = None,
-                 adapt: str = "inline", device: str = "auto", log: Callable[[str], None] | None = None):
+                 adapt: str = "inline", device: str = "auto", log: Callable[[str], None] | None = None,
+                 before_step: Callable[[str], None] | None = None):
         if adapt not in ADAPT_MODES:
             raise ValueError(f"unknown adapt mode {adapt!r}; choose from {', '.join(ADAPT_MODES)}")
         self.models_dir = Path(models_dir).resolve()
@@ -76,20 +78,20 @@ class Agent:
         if config is not None:
             self._check_fallback(config)  # before the store is created
         self.store = Store.open(agent_dir, create=True)
-        saved = self.store.meta_get("agent_config")
         if config is None:
-            config = AgentConfig.from_dict(saved) if saved else AgentConfig()
             try:
+                config = AgentConfig.saved_in(self.store) or AgentConfig()
                 self._check_fallback(config)
-            except ModelError:
+            except (ModelError, ConfigError):
                 self.store.close()
                 raise
         self.model.config.fallback = config.fallback  # unsure frames route to the same set as unknown ones
-        self.store.meta_set("agent_config", config.to_dict())
+        config.save_in(self.store)
         self.store.meta_set("class_names", list(self.model.class_names))
         self.store.meta_set("models_dir", str(self.models_dir))
         self.config = config
         self.adapt = adapt
+        self.before_step = before_step  # inline jobs call it with each step's name (tests inject crashes)
         self.log = log or (lambda line: None)
         self.bank = BankSync(self.model, base_monitor)
         self.bank.sync(self.store, force=True)
@@ -229,7 +231,7 @@ class Agent:
         """A stretch ended with too few frames: a new candidate is discarded, a reopened one goes
         back to backing its scene (its new frames stay, for the next refinement)."""
         if c.info.get("refine"):
-            from adapt.job import back_to_adapted
+            from adapt.job.run import back_to_adapted
 
             back_to_adapted(self.store, c.id)
             self.log(f"{when}; candidate {c.id} back to adapted ({_fresh(c)} new frames, too few to refine)")
@@ -254,12 +256,9 @@ class Agent:
         """Close the candidate and enqueue one job per condition it holds (GMM split)."""
         items = self.store.candidate_frames(cand_id)
         refine = self.store.candidate(cand_id).info.get("refine")
-        params = {"job": asdict(self.config.job), "fallback": self.config.fallback,
-                  "unknown_set": self.config.unknown_set}
+        params = JobParams.of(self.config, refine=refine)
         split = None
-        if refine:  # one scene by construction: its next version trains on the whole buffer
-            params["refine"] = refine
-        else:
+        if not refine:  # a refinement is one scene by construction: its next version trains on the whole buffer
             feats = np.stack([it.features for it in items]).astype(np.float32)
             times = np.asarray([it.time for it in items])
             split = find_conditions(feats, times, max_clusters=self.config.max_clusters,
@@ -286,7 +285,7 @@ class Agent:
                 self.log(f"candidate {cid}: {self.store.candidate(cid).count} frames buffered (adaptation off)")
                 continue
             self.store.candidate_close(cid, "queued")
-            jid = self.store.enqueue(JOB_KIND, cid, params)
+            jid = enqueue(self.store, cid, params)
             jobs.append(jid)
             self.log(f"candidate {cid}: {self.store.candidate(cid).count} frames buffered; adaptation job {jid} queued"
                      + (f" (refines {refine})" if refine else ""))
@@ -296,12 +295,13 @@ class Agent:
         return jobs
 
     def run_job_inline(self, job_id: int) -> None:
-        from adapt.job import run_claimed
+        from adapt.job.run import run_claimed
 
         job = self.store.claim(owner_name(), kinds=[JOB_KIND])
         if job is None:
             return
-        run_claimed(self.store, job, owner_name(), copy.deepcopy(self.model), self.models_dir, log=self.log)
+        run_claimed(self.store, job, owner_name(), copy.deepcopy(self.model), self.models_dir, log=self.log,
+                    before_step=self.before_step)
         self.reload()
 
     # ---- a whole stream -----------------------------------------------------------------------
@@ -334,3 +334,9 @@ class Agent:
 
     def close(self) -> None:
         self.store.close()
+
+    def __enter__(self) -> "Agent":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -4,7 +4,7 @@ Per hidden scene H: a baseline base stack trained without H drives through a dri
 H, flags it, buffers it and adapts a new fusion set; the adapted agent is then scored on the
 TEST split (stills rendered from other seeds than the drive) against the baseline and against an
 oracle stack trained with every scene. Every stage leaves a JSON file under ``out`` and is
-skipped when it is there, so an interrupted study resumes. Tables and figures: adapt.loso_report.
+skipped when it is there, so an interrupted study resumes. Tables and figures: adapt.study.loso_report.
 """
 from __future__ import annotations
 
@@ -16,15 +16,15 @@ from typing import Callable
 import numpy as np
 import torch
 
-from adapt.agent import Agent
-from adapt.basefit import monitor_evidence
-from adapt.drive_eval import drive_map50
+from adapt.agent.runtime import Agent
+from adapt.novelty.base_fit import monitor_evidence
+from adapt.study.drive_eval import drive_map50
 from adapt.envinfo import environment
-from adapt.experiment import (Stages, adapted_model, agent_config, cached_json, ensure_base,
-                              plan_world, write_json)
-from adapt.novelty import SCORES
+from adapt.study.stages import (Stages, adapted_model, agent_config, cached_json, ensure_base,
+                                plan_world, write_json)
+from adapt.novelty.monitor import SCORES
 from adapt import zoo
-from adapt.sources import spec_source
+from adapt.agent.sources import spec_source
 from detector.checkpoint import file_sha256, load_models
 from detector.data import make_batch, prepare
 from detector.evaluate import evaluate, paired_gain, paired_verdict
@@ -413,7 +413,7 @@ def run_loso(plan: LosoPlan, hidden: list[str], labels: list[str], out: Path, pr
         "stacks": {"oracle": zoo.source_of(oracle), **{h: zoo.source_of(out / h / "baseline") for h in hidden}},
         "env": environment(),  # this invocation's host: figures move with CPU kernels and threads
     }
-    from adapt.loso_report import write_report
+    from adapt.study.loso_report import write_report
 
     first = out / "seconds_first_run.json"  # what each stage took when it was computed
     old = json.loads(first.read_text()) if first.is_file() else {}

@@ -10,7 +10,7 @@ from typing import Optional
 
 import typer
 
-from adapt.cli_common import emit
+from adapt.cli._common import emit
 from scenarios.errors import DataError
 
 SPLIT_NAMES = ("train", "val", "test")

@@ -10,8 +10,8 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
-from adapt.cli_common import emit, log_line, progress_bar
-from adapt.exposure_variants import VARIANTS
+from adapt.cli._common import emit, log_line, progress_bar
+from adapt.study.exposure_variants import VARIANTS
 
 err = Console(stderr=True)
 DEVICES = ("auto", "cpu", "cuda")
@@ -38,7 +38,8 @@ def loso(
                                  help="the learning curve instead of the study: frames seen in the hidden scene, "
                                       "e.g. 150,600,2400 (--plan demo --protocol deploy --hide SCENE, from the zoo's "
                                       "stack, on the CPU; writes exposure-SCENE.json, curve-SCENE.png, table-SCENE.md; "
-                                      "a rerun keeps finished rows; --labels, --only and --retrain do not apply)"),
+                                      "a rerun keeps finished rows; --labels gt|pseudo|both picks the label arms; "
+                                      "--only and --retrain do not apply)"),
     variants: str = typer.Option("set,x-adabn+set,x-bn+set,bn+set", "--variants",
                                  help="with --exposure: module variants, comma list, of " + ", ".join(VARIANTS)),
     buffer: int = typer.Option(600, "--buffer", min=10, max=100_000, help="with --exposure: buffered frames at most"),
@@ -47,8 +48,8 @@ def loso(
     """Leave-one-scene-out: train without a scene, drive into it, adapt, and report before/after/oracle.
 
     With --exposure: the learning curve of the hidden scene (how many frames before a module pays)."""
-    from adapt.loso import resolve_hidden, resolve_labels, resolve_protocol, run_loso
-    from adapt.loso_report import recovery_null_of
+    from adapt.study.loso import resolve_hidden, resolve_labels, resolve_protocol, run_loso
+    from adapt.study.loso_report import recovery_null_of
     from scenarios.errors import DataError
     from scenarios.loso import get_plan
 
@@ -60,7 +61,7 @@ def loso(
     if out.exists() and not out.is_dir():
         raise DataError(f"--out {out}: exists and is not a folder")
     if exposure is not None:
-        _exposure(p, hidden, out, exposure, variants, buffer, split, as_json)
+        _exposure(p, hidden, out, exposure, variants, buffer, split, as_json, tuple(arms))
         return
     with progress_bar("loso") as progress:
         res = run_loso(p, hidden, arms, out, device=device, log=_log, progress=progress, only=only,
@@ -70,7 +71,7 @@ def loso(
         emit(res, as_json, f"--only {only} done in {out} ({done}); the same command without --only finishes the study")
         return
     if as_json:
-        from adapt.loso import public
+        from adapt.study.loso import public
 
         emit(public(res), True)
         return
@@ -86,9 +87,9 @@ def loso(
 
 
 def _exposure(p, hidden: list[str], out: Path, exposure: str, variants: str, buffer: int, split: str,
-              as_json: bool) -> None:
+              as_json: bool, arms: tuple[str, ...] = ("gt",)) -> None:
     """`loso --exposure`: checks first, then one curve per hidden scene."""
-    from adapt.exposure import check_variants, run_exposure, stack_for
+    from adapt.study.exposure import check_variants, run_exposure, stack_for
     from scenarios.errors import DataError
 
     if p.protocol != "deploy":
@@ -107,7 +108,8 @@ def _exposure(p, hidden: list[str], out: Path, exposure: str, variants: str, buf
     runs = {}
     with progress_bar("exposure") as progress:
         for scene in hidden:
-            runs[scene] = run_exposure(p, scene, out, points, names, buffer, split, log=_log, progress=progress)
+            runs[scene] = run_exposure(p, scene, out, points, names, buffer, split, log=_log, progress=progress,
+                                       labels=arms)
     if as_json:
         emit(runs, True)
         return

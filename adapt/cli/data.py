@@ -9,7 +9,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from adapt.cli_common import emit
+from adapt.cli._common import emit
 from scenarios.check import check_dataset
 from scenarios.readers import FORMATS
 

@@ -10,16 +10,17 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Iterator
 
-from adapt.bankfiles import BankSync
+from adapt.bank_files import BankSync
 from adapt.config import DEFAULT_SCORE, AgentConfig, JobConfig
-from adapt.basefit import fit_base_monitor, load_base_monitor, model_monitor_config, monitor_splits
-from adapt.novelty import MonitorConfig
+from adapt.novelty.base_fit import fit_base_monitor, load_base_monitor, model_monitor_config, monitor_splits
+from adapt.novelty.monitor import MonitorConfig
 from detector.checkpoint import load_models
 from detector.model import RGBXDetector, resolve_device
 from detector.train_base import train_base
 from memory.store import Store
 from scenarios.paired import PairedDataset
 from scenarios.world import render_dataset
+from detector import files
 
 Log = Callable[[str], None]
 Progress = Callable[[int, int, str], None]
@@ -120,8 +121,4 @@ def cached_json(path: Path, compute: Callable[[], dict]) -> dict:
 
 def write_json(path: Path, obj) -> None:
     """JSON written atomically (temp file + rename), so a reader never sees half a file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=str))
-    tmp.replace(path)
+    files.write_json(path, obj, indent=1, default=str)

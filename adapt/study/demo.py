@@ -11,10 +11,10 @@ import shutil
 from pathlib import Path
 from typing import Callable
 
-from adapt.agent import Agent
-from adapt.drive_eval import drive_map50
-from adapt.experiment import Stages, adapted_model, agent_config, ensure_base, plan_world
-from adapt.sources import spec_source
+from adapt.agent.runtime import Agent
+from adapt.study.drive_eval import drive_map50
+from adapt.study.stages import Stages, adapted_model, agent_config, ensure_base, plan_world
+from adapt.agent.sources import spec_source
 from adapt.zoo import check, materialize, shipped, stack_name
 from detector.checkpoint import load_models
 from detector.evaluate import evaluate, paired_gain

@@ -28,6 +28,16 @@ Variants (each on a fresh copy of the stack; parameters counted against the stac
   bn+set        a set trained after bn
 Every X-side variant is then scored in the modes x-adapter and agnostic over its new X features;
 the mode (and alpha) with the better validation mAP@0.5 is the one reported.
+
+Labels (``labels``): "gt", the drives' ground truth (what an annotation round trip gives), or
+"pseudo": no ground truth anywhere, train and validation blocks alike carry the boxes of the
+stack's TEACHER mode scoring at least PSEUDO_THRESHOLD (the job's default). The teacher is the X
+detector alone: neither rival the rows are judged against (the fallback set and x-adapter), so
+the judgement is not circular, and on the hidden scene's validation stills it beat the other
+candidate that is neither, the training-free late fusion (the RGB branch never saw the scene and
+its confident false boxes pass through late fusion; docs/results/exposure.md). Its precision and
+recall on the buffer against the drives' ground truth are recorded beside the row (evidence
+only, nothing is chosen on them).
 """
 from __future__ import annotations
 
@@ -40,43 +50,28 @@ from typing import Callable
 
 import numpy as np
 import torch
-from effdet import DetBenchTrain
 from torch import nn
 
+from adapt.config import JobConfig
+from adapt.job.labels import match_counts
+from adapt.study.exposure_variants import VARIANTS
 from detector.cache import FeatureCache
-from detector.coco import score_prepared
 from detector.config import get_preset
-from detector.data import epoch_order, make_batch, prepare, prepare_samples
-from detector.evaluate import evaluate, format_gain, paired_gain
+from detector.data import make_batch, prepare, prepare_samples
+from detector.evaluate import evaluate, format_gain, paired_gain, run_modes
+from detector.files import write_json
 from detector.fusion import count_parameters
-from detector.loop import fit
-from detector.train_detector import branch_detections, branch_input
+from detector.model import LATE
+from detector.train_detector import FrozenStats, bn_layers, branch_input, fit_branch_params
 from detector.train_fusion import train_fusion_set
 from scenarios.drive import drive_from_segments, iter_drive
-from adapt.exposure_variants import VARIANTS
 from scenarios.errors import DataError
 
 DRIVE_FRAMES, VAL_FRACTION, GAP = 150, 0.2, 4
 ALPHAS = (0.1, 0.3, 1.0)
-
-
-
-def bns(module: nn.Module) -> list[nn.modules.batchnorm._BatchNorm]:
-    return [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
-
-
-class FrozenStats(nn.Module):
-    """A branch whose BatchNorm layers stay in eval mode when it trains (statistics frozen)."""
-
-    def __init__(self, inner: nn.Module):
-        super().__init__()
-        self.inner = inner
-
-    def train(self, mode: bool = True):
-        super().train(mode)
-        for b in bns(self.inner):
-            b.eval()
-        return self
+LABELS = ("gt", "pseudo")
+TEACHER = "x"  # chosen on the hidden scenes' validation stills over late fusion (module docstring)
+PSEUDO_THRESHOLD = JobConfig.pseudo_threshold  # the job's default, measured on buffered frames
 
 
 class Adapted(nn.Module):
@@ -119,39 +114,45 @@ def exposure_data(plan, scene: str, n: int, buffer: int, model):
     return prep(train), prep(val), drives
 
 
+def pseudo_labelled(base, ps, teacher: str = TEACHER):
+    """``ps`` with its boxes replaced by the ``teacher`` mode of ``base`` (score >= PSEUDO_THRESHOLD),
+    and the teacher's precision and recall at IoU 0.5 against the boxes it replaced."""
+    dets = run_modes(base, ps, [teacher])["detections"][teacher]
+    out = copy.copy(ps)
+    out.boxes, out.labels = [], []
+    tp = fp = fn = 0
+    for i, d in enumerate(dets):
+        keep = d.scores >= PSEUDO_THRESHOLD
+        boxes, classes = d.boxes[keep] * ps.scale[i], d.classes[keep]  # original pixels -> input pixels
+        a, b, c = match_counts((boxes, classes), (ps.boxes[i], ps.labels[i]))
+        tp, fp, fn = tp + a, fp + b, fn + c
+        out.boxes.append(boxes.astype(np.float32).reshape(-1, 4))
+        out.labels.append(classes.astype(np.int64).reshape(-1))
+    quality = {"precision": round(tp / (tp + fp), 3) if tp + fp else None,
+               "recall": round(tp / (tp + fn), 3) if tp + fn else None, "boxes": tp + fp}
+    return out, quality
+
+
 def x_fit(model, train_ps, val_ps, module: nn.Module, params: list, cfg, l2: float = 0.0, branch: str = "x") -> dict:
     """Train ``params`` with ``branch``'s own detector loss; early stopping on its validation mAP@0.5."""
-    for p in model.parameters():
-        p.requires_grad_(False)
-    for p in params:
-        p.requires_grad_(True)
-    bench = DetBenchTrain(getattr(model, branch))
-    start = [(p, p.detach().clone()) for p in params] if l2 else []
-
-    def step_loss(item):
-        epoch, k, idx = item
-        b = make_batch(train_ps, idx, rng=np.random.default_rng([cfg.seed, epoch, k]))
-        loss = bench(branch_input(model, branch, b), b.target)["loss"]
-        if start:
-            loss = loss + l2 * sum(((p - p0) ** 2).sum() for p, p0 in start)
-        return loss
-
-    def score() -> float:
-        v = score_prepared(val_ps, branch_detections(model, val_ps, branch)).stats()["map50"]
-        return 0.0 if v is None else v
-
-    r = fit(module=module, params=params, step_loss=step_loss, score=score, cfg=cfg, label=f"{branch} module",
-            epoch_batches=lambda e: [(e, k, idx) for k, idx in enumerate(epoch_order(len(train_ps), cfg.batch_size, cfg.seed, e))])
-    for p in model.parameters():
-        p.requires_grad_(False)
+    r = fit_branch_params(model, branch, params, train_ps, val_ps, cfg, module=module, l2=l2, label=f"{branch} module")
     model.eval()
     return {f"best_val_{branch}": round(r.best_score, 4), "epochs": r.epochs, "seconds": round(r.seconds, 1)}
+
+
+def fit_set(m, train_ps, val_ps, epochs: int | None, l2: float = 0.0) -> dict:
+    """A fusion set "new" trained from the fallback on the features ``m`` gives (the job's recipe)."""
+    cfg = copy.deepcopy(get_preset(m.config.preset).fusion_train)
+    cfg.seed = 0
+    cfg.max_epochs = epochs or cfg.max_epochs
+    return train_fusion_set(m, "new", FeatureCache.build(m, train_ps), FeatureCache.build(m, val_ps),
+                            init_from=m.config.fallback, cfg=cfg, l2_to_init=l2)
 
 
 @torch.no_grad()
 def adabn(model, train_ps, alpha: float, source: dict) -> None:
     """X backbone + BiFPN statistics := (1 - alpha) source + alpha buffer (plain average over the buffer)."""
-    layers = bns(model.x.backbone) + bns(model.x.fpn)
+    layers = model.x_norm_layers()
     for b, (m0, v0) in zip(layers, source["x"]):
         b.running_mean.copy_(m0)
         b.running_var.copy_(v0)
@@ -175,29 +176,20 @@ def run_variant(name: str, base, train_ps, val_ps, world, modes_eval, epochs: in
     m = copy.deepcopy(base)
     m.eval()
     info: dict = {}
-    fallback = m.config.fallback
     det_cfg = copy.deepcopy(get_preset(m.config.preset).train)
     det_cfg.max_epochs, det_cfg.patience, det_cfg.warmup_steps, det_cfg.seed = epochs or 20, 4, 10, 0
     if name in ("set", "set-l2"):
-        cfg = copy.deepcopy(get_preset(m.config.preset).fusion_train)
-        cfg.seed = 0
-        cfg.max_epochs = epochs or cfg.max_epochs
-        r = train_fusion_set(m, "new", FeatureCache.build(m, train_ps), FeatureCache.build(m, val_ps),
-                             init_from=fallback, cfg=cfg, l2_to_init=1.0 if name == "set-l2" else 0.0)
+        r = fit_set(m, train_ps, val_ps, epochs, l2=1.0 if name == "set-l2" else 0.0)
         info |= {"params": count_parameters(m.bank["new"]), "epochs": r["epochs"], "seconds": round(r["seconds"], 1)}
         return m, ["fixed:new"], info
     if name.endswith("+set"):  # the X part first, then a set on the features it gives
         m, modes, info = run_variant(name[:-len("+set")], base, train_ps, val_ps, world, modes_eval, epochs)
-        cfg = copy.deepcopy(get_preset(m.config.preset).fusion_train)
-        cfg.seed = 0
-        cfg.max_epochs = epochs or cfg.max_epochs
-        r = train_fusion_set(m, "new", FeatureCache.build(m, train_ps), FeatureCache.build(m, val_ps),
-                             init_from=fallback, cfg=cfg)
+        r = fit_set(m, train_ps, val_ps, epochs)
         info["params"] += count_parameters(m.bank["new"])
         info["seconds"] = round(info.get("seconds", 0) + r["seconds"], 1)
         return m, list(dict.fromkeys(modes + ["fixed:new"])), info
     if name == "x-adabn":
-        layers = bns(m.x.backbone) + bns(m.x.fpn)
+        layers = m.x_norm_layers()
         source = {"x": [(b.running_mean.clone(), b.running_var.clone()) for b in layers]}
         info["params"] = sum(2 * b.num_features for b in layers)
         best = None
@@ -212,13 +204,13 @@ def run_variant(name: str, base, train_ps, val_ps, world, modes_eval, epochs: in
         adabn(m, train_ps, best[1], source)
         return m, [best[2]], info
     if name == "x-bn":
-        params = [p for b in bns(m.x) for p in (b.weight, b.bias)]
+        params = [p for b in bn_layers(m.x) for p in (b.weight, b.bias)]
         info["params"] = sum(p.numel() for p in params)
-        info |= x_fit(m, train_ps, val_ps, FrozenStats(m.x), params, det_cfg, l2=0.0)
+        info |= x_fit(m, train_ps, val_ps, FrozenStats(m.x), params, det_cfg)
     elif name == "bn":  # both branches: each one's BN affine with its own loss (the RGB one never saw the scene either)
         info["params"] = 0
         for branch in ("x", "rgb"):
-            params = [p for b in bns(getattr(m, branch)) for p in (b.weight, b.bias)]
+            params = [p for b in bn_layers(getattr(m, branch)) for p in (b.weight, b.bias)]
             info["params"] += sum(p.numel() for p in params)
             r = x_fit(m, train_ps, val_ps, FrozenStats(getattr(m, branch)), params, det_cfg, branch=branch)
             info["seconds"] = round(info.get("seconds", 0) + r.pop("seconds"), 1)
@@ -249,35 +241,50 @@ def check_variants(names: list[str]) -> list[str]:
 
 def learning_curve(base, world, plan, scene: str, exposures: list[int], variants: list[str], buffer: int = 600,
                    split: str = "test", epochs: int | None = None, log: Callable[[str], None] = print,
-                   done: list[dict] | None = None, on_row: Callable[[dict], None] | None = None) -> dict:
+                   done: list[dict] | None = None, on_row: Callable[[dict], None] | None = None,
+                   labels: tuple[str, ...] = ("gt",)) -> dict:
     """Rows of (exposure, variant): the variant fitted on that exposure's buffer, scored on the
     hidden scene's ``split`` stills with paired gains over the stack's fallback and x-adapter.
     ``done``: rows of an interrupted run (same stack, buffer and split), kept instead of refitted;
-    ``on_row`` sees the result after every new row (to save it)."""
+    ``on_row`` sees the result after every new row (to save it); ``labels``: the label arms, each
+    row carries its own (rows of files from before the arms read as "gt")."""
+    if not labels or any(a not in LABELS for a in labels):
+        raise DataError(f"label arms {labels!r}: each one of {', '.join(LABELS)}")
     base.eval()
     fallback = base.config.fallback
     stack_params = sum(p.numel() for p in base.parameters())
     test_ps = prepare(world, world.indices(scenes={scene}, split=split), base.image_size)
     modes_eval = ["x-adapter", fallback]
-    ref = evaluate(base, world, modes=["x", "rgb", *modes_eval], prepared=test_ps)
+    ref = evaluate(base, world, modes=["x", "rgb", LATE, *modes_eval], prepared=test_ps)
     log(f"{scene} {split} stills {len(test_ps)}; base x {ref['map50']['x'][scene]:.3f}, rgb {ref['map50']['rgb'][scene]:.3f}, "
-        f"x-adapter {ref['map50']['x-adapter'][scene]:.3f}, {fallback} {ref['map50'][fallback][scene]:.3f}; "
-        f"stack {stack_params} parameters")
-    kept = {(r["exposure"], r["variant"]): r for r in done or []}
+        f"late {ref['map50'][LATE][scene]:.3f}, x-adapter {ref['map50']['x-adapter'][scene]:.3f}, "
+        f"{fallback} {ref['map50'][fallback][scene]:.3f}; stack {stack_params} parameters")
+    kept = {(r["exposure"], r["variant"], r.get("labels", "gt")): r for r in done or []}
     # rows of the earlier run that this one does not ask for stay in the file
-    rows = [r for key, r in kept.items() if key[0] not in exposures or key[1] not in variants]
+    rows = [r for key, r in kept.items() if key[0] not in exposures or key[1] not in variants or key[2] not in labels]
     result = {"scene": scene, "split": split, "buffer": buffer,
-              "base": {k: ref["map50"][k][scene] for k in ["x", "rgb", *modes_eval]},
+              "base": {k: ref["map50"][k][scene] for k in ["x", "rgb", LATE, *modes_eval]},
               "stack_params": stack_params, "rows": rows}
     for n in exposures:
-        todo = [name for name in variants if (n, name) not in kept]
-        rows.extend(kept[(n, name)] for name in variants if (n, name) in kept)
+        todo = [(name, arm) for arm in labels for name in variants if (n, name, arm) not in kept]
+        rows.extend(kept[(n, name, arm)] for arm in labels for name in variants if (n, name, arm) in kept)
         if not todo:
             continue
         t = time.perf_counter()
-        train_ps, val_ps, drives = exposure_data(plan, scene, n, buffer, base)
-        log(f"exposure {n}: {drives} drives, buffer train {len(train_ps)} + val {len(val_ps)} ({time.perf_counter() - t:.0f} s)")
-        for name in todo:
+        gt_train, gt_val, drives = exposure_data(plan, scene, n, buffer, base)
+        log(f"exposure {n}: {drives} drives, buffer train {len(gt_train)} + val {len(gt_val)} ({time.perf_counter() - t:.0f} s)")
+        pseudo = None
+        for name, arm in todo:
+            train_ps, val_ps, teacher = gt_train, gt_val, {}
+            if arm == "pseudo":
+                if pseudo is None:
+                    t = time.perf_counter()
+                    (p_train, q_train), (p_val, _) = pseudo_labelled(base, gt_train), pseudo_labelled(base, gt_val)
+                    pseudo = p_train, p_val, {"teacher": TEACHER, "threshold": PSEUDO_THRESHOLD, **q_train}
+                    log(f"exposure {n}: pseudo-labels of {TEACHER} >= {PSEUDO_THRESHOLD}: {q_train['boxes']} boxes on the "
+                        f"train block, precision {q_train['precision']}, recall {q_train['recall']} against its "
+                        f"ground truth ({time.perf_counter() - t:.0f} s)")
+                train_ps, val_ps, teacher = pseudo[0], pseudo[1], {"pseudo": pseudo[2]}
             t = time.perf_counter()
             torch.manual_seed(0)  # per row: a resumed row is the row an uninterrupted run makes
             m, modes, info = run_variant(name, base, train_ps, val_ps, world, modes_eval, epochs)
@@ -288,7 +295,7 @@ def learning_curve(base, world, plan, scene: str, exposures: list[int], variants
             res = evaluate(m, world, modes=[mode, "x", "rgb"], prepared=test_ps)
             v = res["map50"][mode][scene]
             row = {"exposure": n, "drives": drives, "train": len(train_ps), "val": len(val_ps), "variant": name,
-                   "mode": mode, "map50": round(v, 4), "ci95": res["ci95_map50"][mode][scene],
+                   "labels": arm, **teacher, "mode": mode, "map50": round(v, 4), "ci95": res["ci95_map50"][mode][scene],
                    "x_alone": round(res["map50"]["x"][scene], 4), "rgb_alone": round(res["map50"]["rgb"][scene], 4),
                    "vs_fallback": paired_gain(res, mode, ref, fallback, scene),
                    "vs_x_adapter": paired_gain(res, mode, ref, "x-adapter", scene),
@@ -297,7 +304,7 @@ def learning_curve(base, world, plan, scene: str, exposures: list[int], variants
             rows.append(row)
             if on_row is not None:
                 on_row(result)
-            log(f"| {n} | {name} | {mode} | {v:.3f} {row['ci95']} | {format_gain(row['vs_fallback'])} | "
+            log(f"| {n} | {name} | {arm} | {mode} | {v:.3f} {row['ci95']} | {format_gain(row['vs_fallback'])} | "
                 f"{format_gain(row['vs_x_adapter'])} | {row['x_alone']:.3f} | {info['params']} ({row['params_pct']:.2f} %) | "
                 f"{row['wall_s']:.0f} s |")
     return result
@@ -318,15 +325,15 @@ def stack_for(plan, scene: str, log: Callable[[str], None] | None = None) -> str
 
 def run_exposure(plan, scene: str, out: Path, exposures: list[int], variants: list[str], buffer: int = 600,
                  split: str = "test", epochs: int | None = None, log: Callable[[str], None] = print,
-                 progress=None) -> dict:
+                 progress=None, labels: tuple[str, ...] = ("gt",)) -> dict:
     """The learning curve of ``scene`` from the zoo's deploy stack of ``plan`` into ``out``:
     exposure-SCENE.json (saved after every row; a rerun keeps the rows it finds), curve-SCENE.png
     and table-SCENE.md."""
     from adapt import zoo
     from adapt.envinfo import environment
-    from adapt.experiment import plan_world
+    from adapt.study.stages import plan_world
     from detector.checkpoint import load_models
-    from adapt.exposure_plot import figure, table
+    from adapt.study.exposure_plot import figure, table
 
     name = stack_for(plan, scene, log)
     out.mkdir(parents=True, exist_ok=True)
@@ -342,11 +349,10 @@ def run_exposure(plan, scene: str, out: Path, exposures: list[int], variants: li
     env = environment()
 
     def save(result: dict) -> None:
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps({"stack": name, "epochs": epochs, **result, "env": env}, indent=1))
-        tmp.replace(path)
+        write_json(path, {"stack": name, "epochs": epochs, **result, "env": env}, indent=1)
 
-    result = learning_curve(base, world, plan, scene, exposures, variants, buffer, split, epochs, log, done, save)
+    result = learning_curve(base, world, plan, scene, exposures, variants, buffer, split, epochs, log, done, save,
+                            labels)
     save(result)
     run = json.loads(path.read_text())
     figure([run], out / f"curve-{scene}.png")

@@ -16,10 +16,11 @@ import numpy as np
 import torch
 from safetensors.numpy import load_file, save_file
 
-from adapt.novelty import MonitorConfig, NoveltyMonitor
+from adapt.novelty.monitor import MonitorConfig, NoveltyMonitor
 from detector.data import PreparedSet, prepare, to_unit
 from detector.errors import ModelError
 from detector.model import RGBXDetector
+from detector.files import atomic_write
 
 REPLAY_FILE = "replay.safetensors"
 MONITOR_NAME = "monitor"
@@ -51,11 +52,9 @@ class Replay:
     val_scene: np.ndarray
 
     def save(self, path: Path) -> None:
-        tmp = path.with_name(path.name + ".tmp")
-        save_file({"train_pooled": self.train_pooled.astype(np.float16), "train_scene": self.train_scene.astype(np.int64),
-                   "val_pooled": self.val_pooled.astype(np.float16), "val_scene": self.val_scene.astype(np.int64)},
-                  str(tmp), metadata={"scenes": json.dumps(self.scenes)})
-        tmp.replace(path)
+        arrays = {"train_pooled": self.train_pooled.astype(np.float16), "train_scene": self.train_scene.astype(np.int64),
+                  "val_pooled": self.val_pooled.astype(np.float16), "val_scene": self.val_scene.astype(np.int64)}
+        atomic_write(path, lambda tmp: save_file(arrays, str(tmp), metadata={"scenes": json.dumps(self.scenes)}))
 
     @classmethod
     def load(cls, path: Path) -> "Replay":
@@ -143,7 +142,7 @@ def monitor_evidence(model: RGBXDetector, dataset, novel: list[str] | None = Non
     """AUROC / FPR@95TPR of every novelty score: fitted on the known scenes' train split, scored
     on ``split`` frames of known scenes vs frames of ``novel`` scenes (default: every scene of
     the dataset the classifier does not know). Per novel scene and pooled over them."""
-    from adapt.novelty import compare_scores
+    from adapt.novelty.monitor import compare_scores
 
     config = model_monitor_config(model, config)
     known = list(model.scenes)

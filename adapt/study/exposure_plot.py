@@ -5,7 +5,17 @@ from pathlib import Path
 
 
 def _rows(runs: list[dict]) -> list[dict]:
-    return sorted((r for run in runs for r in run["rows"]), key=lambda r: (r["variant"], r["exposure"]))
+    return sorted((r for run in runs for r in run["rows"]), key=lambda r: (_name(r), r["exposure"]))
+
+
+def _name(row: dict) -> str:
+    """The variant, with its label arm when that is not ground truth."""
+    arm = row.get("labels", "gt")
+    return row["variant"] if arm == "gt" else f"{row['variant']}, {arm}-labels"
+
+
+def _fallback(base: dict) -> str:
+    return [k for k in base if k not in ("x", "rgb", "x-adapter", "late")][0]
 
 
 def figure(runs: list[dict], out: Path) -> Path:
@@ -17,15 +27,16 @@ def figure(runs: list[dict], out: Path) -> Path:
     import matplotlib.pyplot as plt
 
     rows, base, scene, stack = _rows(runs), runs[0]["base"], runs[0]["scene"], runs[0]["stack"]
-    fallback = [k for k in base if k not in ("x", "rgb", "x-adapter")][0]
+    fallback = _fallback(base)
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for name in dict.fromkeys(r["variant"] for r in rows):
-        rs = [r for r in rows if r["variant"] == name]
+    for name in dict.fromkeys(_name(r) for r in rows):
+        rs = [r for r in rows if _name(r) == name]
         ax.errorbar([r["exposure"] for r in rs], [r["map50"] for r in rs],
                     yerr=[[r["map50"] - r["ci95"][0] for r in rs], [r["ci95"][1] - r["map50"] for r in rs]],
                     marker="o", capsize=3, label=name, alpha=0.85)
-    for key, style in ((fallback, "--"), ("x-adapter", ":"), ("x", "-.")):
-        ax.axhline(base[key], color="grey", linestyle=style, linewidth=1, label=f"base {key} {base[key]:.3f}")
+    for key, style in ((fallback, "--"), ("x-adapter", ":"), ("x", "-."), ("late", (0, (1, 3)))):
+        if key in base:  # files from before the late mode have no late rule
+            ax.axhline(base[key], color="grey", linestyle=style, linewidth=1, label=f"base {key} {base[key]:.3f}")
     ax.set_xscale("log")
     ax.set_xlabel(f"frames seen in {scene} (drives of 150 frames at 2.5 fps)")
     ax.set_ylabel(f"{scene} {runs[0].get('split', 'test')} stills mAP@0.5 (95 % bootstrap)")
@@ -48,13 +59,13 @@ def _gain(g: dict | None) -> str:
 def table(runs: list[dict]) -> str:
     """The markdown table: a row per (exposure, variant)."""
     base, scene = runs[0]["base"], runs[0]["scene"]
-    fallback = [k for k in base if k not in ("x", "rgb", "x-adapter")][0]
+    fallback = _fallback(base)
     split = runs[0].get("split", "test")
     lines = [f"| frames seen | drives | buffer train + val | variant | scored mode | {scene} {split} mAP@0.5 | "
              f"minus {fallback}, paired | minus x-adapter, paired | x alone | parameters (% of stack) | fit seconds |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in sorted(_rows(runs), key=lambda r: (r["exposure"], r["variant"])):
-        lines.append(f"| {r['exposure']} | {r['drives']} | {r['train']} + {r['val']} | {r['variant']} | {r['mode']} | "
+    for r in sorted(_rows(runs), key=lambda r: (r["exposure"], _name(r))):
+        lines.append(f"| {r['exposure']} | {r['drives']} | {r['train']} + {r['val']} | {_name(r)} | {r['mode']} | "
                      f"{r['map50']:.3f} [{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}] | {_gain(r['vs_fallback'])} | "
                      f"{_gain(r['vs_x_adapter'])} | {r['x_alone']:.3f} | {r['params']} ({r['params_pct']:.2f} %) | "
                      f"{r.get('seconds', '-')} |")

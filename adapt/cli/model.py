@@ -13,33 +13,13 @@ from typing import Optional
 import typer
 from rich.console import Console
 
-from adapt.cli_common import emit as _emit
-from adapt.cli_common import progress_bar
+from adapt.cli._common import emit as _emit
+from adapt.cli._common import open_data, progress_bar, set_threads
 from adapt.config import DEFAULT_SCORE
 from detector.errors import ModelError
 
 train_app = typer.Typer(help="Train the base stack or one part of it.", no_args_is_help=True)
 err = Console(stderr=True)
-
-
-def _bar(label: str):
-    """Progress on stderr: a bar on a terminal, plain lines in a log (adapt.cli_common)."""
-    return progress_bar(label)
-
-
-def _open(data: Path, class_names=None):
-    from scenarios.readers import open_dataset
-
-    kw = {} if class_names is None else {"classes": list(class_names)}
-    return open_dataset(data, **kw)
-
-
-
-def _threads(threads: Optional[int]) -> None:
-    if threads:
-        import torch
-
-        torch.set_num_threads(threads)
 
 
 # ------------------------------------------------------------------------------------ train
@@ -61,8 +41,8 @@ def train_base_cmd(
 ) -> None:
     """Train both detectors, agnostic, x-adapter, one set per scene and the classifier; then fit
     and calibrate the novelty monitor on the known scenes (what `rgbx drive` needs)."""
-    from adapt.basefit import fit_base_monitor, monitor_splits
-    from adapt.novelty import MonitorConfig
+    from adapt.novelty.base_fit import fit_base_monitor, monitor_splits
+    from adapt.novelty.monitor import MonitorConfig
     from detector.checkpoint import load_models
     from detector.config import get_preset
     from detector.model import resolve_device
@@ -73,11 +53,11 @@ def train_base_cmd(
     except ValueError as e:
         raise typer.BadParameter(str(e))
 
-    _threads(threads)
+    set_threads(threads)
     get_preset(preset)
-    ds = _open(data)
+    ds = open_data(data)
     monitor_splits(ds, set(ds.scenes) - {exclude_scene})  # what the last step needs, checked first
-    with _bar("train base") as progress:
+    with progress_bar("train base") as progress:
         summary = train_base(ds, out, preset=preset, exclude_scene=exclude_scene, fusion=fusion, head=head,
                              device=device, max_epochs=max_epochs, seed=seed, progress=progress,
                              stage=lambda name, what: progress.set_label(f"{name} ({what})"))
@@ -117,15 +97,15 @@ def train_detector_cmd(
     from detector.train_base import split_indices
     from detector.train_detector import MODALITIES, train_detector
 
-    _threads(threads)
+    set_threads(threads)
     if modality not in MODALITIES:
         raise ModelError(f"--modality {modality!r}: choose one of {', '.join(MODALITIES)}")
     p = get_preset(preset)
     cfg = replace(p.train, seed=seed, **({} if max_epochs is None else {"max_epochs": max_epochs}))
-    ds = _open(data)
+    ds = open_data(data)
     tr, va = split_indices(ds, set(ds.scenes) or None, seed)
     model = RGBXDetector.from_preset(p, list(ds.class_names), scenes=list(ds.scenes))
-    with _bar(f"{modality} detector") as progress:
+    with progress_bar(f"{modality} detector") as progress:
         metrics = train_detector(model, modality, prepare(ds, tr, model.image_size), prepare(ds, va, model.image_size),
                                  cfg, out_dir=out, device=device, progress=progress)
     import torch.distributed as dist
@@ -166,9 +146,9 @@ def train_fusion_cmd(
     from detector.train_base import split_indices
     from detector.train_fusion import train_fusion_set
 
-    _threads(threads)
+    set_threads(threads)
     model = load_models(models, device=device)
-    ds = _open(data, model.class_names)
+    ds = open_data(data, model.class_names)
     if scene is not None and scene not in ds.scenes:
         raise ModelError(f"--scene {scene!r} is not a scene of {data} ({', '.join(ds.scenes)})")
     if init_from is not None and init_from not in model.sets:
@@ -176,7 +156,7 @@ def train_fusion_cmd(
     tr, va = split_indices(ds, {scene} if scene else set(ds.scenes), seed)
     p = get_preset(model.config.preset)
     cfg = replace(p.fusion_train, seed=seed, **({} if max_epochs is None else {"max_epochs": max_epochs}))
-    with _bar(f"set {name}") as progress:
+    with progress_bar(f"set {name}") as progress:
         caches = [FeatureCache.build(model, prepare(ds, idx, model.image_size), progress=progress) for idx in (tr, va)]
         if name in model.sets:
             model.remove_set(name)
@@ -202,12 +182,12 @@ def train_classifier_cmd(
     from detector.train_classifier import train_classifier
 
     model = load_models(models, device=device)
-    ds = _open(data, model.class_names)
+    ds = open_data(data, model.class_names)
     unknown = [s for s in ds.scenes if s not in model.scenes]
     if unknown:
         raise ModelError(f"scenes {unknown} of {data} are not classifier scenes ({', '.join(model.scenes)})")
     tr, va = split_indices(ds, set(ds.scenes), seed)
-    with _bar("classifier") as progress:
+    with progress_bar("classifier") as progress:
         caches = [FeatureCache.build(model, prepare(ds, idx, model.image_size), progress=progress) for idx in (tr, va)]
         metrics = train_classifier(model, caches[0].pooled(), caches[0].scenes, val_pooled=caches[1].pooled(),
                                    val_labels=caches[1].scenes, progress=progress)
@@ -235,7 +215,7 @@ def eval_cmd(
     from detector.evaluate import available_modes, evaluate, format_table, write_detections
     from detector.model import MODES
 
-    _threads(threads)
+    set_threads(threads)
     mode_list = [m.strip() for m in modes.split(",") if m.strip()]
     if detections is not None and mode not in mode_list:
         mode_list.append(mode)
@@ -245,8 +225,8 @@ def eval_cmd(
         raise ModelError(f"unknown mode {bad[0]!r}; known: {', '.join(MODES)}, fixed:NAME")
     if detections is not None and mode not in available_modes(model, [mode]):
         raise ModelError(f"--mode {mode!r}: the model in {models} has no set for it ({', '.join(model.sets)})")
-    ds = _open(data, model.class_names)
-    with _bar("evaluate") as progress:
+    ds = open_data(data, model.class_names)
+    with progress_bar("evaluate") as progress:
         res = evaluate(model, ds, mode_list, split=None if split == "all" else split, min_confidence=min_confidence,
                        n_boot=n_boot, seed=seed, progress=progress, keep_detections=detections is not None)
     res.pop("draws")  # 200 values per mode and scene: for pairing in code, too bulky to print
@@ -287,7 +267,7 @@ def bench_cmd(
     from detector.checkpoint import load_models
     from detector.data import prepare
 
-    _threads(threads)
+    set_threads(threads)
     if (models is None) == (preset is None):
         raise ModelError("bench: give exactly one of --models or --preset")
     if models is None and image_size is not None and (image_size <= 0 or image_size % 128):
@@ -296,12 +276,12 @@ def bench_cmd(
         raise ModelError("bench: --image-size and --backbone go with --preset, not with --models")
     if models is not None:
         model = load_models(models, device=device)
-        ds = _open(data, model.class_names)
+        ds = open_data(data, model.class_names)
     else:
         model, ds = _untrained(preset, data, image_size, backbone, device)
     idx = ds.indices(split=None if split == "all" else split) or list(range(len(ds)))
     ps = prepare(ds, idx[: max(frames, train_items) * 4], model.image_size)
-    with _bar("bench") as progress:
+    with progress_bar("bench") as progress:
         res = bench(model, ps, frames=frames, repeats=repeats, train_items=train_items, progress=progress)
     res["torch"] = torch.__version__
     _emit(res, as_json, format_bench(res))
@@ -313,7 +293,7 @@ def _untrained(preset: str, data: Path, image_size: Optional[int], backbone: Opt
     from detector.config import get_preset
     from detector.model import RGBXDetector, resolve_device
 
-    ds = _open(data)
+    ds = open_data(data)
     p = get_preset(preset)
     if backbone is not None:
         p.branch.backbone = None if backbone == "native" else backbone

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from adapt.cli_common import emit
+from adapt.cli._common import emit
 
 zoo_app = typer.Typer(help="Trained base stacks shipped with rgbx: what they are, where they came from, "
                            "whether they still match the code.", no_args_is_help=True)
@@ -82,12 +82,11 @@ def zoo_train(name: str = typer.Argument(..., help="Stack name: PLAN-oracle or P
     What `rgbx demo` and `rgbx loso` would train. Retrain only when the world or the model changed:
     every re-commit adds the stack's size to the history.
     """
-    from adapt.cli_common import log_line, progress_bar
-    from adapt.cli_model import _threads
+    from adapt.cli._common import log_line, progress_bar, set_threads
     from adapt.zoo import manifest, parse_name, train
 
     parse_name(name)
-    _threads(threads)
+    set_threads(threads)
     with progress_bar(name) as progress:
         dest = train(name, work, device=device, log=log_line, progress=progress, into=into)
     m = manifest(name) if into is None else json.loads((dest / "manifest.json").read_text())

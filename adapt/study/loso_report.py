@@ -12,7 +12,7 @@ import numpy as np
 
 from detector.evaluate import format_gain, paired_verdict
 
-# the goals table's note for a null recovery, by the arm's recovery_null (adapt/loso.py RECOVERY_NULL)
+# the goals table's note for a null recovery, by the arm's recovery_null (adapt/study/loso.py RECOVERY_NULL)
 NULL_REASONS = {"no_oracle_gap": "recovery undefined (the oracle does not beat the baseline agnostic beyond its paired interval)",
                 "nothing_adapted": "nothing adapted (no set joined the bank): the model is the baseline's"}
 

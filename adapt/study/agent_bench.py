@@ -9,8 +9,9 @@ from pathlib import Path
 
 import torch
 
-from adapt.agent import Agent
+from adapt.agent.runtime import Agent
 from adapt.config import AgentConfig, JobConfig
+from adapt.job.params import JobParams, enqueue
 from detector.checkpoint import load_models
 from detector.data import prepare_samples, to_unit
 from detector.model import resolve_device
@@ -71,7 +72,7 @@ def bench_job(models: Path, scene: str, frames: int = 200, seed: int = 0, device
             agent.store.candidate_add(cand, fid, s.time, pooled)
         agent.store.candidate_close(cand, "queued")
         agent.adapt = "inline"
-        jid = agent.store.enqueue("adapt", cand, {"job": cfg.job.__dict__, "fallback": cfg.fallback})
+        jid = enqueue(agent.store, cand, JobParams.of(cfg))  # the agent's own params: both rivals at the gate
         t0 = _time.perf_counter()
         agent.run_job_inline(jid)
         wall = _time.perf_counter() - t0

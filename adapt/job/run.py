@@ -19,12 +19,12 @@ from typing import Callable
 import numpy as np
 import torch
 
-from adapt.basefit import REPLAY_FILE, Replay, load_base_monitor
-from adapt.bankfiles import SET_KIND, current_classifier_scenes, load_classifier, save_classifier
-from adapt.config import JobConfig
-from adapt.gate import GateRules, GateScores, decide
-from adapt.labels import ground_truth, pseudo_labels, pseudo_quality
-from adapt.novelty import NoveltyMonitor
+from adapt.novelty.base_fit import REPLAY_FILE, Replay, load_base_monitor
+from adapt.bank_files import SET_KIND, current_classifier_scenes, load_classifier, save_classifier
+from adapt.job.params import JobParams
+from adapt.job.gate import GateRules, GateScores, decide
+from adapt.job.labels import ground_truth, pseudo_labels, pseudo_quality
+from adapt.novelty.monitor import NoveltyMonitor
 from detector.cache import FeatureCache
 from detector.checkpoint import add_set_file, file_sha256, save_set
 from detector.config import get_preset
@@ -36,13 +36,13 @@ from detector.train_detector import train_x_norm
 from detector.train_fusion import score_set_on_cache, train_fusion_set
 from memory.store import BankEntry, Job, Store
 from scenarios.sample import Sample
+from detector.files import atomic_write, write_json
 
 STEPS = ("labels", "cache", "train", "classifier", "monitor", "gate", "register")
 SET_FILE = "set.safetensors"  # the trained set, in the job folder and in its bank entry
 ADOPTED_FILE = "adopted.safetensors"  # a copy of the unknown-scene set, when the gate keeps that
 
-# Test hook: called with the step name before each step runs (tests inject crashes here).
-BEFORE_STEP: Callable[[str], None] | None = None
+StepHook = Callable[[str], None]  # called with a step's name before it runs (tests inject crashes)
 
 
 # what a reopened candidate carries while it buffers for a refinement (Agent.step, Store.candidate_reopen)
@@ -66,9 +66,7 @@ class JobRejected(Exception):
 
 
 def _dump(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
-    tmp.replace(path)
+    write_json(path, obj, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
 
 
 def _load(path: Path):
@@ -79,16 +77,17 @@ class AdaptationJob:
     """Runs one claimed job against a model that holds the current bank (it is modified)."""
 
     def __init__(self, store: Store, job: Job, owner: str, model: RGBXDetector, models_dir: Path,
-                 log: Callable[[str], None] | None = None):
+                 log: Callable[[str], None] | None = None, before_step: StepHook | None = None):
         self.store, self.job, self.owner, self.model = store, job, owner, model
+        self.before_step = before_step
         self.models_dir = Path(models_dir)
-        self.cfg = JobConfig(**job.params.get("job", {}))
-        self.fallback = job.params.get("fallback", model.config.fallback)
+        params = JobParams.from_dict(job.params, model.config.fallback)
+        self.cfg, self.fallback = params.job, params.fallback
         # the set the agent detects this scene with until the job lands (its frames are unknown)
-        self.unknown_set = job.params.get("unknown_set")
+        self.unknown_set = params.unknown_set
         # a refinement trains the next version of a scene a job made (its candidate, reopened);
         # its working set must not overwrite the bank's current one until the gate has compared them
-        self.refine = job.params.get("refine")
+        self.refine = params.refine
         self.name = self.refine or f"new-{job.id}"  # the scene: classifier class and bank entry name
         self.set_name = f"{self.refine}-r{job.id}" if self.refine else self.name  # in the job's model
         self.dir = store.root / "jobs" / str(job.id)
@@ -112,8 +111,8 @@ class AdaptationJob:
     def run(self) -> dict:
         self.metrics = metrics = {"scene": self.name}
         for step in STEPS:
-            if BEFORE_STEP is not None:
-                BEFORE_STEP(step)
+            if self.before_step is not None:
+                self.before_step(step)
             self.heartbeat()
             t0 = _time.perf_counter()
             try:
@@ -479,9 +478,7 @@ class AdaptationJob:
                  "classifier.safetensors": "classifier.safetensors", "monitor.json": "monitor.json"}
         files[mon["arrays"]["file"]] = mon["arrays"]["file"]  # the monitor JSON names its arrays file
         for name, src in files.items():
-            tmp = dest / f".{name}.tmp"
-            shutil.copyfile(self.dir / src, tmp)
-            tmp.replace(dest / name)
+            atomic_write(dest / name, lambda tmp, src=src: shutil.copyfile(self.dir / src, tmp))
         rel = lambda p: str(p.relative_to(self.store.root))  # noqa: E731
         train = _load(self.dir / "train.json")
         cls = _load(self.dir / "classifier.json")
@@ -508,9 +505,9 @@ class AdaptationJob:
 
 
 def run_claimed(store: Store, job: Job, owner: str, model: RGBXDetector, models_dir: Path,
-                log: Callable[[str], None] | None = None) -> str:
+                log: Callable[[str], None] | None = None, before_step: StepHook | None = None) -> str:
     """Run a job this owner holds; ends it done / rejected / failed. Returns the final status."""
-    runner = AdaptationJob(store, job, owner, model, models_dir, log)
+    runner = AdaptationJob(store, job, owner, model, models_dir, log, before_step)
     try:
         metrics = runner.run()
     except ClassifierConflict as e:  # another job's classifier landed first: regrow on top of it

@@ -15,24 +15,23 @@ from pathlib import Path
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
-from adapt.novelty import NoveltyMonitor
+from adapt.novelty.monitor import NoveltyMonitor
 from detector.checkpoint import add_set_file, file_sha256
 from detector.classifier import SceneClassifier
 from detector.errors import ModelError
 from detector.model import RGBXDetector
 from memory.errors import StoreError
 from memory.store import BankEntry, Store
+from detector.files import atomic_write
 
 SET_KIND = "fusion"
 
 
 def save_classifier(classifier: SceneClassifier, path: Path) -> str:
     """Classifier weights + scene names in one safetensors file (atomic); returns its sha256."""
-    tmp = path.with_name(path.name + ".tmp")
     state = {k: v.detach().cpu().contiguous() for k, v in classifier.state_dict().items()}
-    save_file(state, str(tmp), metadata={"scenes": json.dumps(list(classifier.scenes)),
-                                         "in_features": str(classifier.in_features)})
-    tmp.replace(path)
+    meta = {"scenes": json.dumps(list(classifier.scenes)), "in_features": str(classifier.in_features)}
+    atomic_write(path, lambda tmp: save_file(state, str(tmp), metadata=meta))
     return file_sha256(path)
 
 

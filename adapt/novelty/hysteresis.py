@@ -15,6 +15,8 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
+from adapt.errors import ConfigError
+
 KNOWN, UNKNOWN = "known", "unknown"
 ENTER, EXIT = "enter", "exit"
 
@@ -62,15 +64,15 @@ class HysteresisConfig:
 
     def __post_init__(self) -> None:
         if not (1 <= self.k <= self.n):
-            raise ValueError(f"hysteresis needs 1 <= k <= n, got k={self.k} n={self.n}")
+            raise ConfigError(f"hysteresis needs 1 <= k <= n, got k={self.k} n={self.n}")
         if self.m < 1:
-            raise ValueError(f"hysteresis needs m >= 1, got m={self.m}")
+            raise ConfigError(f"hysteresis needs m >= 1, got m={self.m}")
         if self.smoothing not in SMOOTHERS:
-            raise ValueError(f"unknown smoothing {self.smoothing!r}; choose from {sorted(SMOOTHERS)}")
+            raise ConfigError(f"unknown smoothing {self.smoothing!r}; choose from {sorted(SMOOTHERS)}")
         if not 0.0 < self.alpha <= 1.0:
-            raise ValueError(f"ema alpha must be in (0, 1], got {self.alpha}")
+            raise ConfigError(f"ema alpha must be in (0, 1], got {self.alpha}")
         if self.window < 1:
-            raise ValueError(f"smoothing window must be >= 1, got {self.window}")
+            raise ConfigError(f"smoothing window must be >= 1, got {self.window}")
 
     def hysteresis_fields(self) -> dict[str, Any]:
         """Only this class's fields (a subclass such as MonitorConfig carries more)."""

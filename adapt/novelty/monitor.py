@@ -6,8 +6,8 @@ stays available behind one interface and the default is chosen from `rgbx monito
 
 Convention everywhere: HIGHER score = MORE novel. A frame is known when score <= threshold_, and
 the threshold is calibrated on known-scene VALIDATION frames so that `tpr` of them (95 % by
-default) are accepted as known. Temporal logic lives in `adapt.hysteresis`, metrics in
-`adapt.ood_metrics`, buffer clustering in `adapt.conditions`. Pure numpy/scikit-learn: logits and
+default) are accepted as known. Temporal logic lives in `adapt.novelty.hysteresis`, metrics in
+`adapt.novelty.metrics`, buffer clustering in `adapt.agent.conditions`. Pure numpy/scikit-learn: logits and
 pooled features come in as arrays, no model code here.
 
 Stored beside the models as `<name>.json` (config, scalars, calibration, name and sha256 of the
@@ -21,7 +21,7 @@ import hashlib
 import json
 import os
 import tempfile
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Sequence
 
@@ -32,8 +32,9 @@ from sklearn.covariance import LedoitWolf
 from sklearn.neighbors import NearestNeighbors
 
 from adapt.config import DEFAULT_SCORE
-from adapt.hysteresis import Hysteresis, HysteresisConfig
-from adapt.ood_metrics import evaluate_scores, threshold_at_tpr
+from adapt.novelty.hysteresis import Hysteresis, HysteresisConfig
+from adapt.novelty.metrics import evaluate_scores, threshold_at_tpr
+from adapt.errors import ConfigError, strict_kwargs
 from detector.errors import ModelError
 
 FORMAT = "rgbx-novelty-monitor"
@@ -70,7 +71,7 @@ def _columns(columns) -> list[int] | None:
         return None
     c = [int(v) for v in columns]
     if len(c) != 2 or not 0 <= c[0] < c[1]:
-        raise ValueError(f"feature columns must be [start, stop) with 0 <= start < stop, got {list(columns)}")
+        raise ConfigError(f"feature columns must be [start, stop) with 0 <= start < stop, got {list(columns)}")
     return c
 
 
@@ -143,7 +144,7 @@ class _LogitScore(NoveltyScore):
 
     def __init__(self, temperature: float = 1.0):
         if not temperature > 0:
-            raise ValueError(f"temperature must be > 0, got {temperature}")
+            raise ConfigError(f"temperature must be > 0, got {temperature}")
         self.temperature = float(temperature)
 
     def fit(self, logits=None, features=None, labels=None) -> "_LogitScore":
@@ -270,7 +271,7 @@ class KNNScore(_FeatureScore):
     def __init__(self, neighbors: int = 5, normalize: bool = True, max_bank: int = 5000, seed: int = 0,
                  columns: Sequence[int] | None = None, zscore_columns: Sequence[int] | None = None):
         if neighbors < 1 or max_bank < 1:
-            raise ValueError(f"knn needs neighbors >= 1 and max_bank >= 1, got {neighbors}, {max_bank}")
+            raise ConfigError(f"knn needs neighbors >= 1 and max_bank >= 1, got {neighbors}, {max_bank}")
         self.neighbors, self.normalize = int(neighbors), bool(normalize)
         self.max_bank, self.seed = int(max_bank), int(seed)
         self.columns, self.zscore_columns = _columns(columns), _columns(zscore_columns)
@@ -329,22 +330,18 @@ class MonitorConfig(HysteresisConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.score not in SCORES:
-            raise ValueError(f"unknown novelty score {self.score!r}; choose from {sorted(SCORES)}")
+            raise ConfigError(f"unknown novelty score {self.score!r}; choose from {sorted(SCORES)}")
         if not 0.0 < self.tpr < 1.0:
-            raise ValueError(f"calibration tpr must be in (0, 1), got {self.tpr}")
+            raise ConfigError(f"calibration tpr must be in (0, 1), got {self.tpr}")
         self.columns = _columns(self.columns)
         self.zscore_columns = _columns(self.zscore_columns)
         if self.columns and self.zscore_columns and max(self.columns[0], self.zscore_columns[0]) < min(
                 self.columns[1], self.zscore_columns[1]):
-            raise ValueError(f"feature columns {self.columns} and zscore columns {self.zscore_columns} overlap")
+            raise ConfigError(f"feature columns {self.columns} and zscore columns {self.zscore_columns} overlap")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "MonitorConfig":
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown monitor config keys {unknown}")
-        return cls(**d)
+        return cls(**strict_kwargs(cls, d, "monitor config"))
 
 
 class NoveltyMonitor:
@@ -497,7 +494,7 @@ def compare_scores(
     tpr: float = 0.95,
 ) -> dict[str, dict[str, float]]:
     """Fit each score on the training frames and compare it on held-out known vs novel frames:
-    {name: {auroc, fpr95, detect_at_known_tpr, n_known, n_novel}} (see adapt.ood_metrics).
+    {name: {auroc, fpr95, detect_at_known_tpr, n_known, n_novel}} (see adapt.novelty.metrics).
     names=None: every score whose input (logits or features) is given for all three splits."""
     have = {
         "logits": all(a is not None for a in (train_logits, known_logits, novel_logits)),
@@ -508,7 +505,7 @@ def compare_scores(
     known, novel = {}, {}
     for n in names:
         if n not in SCORES:
-            raise ValueError(f"unknown novelty score {n!r}; choose from {sorted(SCORES)}")
+            raise ConfigError(f"unknown novelty score {n!r}; choose from {sorted(SCORES)}")
         mon = NoveltyMonitor(MonitorConfig(**{**base, "score": n}))
         mon.fit(logits=train_logits, features=train_features, labels=train_labels)
         known[n] = mon.score(logits=known_logits, features=known_features)

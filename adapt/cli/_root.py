@@ -8,6 +8,7 @@ import threading
 import click
 import typer
 
+from adapt.errors import ConfigError
 from detector.errors import ModelError
 from memory.errors import StoreError
 from scenarios.errors import DataError
@@ -36,7 +37,7 @@ def _click_classes(name: str) -> tuple[type, ...]:
 CLICK_EXIT, CLICK_ABORT, CLICK_ERROR = _click_classes("Exit"), _click_classes("Abort"), _click_classes("ClickException")
 
 # Errors that mean "bad input", not "bug": printed as one line, exit code 2.
-USER_ERRORS = (DataError, StoreError, ModelError, FileNotFoundError, NotADirectoryError)
+USER_ERRORS = (DataError, StoreError, ModelError, ConfigError, FileNotFoundError, NotADirectoryError)
 
 
 @app.callback()
@@ -45,9 +46,9 @@ def _root() -> None:
 
 
 def _register() -> None:
-    from adapt import cli_agent, cli_data, cli_env, cli_loso, cli_memory, cli_model, cli_render, cli_viz, cli_zoo
+    from adapt.cli import agent, data, env, loso, memory, model, render, viz, zoo
 
-    for mod in (cli_render, cli_data, cli_model, cli_memory, cli_agent, cli_loso, cli_viz, cli_env, cli_zoo):
+    for mod in (render, data, model, memory, agent, loso, viz, env, zoo):
         mod.register(app)
 
 

@@ -48,12 +48,13 @@ def viz_cmd(
     as_json: bool = typer.Option(False, "--json", help="print files and X shares as one JSON object"),
 ) -> None:
     """Detections per mode on RGB | X, and normalised channel attention per scene (PNG)."""
-    from adapt.cli_model import _bar, _emit, _open, _threads
-    from adapt.viz import (NORMALISATION, attention_profile, attention_share, check_modes, detection_grid,
-                           plot_attention, write_atomic)
+    from adapt.cli._common import emit as _emit
+    from adapt.cli._common import open_data, progress_bar, set_threads
+    from adapt.study.viz import (NORMALISATION, attention_profile, attention_share, check_modes, detection_grid,
+                                 plot_attention, write_atomic)
     from detector.checkpoint import load_models
 
-    _threads(threads)
+    set_threads(threads)
     if frames < 1 or attention_frames < 1:
         raise ModelError("--frames and --attention-frames must be at least 1")
     if not 0.0 <= threshold <= 1.0:
@@ -62,7 +63,7 @@ def viz_cmd(
         raise ModelError(f"--out {out}: exists and is not a folder")
     model = load_models(models, device=device)
     mode_list = check_modes(model, _csv(modes))
-    ds = _open(data, model.class_names)
+    ds = open_data(data, model.class_names)
     sp = None if split == "all" else split
     present = [s for s in ds.scenes if ds.indices({s}, sp)]
     if not present:
@@ -75,7 +76,7 @@ def viz_cmd(
         raise ModelError(f"{models}: the bank has no agnostic set (sets: {', '.join(model.sets) or 'none'})")
 
     profiles, shares = {}, {}
-    with _bar("viz") as progress:
+    with progress_bar("viz") as progress:
         for k, s in enumerate(chosen):  # attention first: all computing is done before any file is written
             idx = ds.indices({s}, sp)[:attention_frames]
             shares[s] = {}

@@ -1,5 +1,6 @@
 """Helpers every `rgbx` command group shares: one JSON object on stdout with its environment,
-and progress on stderr that a log file can read too (a bar only draws on a terminal)."""
+progress on stderr that a log file can read too (a bar only draws on a terminal), the torch
+thread setting and opening a dataset folder."""
 from __future__ import annotations
 
 import json
@@ -24,6 +25,22 @@ def emit(obj, as_json: bool, text: str = "") -> None:
         sys.stdout.write(json.dumps(with_environment(obj), default=str) + "\n")
     else:
         typer.echo(text)
+
+
+def set_threads(threads: int | None) -> None:
+    """``--threads``: torch's CPU threads for this process (None: torch's default)."""
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
+def open_data(data, class_names=None):
+    """A dataset folder in any registered format (scenarios.readers), with ``class_names`` if given."""
+    from scenarios.readers import open_dataset
+
+    kw = {} if class_names is None else {"classes": list(class_names)}
+    return open_dataset(data, **kw)
 
 
 def log_line(line: str) -> None:

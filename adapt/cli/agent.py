@@ -13,8 +13,8 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from adapt.cli_common import emit as _emit
-from adapt.cli_common import log_line
+from adapt.cli._common import emit as _emit
+from adapt.cli._common import log_line
 from adapt.config import ADAPT_MODES, DEFAULT_SCORE, LABEL_SOURCES, AgentConfig, JobConfig
 
 err = Console(stderr=True)
@@ -56,8 +56,8 @@ def drive(
     as_json: bool = typer.Option(False, "--json", help="print the summary as one JSON object"),
 ) -> None:
     """Stream a drive or a folder through the agent: route, flag unknown scenes, buffer, adapt."""
-    from adapt.agent import Agent
-    from adapt.sources import open_source
+    from adapt.agent.runtime import Agent
+    from adapt.agent.sources import open_source
 
     _choice(labels, LABEL_SOURCES, "--labels")
     _choice(adapt, ADAPT_MODES, "--adapt")
@@ -73,8 +73,7 @@ def drive(
         from memory.store import Store
 
         with Store.open(agent, create=False) as st:
-            saved = st.meta_get("agent_config")
-        cfg = AgentConfig.from_dict(saved) if saved else None
+            cfg = AgentConfig.saved_in(st)
     cfg = cfg or AgentConfig()
     cfg.job = JobConfig(**{**cfg.job.__dict__, "labels": labels})
     if trigger_frames is not None:
@@ -123,7 +122,7 @@ def worker(
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Serve an agent's adaptation jobs in this process (the agent keeps driving)."""
-    from adapt.worker import work
+    from adapt.agent.worker import work
 
     ran = work(agent, models, device, once=once, poll_s=poll, log=_log)
     _emit({"jobs": ran}, as_json, "\n".join(f"job {r['id']}: {r['status']}" for r in ran) or "no jobs")
@@ -140,8 +139,8 @@ def monitor_fit(
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Fit and calibrate the novelty monitor; writes monitor.json and replay.safetensors."""
-    from adapt.basefit import fit_base_monitor
-    from adapt.novelty import MonitorConfig
+    from adapt.novelty.base_fit import fit_base_monitor
+    from adapt.novelty.monitor import MonitorConfig
     from detector.checkpoint import load_models
     from detector.model import resolve_device
     from scenarios.readers import open_dataset
@@ -167,7 +166,7 @@ def monitor_eval(
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """AUROC and FPR@95TPR of every novelty score (msp, energy, mahalanobis, knn)."""
-    from adapt.basefit import monitor_evidence
+    from adapt.novelty.base_fit import monitor_evidence
     from detector.checkpoint import load_models
     from detector.model import resolve_device
     from scenarios.readers import open_dataset
@@ -197,7 +196,7 @@ def demo(
 
     The base stack comes from the zoo when it ships one (`rgbx zoo list`), else it is trained in --work.
     """
-    from adapt.demo import run_demo
+    from adapt.study.demo import run_demo
 
     _choice(labels, ("gt", "pseudo"), "--labels")
     res = run_demo(work, plan, hidden, labels, device, log=_log, progress=_epoch_log, retrain=retrain)
@@ -233,7 +232,7 @@ def agent_bench(
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Agent loop frames/s vs bare adaptive inference on the same frames; adaptation job time by step."""
-    from adapt.bench import bench_job, bench_loop
+    from adapt.study.agent_bench import bench_job, bench_loop
 
     res = {"loop": bench_loop(models, frames, device=device)}
     if job_scene:
@@ -257,9 +256,7 @@ def adapt_candidate(
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Queue an adaptation job for a buffered candidate (e.g. after labelling its exported frames)."""
-    from dataclasses import asdict
-
-    from adapt.agent import JOB_KIND
+    from adapt.job.params import JobParams, enqueue
     from memory.store import Store
 
     _choice(labels, ("import", "gt", "pseudo"), "--labels")
@@ -268,14 +265,11 @@ def adapt_candidate(
         busy = [j.id for j in store.jobs() if j.candidate_id == candidate and j.status in ("pending", "running")]
         if busy:
             raise typer.BadParameter(f"candidate {candidate} already has job {busy[0]} {store.job(busy[0]).status}")
-        saved = store.meta_get("agent_config")
-        cfg = AgentConfig.from_dict(saved) if saved else AgentConfig()
-        job_cfg = JobConfig(**{**asdict(cfg.job), "labels": labels})
-        jid = store.enqueue(JOB_KIND, cand.id, {"job": asdict(job_cfg), "fallback": cfg.fallback,
-                                                "unknown_set": cfg.unknown_set})
+        cfg = AgentConfig.saved_in(store) or AgentConfig()
+        jid = enqueue(store, cand.id, JobParams.of(cfg, labels=labels))
     res = {"job": jid, "candidate": candidate, "labels": labels, "status": "pending"}
     if run:
-        from adapt.worker import work
+        from adapt.agent.worker import work
 
         ran = work(agent, None, device, once=True, log=_log)
         res["status"] = next((r["status"] for r in ran if r["id"] == jid), "pending")

@@ -7,10 +7,10 @@ import time as _time
 from pathlib import Path
 from typing import Callable
 
-from adapt.agent import JOB_KIND, owner_name
-from adapt.bankfiles import BankSync
-from adapt.basefit import load_base_monitor
-from adapt.job import run_claimed
+from adapt.agent.runtime import JOB_KIND, owner_name
+from adapt.bank_files import BankSync
+from adapt.novelty.base_fit import load_base_monitor
+from adapt.job.run import run_claimed
 from detector.checkpoint import load_models
 from detector.errors import ModelError
 from detector.model import resolve_device
@@ -18,8 +18,10 @@ from memory.store import Store
 
 
 def work(agent_dir: str | Path, models_dir: str | Path | None = None, device: str = "auto", once: bool = False,
-         poll_s: float = 2.0, max_jobs: int | None = None, log: Callable[[str], None] | None = None) -> list[dict]:
-    """Run jobs until stopped (``once``: until the queue is empty). Returns [{id, status}]."""
+         poll_s: float = 2.0, max_jobs: int | None = None, log: Callable[[str], None] | None = None,
+         before_step: Callable[[str], None] | None = None) -> list[dict]:
+    """Run jobs until stopped (``once``: until the queue is empty). Returns [{id, status}].
+    ``before_step`` sees each job step's name before it runs (tests inject crashes there)."""
     log = log or (lambda line: None)
     store = Store.open(agent_dir, create=False)
     try:
@@ -42,7 +44,7 @@ def work(agent_dir: str | Path, models_dir: str | Path | None = None, device: st
                 continue
             log(f"job {job.id}: claimed (attempt {job.attempts})")
             bank.sync(store)
-            status = run_claimed(store, job, owner, copy.deepcopy(model), Path(models_dir), log)
+            status = run_claimed(store, job, owner, copy.deepcopy(model), Path(models_dir), log, before_step)
             log(f"job {job.id}: {status}")
             ran.append({"id": job.id, "status": status})
         return ran

@@ -1,0 +1,63 @@
+"""The learning curve's label arms: pseudo-labels from a teacher that is neither rival replace the
+buffer's boxes (in input pixels, above the threshold), the teacher's quality is measured against
+the boxes it replaced, and the table keeps the arms apart."""
+from __future__ import annotations
+
+import numpy as np
+
+import adapt.study.exposure as exposure
+from adapt.study.exposure_plot import table
+from detector.data import PreparedSet
+from detector.model import Detections
+
+
+def _prepared(boxes: list[np.ndarray], scale: float = 0.5) -> PreparedSet:
+    n = len(boxes)
+    return PreparedSet(64, np.zeros((n, 64, 64, 3), np.uint8), np.zeros((n, 64, 64), np.uint8),
+                       [np.asarray(b, np.float32).reshape(-1, 4) for b in boxes],
+                       [np.zeros(len(b), np.int64) for b in boxes], np.full(n, scale, np.float32),
+                       np.full((n, 2), 128), np.arange(1, n + 1), ["fog"] * n, [f"f{i}" for i in range(n)],
+                       ["person"])
+
+
+def test_pseudo_labels_replace_the_buffers_boxes(monkeypatch):
+    gt = [[[10, 10, 20, 20]], [[30, 30, 40, 40]]]  # input pixels (scale 0.5 of 128-px originals)
+    dets = [Detections(np.array([[20, 20, 40, 40], [80, 80, 100, 100]], np.float32), np.array([0.9, 0.2], np.float32),
+                       np.array([0, 0])),  # original pixels: the first is gt[0] exactly; the second is under 0.3
+            Detections(np.array([[0, 0, 8, 8]], np.float32), np.array([0.7], np.float32), np.array([0]))]
+    seen = {}
+
+    def fake_run_modes(model, ps, modes):
+        seen["modes"] = list(modes)
+        return {"detections": {modes[0]: dets}}
+
+    monkeypatch.setattr(exposure, "run_modes", fake_run_modes)
+    ps = _prepared(gt)
+    out, q = exposure.pseudo_labelled(object(), ps)
+    assert seen["modes"] == [exposure.TEACHER] and exposure.TEACHER not in ("agnostic", "x-adapter")
+    np.testing.assert_allclose(out.boxes[0], [[10, 10, 20, 20]])  # scaled to input pixels, 0.2 dropped
+    np.testing.assert_allclose(out.boxes[1], [[0, 0, 4, 4]])
+    assert [len(v) for v in out.labels] == [1, 1]
+    assert q == {"precision": 0.5, "recall": 0.5, "boxes": 2}  # one of two right, one of two gt found
+    np.testing.assert_allclose(ps.boxes[1], [[30, 30, 40, 40]])  # the ground-truth set is left as it was
+
+
+def test_a_label_arm_outside_gt_and_pseudo_is_refused():
+    import pytest
+
+    from scenarios.errors import DataError
+
+    with pytest.raises(DataError, match="label arms"):
+        exposure.learning_curve(None, None, None, "fog", [150], ["x-bn+set"], labels=("teacher",))
+
+
+def test_the_table_keeps_the_label_arms_apart():
+    row = {"exposure": 600, "drives": 4, "train": 464, "val": 120, "variant": "x-bn+set", "mode": "fixed:new",
+           "map50": 0.5, "ci95": [0.4, 0.6], "vs_fallback": {"delta": 0.05, "ci95": [0.01, 0.09]},
+           "vs_x_adapter": None, "x_alone": 0.5, "params": 10, "params_pct": 0.1}
+    run = {"scene": "fog", "split": "test", "base": {"x": 0.5, "rgb": 0.1, "late": 0.5, "x-adapter": 0.4,
+                                                      "agnostic": 0.45}, "rows": [row, {**row, "labels": "pseudo"}]}
+    text = table([run])
+    assert "minus agnostic" in text  # the late rule is not taken for the fallback
+    assert "| x-bn+set |" in text and "| x-bn+set, pseudo-labels |" in text
+    assert "**+0.050 [+0.010, +0.090]**" in text
