@@ -2,7 +2,7 @@ import json, sys
 from pathlib import Path
 import torch
 torch.set_num_threads(1)
-from adapt.experiment import adapted_model, plan_world
+from adapt.study.stages import adapted_model, plan_world
 from detector.checkpoint import load_models
 from detector.evaluate import evaluate, paired_gain
 from scenarios.loso import get_plan

@@ -1,5 +1,5 @@
 """The learning curve as the study ran it before `rgbx loso --exposure` existed: the same code
-(adapt/exposure.py, moved there unchanged but for the bn variants and the rgb column), called on
+(adapt/study/exposure.py, moved there unchanged but for the bn variants and the rgb column), called on
 a scratch folder with a zoo stack named directly. The figures in exposure.md came from this
 command; `rgbx loso --plan demo --protocol deploy --hide SCENE --exposure ...` is the product's.
 
@@ -17,8 +17,8 @@ import torch
 
 from adapt import zoo
 from adapt.envinfo import environment
-from adapt.experiment import plan_world
-from adapt.exposure import VARIANTS, learning_curve
+from adapt.study.stages import plan_world
+from adapt.study.exposure import VARIANTS, learning_curve
 from detector.checkpoint import load_models
 
 

@@ -19,8 +19,8 @@ from pathlib import Path
 import torch
 
 import scenarios.loso as loso
-from adapt.demo import run_demo
-from adapt.experiment import adapted_model, agent_config, plan_world
+from adapt.study.demo import run_demo
+from adapt.study.stages import adapted_model, agent_config, plan_world
 from detector.checkpoint import load_models
 from detector.evaluate import evaluate, format_gain, paired_gain
 

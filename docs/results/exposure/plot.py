@@ -8,7 +8,7 @@ import json
 import sys
 from pathlib import Path
 
-from adapt.exposure_plot import figure, table
+from adapt.study.exposure_plot import figure, table
 
 if len(sys.argv) < 3:
     sys.exit(__doc__.split("\n\n")[1])

@@ -1,5 +1,5 @@
 """Run a finished job's gate again on its own held-out frames under another gate rule, with the
-job's own code (adapt.job.AdaptationJob.step_gate) on a copy of its folder; the agent's folder is
+job's own code (adapt.job.run.AdaptationJob.step_gate) on a copy of its folder; the agent's folder is
 only read. Prints the verdict and the paired intervals of gate.json. For a job that ran first on
 its models (no earlier bank entries), as in every LOSO arm's job 1.
 
@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from adapt.config import JobConfig
-from adapt.job import AdaptationJob, JobRejected
+from adapt.job.run import AdaptationJob, JobRejected
 from detector.checkpoint import load_models
 from memory.store import Store
 

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import torch
 
-from adapt.agent import Agent
-from adapt.experiment import adapted_model, agent_config, plan_world
-from adapt.sources import spec_source
+from adapt.agent.runtime import Agent
+from adapt.study.stages import adapted_model, agent_config, plan_world
+from adapt.agent.sources import spec_source
 from detector.checkpoint import load_models
 from detector.evaluate import evaluate, paired_gain
 from scenarios.loso import get_plan

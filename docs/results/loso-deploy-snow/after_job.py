@@ -9,7 +9,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-from adapt.drive_eval import drive_map50
+from adapt.study.drive_eval import drive_map50
 from memory.store import Store
 
 root = Path(sys.argv[1]) / "snow"

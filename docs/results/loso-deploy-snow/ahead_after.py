@@ -4,8 +4,8 @@ import sys
 from pathlib import Path
 import torch
 torch.set_num_threads(1)
-from adapt import loso as L
-from adapt.experiment import agent_config, adapted_model, plan_world
+from adapt.study import loso as L
+from adapt.study.stages import agent_config, adapted_model, plan_world
 from detector.checkpoint import file_sha256, load_models
 from detector.evaluate import evaluate
 from detector.model import resolve_device

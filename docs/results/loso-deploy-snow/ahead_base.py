@@ -4,7 +4,7 @@ import sys
 from pathlib import Path
 import torch
 torch.set_num_threads(1)
-from adapt.experiment import ensure_base, plan_world
+from adapt.study.stages import ensure_base, plan_world
 from scenarios.loso import get_plan, LosoPlan
 plan = get_plan(sys.argv[1]).with_(protocol="deploy")
 out, which = Path(sys.argv[2]), sys.argv[3]

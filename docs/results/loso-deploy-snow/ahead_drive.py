@@ -4,12 +4,12 @@ import sys
 from pathlib import Path
 import torch
 torch.set_num_threads(1)
-from adapt import loso as L
-from adapt.experiment import agent_config, cached_json, plan_world
+from adapt.study import loso as L
+from adapt.study.stages import agent_config, cached_json, plan_world
 from detector.checkpoint import file_sha256, load_models
 from detector.evaluate import evaluate
 from detector.model import resolve_device
-from adapt.basefit import monitor_evidence
+from adapt.novelty.base_fit import monitor_evidence
 from scenarios.loso import get_plan
 
 plan = L.resolve_protocol(get_plan(sys.argv[1]), "deploy")

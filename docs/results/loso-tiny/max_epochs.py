@@ -8,7 +8,7 @@ import time
 
 import torch
 
-from adapt.loso import run_loso
+from adapt.study.loso import run_loso
 from scenarios.loso import get_plan
 
 torch.set_num_threads(1)

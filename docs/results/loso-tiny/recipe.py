@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from adapt.loso import run_loso
+from adapt.study.loso import run_loso
 from detector import config as C
 from scenarios.loso import get_plan
 

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from adapt.loso_report import fmt
+from adapt.study.loso_report import fmt
 from detector.bank import AGNOSTIC, X_ADAPTER
 from detector.cache import FeatureCache
 from detector.checkpoint import load_models

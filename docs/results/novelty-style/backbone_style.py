@@ -4,8 +4,8 @@ import numpy as np, torch, itertools
 from detector.checkpoint import load_models
 from detector.data import prepare, to_unit
 from scenarios.paired import PairedDataset
-from adapt.novelty import MahalanobisScore
-from adapt.ood_metrics import evaluate_scores
+from adapt.novelty.monitor import MahalanobisScore
+from adapt.novelty.metrics import evaluate_scores
 torch.set_num_threads(1)
 model = load_models(sys.argv[1] + '/oracle').eval()
 ds = PairedDataset(sys.argv[1] + '/world')

@@ -2,8 +2,8 @@
 protocol: the baseline's detectors are the oracle's, so its features are the same)."""
 import numpy as np, sys
 from detector.cache import FeatureCache
-from adapt.novelty import MahalanobisScore, KNNScore
-from adapt.ood_metrics import evaluate_scores
+from adapt.novelty.monitor import MahalanobisScore, KNNScore
+from adapt.novelty.metrics import evaluate_scores
 
 tr = FeatureCache.load(sys.argv[1] + '/oracle/stages/cache_train', mmap=False)
 va = FeatureCache.load(sys.argv[1] + '/oracle/stages/cache_val', mmap=False)

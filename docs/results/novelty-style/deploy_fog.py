@@ -4,8 +4,8 @@ import sys
 import cv2
 import numpy as np
 import torch
-from adapt.novelty import MahalanobisScore
-from adapt.ood_metrics import evaluate_scores
+from adapt.novelty.monitor import MahalanobisScore
+from adapt.novelty.metrics import evaluate_scores
 from detector.checkpoint import load_models
 from detector.data import prepare, to_unit
 from scenarios.paired import PairedDataset

@@ -1,21 +1,22 @@
 """Why the monitor reads image statistics (standardised) beside the style statistics (L2).
 
-Usage: python image_stats.py REPORT REPORT2
+Usage: python image_stats.py REPORT REPORT2 REAL
   REPORT  = a `rgbx loso --plan demo --protocol paper` folder (its oracle's detectors saw every scene)
   REPORT2 = a `rgbx loso --plan demo --hide fog --protocol deploy` folder (detectors never saw fog)
+  REAL    = a folder holding the real sample pairs as msrs/ and llvip/ (any reader's format)
 Prints, per hidden scene: AUROC / FPR@95TPR of the hidden scene's VALIDATION stills against the
 known ones (fit on known train stills, threshold on known validation stills), and the fraction of
 the LOSO drive's known-segment frames over that threshold (raw, before the hysteresis); then the
-same feature choices on the real samples in ../shared/data/real (tiny: 50 MSRS and 47 LLVIP pairs,
-20 random halvings)."""
+same feature choices on the real samples in REAL (tiny: 50 MSRS and 47 LLVIP pairs, 20 random
+halvings)."""
 import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from adapt.novelty import MonitorConfig, NoveltyMonitor
-from adapt.ood_metrics import evaluate_scores
+from adapt.novelty.monitor import MonitorConfig, NoveltyMonitor
+from adapt.novelty.metrics import evaluate_scores
 from detector.checkpoint import load_models
 from detector.data import prepare, prepare_sample, prepare_samples, to_unit
 from detector.frame_stats import IMAGE_STATS, image_statistics, style_statistics
@@ -25,7 +26,7 @@ from scenarios.paired import PairedDataset
 from scenarios.readers import open_dataset
 
 torch.set_num_threads(1)
-REAL = Path(__file__).resolve().parents[4] / "shared" / "data" / "real"
+REAL = Path(sys.argv[3]) if len(sys.argv) > 3 else None  # the real sample pairs (not in the repository)
 
 
 @torch.no_grad()
@@ -106,6 +107,8 @@ def real(model_dir: str) -> None:
 
 
 if __name__ == "__main__":
+    if REAL is None:
+        sys.exit("usage: python image_stats.py REPORT REPORT2 REAL (see the docstring)")
     report, report2 = sys.argv[1], sys.argv[2]
     real(f"{report}/oracle")
     synthetic(report2, "fog/baseline", ["fog"])

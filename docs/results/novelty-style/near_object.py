@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import torch
 
-from adapt.novelty import NoveltyMonitor
+from adapt.novelty.monitor import NoveltyMonitor
 from detector.checkpoint import load_models
 from detector.data import prepare_samples, to_unit
 from memory.store import Store

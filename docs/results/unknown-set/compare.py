@@ -5,7 +5,7 @@ on its frames the monitor called unknown in drive A, and on the known segments' 
 import json
 import sys
 
-from adapt.drive_eval import drive_scorer
+from adapt.study.drive_eval import drive_scorer
 from detector.coco import paired_interval
 from memory.store import Store
 

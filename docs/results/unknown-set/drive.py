@@ -2,7 +2,7 @@
 
 Usage: python drive.py MODELS WORLD HIDDEN UNKNOWN_SET OUT   (UNKNOWN_SET: fallback | x-adapter)
 Drives a fresh agent (the `demo` plan's drive and agent settings, gt labels, inline job) over the
-base stack MODELS and scores what it detected on the road (`adapt.drive_eval`): per true scene,
+base stack MODELS and scores what it detected on the road (`adapt.study.drive_eval`): per true scene,
 and the hidden scene's frames split by the monitor's state at that frame. Prints one JSON line."""
 import json
 import shutil
@@ -11,10 +11,10 @@ from pathlib import Path
 
 import torch
 
-from adapt.agent import Agent
-from adapt.drive_eval import drive_map50
-from adapt.experiment import agent_config
-from adapt.sources import spec_source
+from adapt.agent.runtime import Agent
+from adapt.study.drive_eval import drive_map50
+from adapt.study.stages import agent_config
+from adapt.agent.sources import spec_source
 from scenarios.loso import get_plan
 
 torch.set_num_threads(1)
