@@ -2,6 +2,7 @@
 
 Measured information for the CI log, not an assertion: a figure that moves with the thread
 count (a different reduction order in the float kernels) cannot be asserted at its noise floor.
+One hidden scene (night), not two: half the time, and the suite tests the rest.
 Usage: python .ci/thread_check.py WORK_DIR   (exit 0 unless a study itself fails)
 """
 from __future__ import annotations
@@ -15,7 +16,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 THREADS = (1, 2)
-STUDY = ["loso", "--plan", "tiny", "--hide", "night,day", "--labels", "gt", "--protocol", "paper",
+STUDY = ["loso", "--plan", "tiny", "--hide", "night", "--labels", "gt", "--protocol", "paper",
          "--device", "cpu", "--json"]
 
 
@@ -47,7 +48,7 @@ def main(work: Path) -> int:
     a, b = (dict(leaves(results[t]["runs"])) for t in THREADS)
     moved = [(k, a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
     env = results[THREADS[0]]["env"]
-    print(f"thread check on {env['cpu']} ({env['torch'].get('cpu_capability')}), tiny LOSO night+day, paper protocol: "
+    print(f"thread check on {env['cpu']} ({env['torch'].get('cpu_capability')}), tiny LOSO night, paper protocol: "
           + ", ".join(f"{t} thread(s) {took[t]:.0f} s" for t in THREADS))
     for t in THREADS:
         for h, r in results[t]["runs"].items():
