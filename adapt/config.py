@@ -59,6 +59,10 @@ class JobConfig:
     # best set for it on the early-stopping block): a scene the X detector never saw lacks
     # features, not fusion (docs/results/exposure.md).
     module: str = "set"
+    # After an accepted "xnorm" module: train it again by the same recipe on every buffered frame
+    # (the gate's tail too) and bank that; the gate judged the recipe on frames it never trained
+    # on. The demo plan's: its job trains on half of a 150-frame buffer (docs/results/exposure.md).
+    refit: bool = False
 
     def __post_init__(self) -> None:  # a bad value fails here, not as a cryptic error deep in a job
         if self.module not in JOB_MODULES:

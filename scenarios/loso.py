@@ -109,10 +109,11 @@ PLANS: dict[str, LosoPlan] = {
     # frames are too alike to train on; docs/results/demo-variants.md.
     # Its jobs train the X normalisation and a set on it (JobConfig.module "xnorm"): on the night
     # learning curve that module beat the fallback beyond its interval from one drive's 150
-    # frames, where a set alone did not (docs/results/exposure.md).
+    # frames, where a set alone did not; an accepted one is refit on all the buffered frames
+    # (chosen on the night val stills; docs/results/exposure.md).
     "demo": LosoPlan("demo", "demo", per_scene=300, known_frames=60, hidden_frames=220, drive_fps=2.5,
                      job_init_from="fallback", novelty_score="mahalanobis", hysteresis={"m": 15},
-                     job={"module": "xnorm"}),
+                     job={"module": "xnorm", "refit": True}),
 }
 
 

@@ -101,7 +101,7 @@ def test_gate_rejects_and_logs_its_figures(agent_copy):
         assert "classifier top-1 drops" in g["reasons"][3]
         assert 0.0 <= g["map50_new"] <= 1.0 and 0.0 <= g["map50_fallback"] <= 1.0
         assert g["unknown_set"] == "x-adapter" and 0.0 <= g["map50_unknown_set"] <= 1.0
-        assert set(job.metrics["seconds"]) == set(STEPS[:-1])  # never reached register
+        assert set(job.metrics["seconds"]) == set(STEPS[:STEPS.index("gate") + 1])  # ended at the gate
         assert job.metrics["frames_labelled"] > 0 and "old_scene_cls_acc" in job.metrics  # the steps it did run
         assert any(line.startswith("gate: new") and "rejected" in line for _, line in st.job_logs(jid))
         assert st.bank() == [] and st.bank_version() == 0 and bank_files(st) == []

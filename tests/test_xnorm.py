@@ -93,3 +93,25 @@ def test_a_job_can_train_an_x_normalisation(agent_copy):
         if status["status"] == "done":
             (entry,) = st.active_sets()
             assert load_set(st.root / entry.path)[0].has_xnorm
+
+
+def test_an_accepted_module_is_refit_on_every_buffered_frame_and_that_is_banked(agent_copy):
+    # a gate that accepts whatever trained (margin -1, no classifier limit): the test is of the refit
+    jid = requeue_with(agent_copy, module="xnorm", epochs=1, init_from="fallback", refit=True, gate_level=None,
+                       gate_margin=-1.0, gate_max_cls_drop=1.0, adopt_unknown_set=False)
+    status = work(agent_copy, once=True, device="cpu")[0]
+    assert status["id"] == jid and status["status"] == "done", status
+    d = agent_copy / "jobs" / str(jid)
+    refit = json.loads((d / "refit.json").read_text())
+    rows = json.loads((d / "labels.json").read_text())["rows"]
+    train = json.loads((d / "train.json").read_text())
+    assert refit["frames"] == len(rows) > train["train_frames"] and refit["xnorm_epochs"] >= 1
+    gated, _ = load_set(d / "set.safetensors")
+    again, info = load_set(d / "refit_set.safetensors")
+    assert info["meta"]["refit"] and again.has_xnorm
+    assert any(not torch.equal(w0, w1) for (w0, _), (w1, _) in zip(gated.xnorm(), again.xnorm()))
+    with Store.open(agent_copy, create=False) as st:
+        (entry,) = [e for e in st.active_sets() if e.job_id == jid]
+        assert entry.metrics["refit"] is True
+        banked, _ = load_set(st.root / entry.path)
+    assert all(torch.equal(w0, w1) and torch.equal(b0, b1) for (w0, b0), (w1, b1) in zip(banked.xnorm(), again.xnorm()))

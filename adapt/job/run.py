@@ -1,5 +1,5 @@
 """The adaptation job: labels -> cached frozen features -> a new fusion set -> grown classifier
--> recalibrated monitor -> gate -> bank.
+-> recalibrated monitor -> gate -> (refit on every frame) -> bank.
 
 Each step writes its result into the job's work folder (``AGENT/jobs/ID/``) before the next
 starts, so a crashed or failed job resumes where it stopped when retried. Nothing reaches the
@@ -38,9 +38,10 @@ from memory.store import BankEntry, Job, Store
 from scenarios.sample import Sample
 from detector.files import atomic_write, write_json
 
-STEPS = ("labels", "cache", "train", "classifier", "monitor", "gate", "register")
+STEPS = ("labels", "cache", "train", "classifier", "monitor", "gate", "refit", "register")
 SET_FILE = "set.safetensors"  # the trained set, in the job folder and in its bank entry
 ADOPTED_FILE = "adopted.safetensors"  # a copy of the unknown-scene set, when the gate keeps that
+REFIT_FILE = "refit_set.safetensors"  # the accepted recipe trained again on every buffered frame (JobConfig.refit)
 
 StepHook = Callable[[str], None]  # called with a step's name before it runs (tests inject crashes)
 
@@ -328,7 +329,8 @@ class AdaptationJob:
                  + ", ".join(f"{k} {v:.3f}" for k, v in scores.items()) + ")")
         return parent, fm if best == "trained" else m, {
             "module_values": fs.xnorm_values(), "module_val_map50": scores, "module_kept": best,
-            "xnorm_fit": {k: m[k] for k in ("best_map50", "best_epoch", "epochs", "seconds")}}
+            "xnorm_fit": {k: m[k] for k in ("best_map50", "best_epoch", "epochs", "seconds")},
+            "set_fit": {k: fm[k] for k in ("best_map50", "best_epoch", "epochs", "seconds")}}
 
     # ---- 4. classifier ------------------------------------------------------------------------
     def replay(self) -> tuple[np.ndarray, list[str], np.ndarray, list[str]]:
@@ -466,14 +468,60 @@ class AdaptationJob:
         save_set(self.model, source, path, {"scene": self.name, "parent": source, "job": self.job.id,
                                             "copied_from": source}, as_name=self.name)
 
-    # ---- 7. register --------------------------------------------------------------------------
+    # ---- 7. refit -----------------------------------------------------------------------------
+    def step_refit(self) -> dict:
+        """With ``JobConfig.refit``, an accepted X-normalisation module is trained again by the
+        recipe the gate accepted (same start, each fit for its chosen number of epochs) on every
+        buffered frame, the gate's tail included: the gate judged the recipe on frames it did not
+        train on, and the bank gets it fitted on all of the scene's frames, as a model selection
+        refits on all its data. Its own file, and the gated set stays in the model: a job regated
+        after a classifier conflict scores the gated set, never the refit one."""
+        g = _load(self.dir / "gate.json")
+        if not (self.cfg.refit and self.cfg.module == "xnorm" and g.get("adopted", "trained") == "trained"):
+            return {}
+        result = self.dir / "refit.json"
+        if not result.exists():
+            t0 = _time.perf_counter()
+            train = _load(self.dir / "train.json")
+            gated, gated_meta = self.model.bank[self.set_name], self.model.bank.meta[self.set_name]
+            every = self.prepared(_load(self.dir / "labels.json")["rows"])
+            held = self.block_samples[2]
+            cfg = get_preset(self.model.config.preset).train
+            epochs = train["xnorm_fit"]["best_epoch"] + 1
+            cfg.max_epochs, cfg.patience, cfg.warmup_steps, cfg.seed = epochs, epochs, 10, self.cfg.seed
+            self.log(f"refit: X normalisation on all {len(every)} buffered frames for {epochs} epochs")
+            pairs, m = train_x_norm(self.model, every, held, cfg, progress=self.heartbeat)
+            kept = train["module_kept"]
+            parent = train["init_from"] if kept == "trained" else kept
+            self.model.put_set(self.set_name, self.model.bank[parent].with_xnorm(pairs), {"parent": parent}, replace=True)
+            set_epochs = None
+            try:
+                if kept == "trained":
+                    fcfg = get_preset(self.model.config.preset).fusion_train
+                    set_epochs = train["set_fit"]["best_epoch"] + 1
+                    fcfg.max_epochs, fcfg.patience, fcfg.seed = set_epochs, set_epochs, self.cfg.seed
+                    own = FeatureCache.build(self.model, every, progress=self.heartbeat, x_set=self.set_name)
+                    own_held = FeatureCache.build(self.model, held, progress=self.heartbeat, x_set=self.set_name)
+                    train_fusion_set(self.model, self.set_name, own, own_held, cfg=fcfg, progress=self.heartbeat)
+                save_set(self.model, self.set_name, self.dir / REFIT_FILE,
+                         {"scene": self.name, "parent": parent, "job": self.job.id, "module": self.cfg.module, "refit": True})
+            finally:
+                self.model.put_set(self.set_name, gated, gated_meta, replace=True)
+            _dump(result, {"frames": len(every), "xnorm_epochs": epochs, "set_epochs": set_epochs,
+                           "xnorm_map50_on_tail": m["best_map50"], "seconds": round(_time.perf_counter() - t0, 3)})
+        r = _load(result)
+        self.log(f"refit: on {r['frames']} frames in {r['seconds']:.0f} s")
+        return {"refit": r}
+
+    # ---- 8. register --------------------------------------------------------------------------
     def step_register(self) -> dict:
         dest = self.store.bank_dir / f"{self.name}-job{self.job.id}"
         dest.mkdir(parents=True, exist_ok=True)
         mon = _load(self.dir / "monitor.json")
         g = _load(self.dir / "gate.json")
         adopted = g.get("adopted", "trained")  # gate.json of jobs gated before adoption existed
-        kept = Path(SET_FILE if adopted == "trained" else ADOPTED_FILE)
+        refit = adopted == "trained" and (self.dir / "refit.json").is_file()
+        kept = Path(ADOPTED_FILE if adopted != "trained" else REFIT_FILE if refit else SET_FILE)
         files = {SET_FILE: kept.name, "set.json": kept.with_suffix(".json").name,  # bank name: job file
                  "classifier.safetensors": "classifier.safetensors", "monitor.json": "monitor.json"}
         files[mon["arrays"]["file"]] = mon["arrays"]["file"]  # the monitor JSON names its arrays file
@@ -496,7 +544,7 @@ class AdaptationJob:
             kind=SET_KIND, scene=self.name, job_id=self.job.id, owner=self.owner, precondition=grown_from_current,
             metrics={"trained_as": self.name, "classifier_scenes": cls["scenes"], "adopted": adopted,
                      "map50_held": g.get("map50_adopted", g["map50_new"]), "map50_fallback_held": g["map50_fallback"],
-                     "cls_drop": g["cls_drop"], "candidate": self.job.candidate_id,
+                     "cls_drop": g["cls_drop"], "candidate": self.job.candidate_id, "refit": refit,
                      "classifier_file": rel(dest / "classifier.safetensors"),
                      "classifier_sha256": file_sha256(dest / "classifier.safetensors"),
                      "monitor_file": rel(dest / "monitor.json"), "monitor_sha256": file_sha256(dest / "monitor.json")})
