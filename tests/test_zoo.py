@@ -47,11 +47,19 @@ def stacks(tmp_path, monkeypatch) -> Path:
     return root
 
 
-@pytest.fixture
-def packaged(source, agent_world, stacks) -> Path:
+@pytest.fixture(scope="module")
+def packaged_once(source, agent_world, tmp_path_factory) -> Path:
+    """Packaged once per module (its evaluation takes half a minute); tests get a copy."""
     from scenarios.paired import PairedDataset
 
-    return zoo.package(source, NAME, PairedDataset(agent_world.stills), seconds=12.5)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(zoo, "STACKS", tmp_path_factory.mktemp("zoo_once") / "stacks")
+        return zoo.package(source, NAME, PairedDataset(agent_world.stills), seconds=12.5)
+
+
+@pytest.fixture
+def packaged(packaged_once, stacks) -> Path:
+    return Path(shutil.copytree(packaged_once, stacks / packaged_once.name))
 
 
 def test_a_packaged_stack_is_fp16_verifies_and_loads_to_fp32(packaged, source, agent_world):
