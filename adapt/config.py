@@ -63,6 +63,10 @@ class JobConfig:
     # (the gate's tail too) and bank that; the gate judged the recipe on frames it never trained
     # on. The demo plan's: its job trains on half of a 150-frame buffer (docs/results/exposure.md).
     refit: bool = False
+    # At most this many batches an epoch in each of the job's fits (a new shuffled cut each
+    # epoch), so a job's time stops growing with its buffer; None: every batch (`rgbx agent-bench
+    # --max-batches` measures what it saves).
+    max_batches: int | None = None
 
     def __post_init__(self) -> None:  # a bad value fails here, not as a cryptic error deep in a job
         if self.module not in JOB_MODULES:
@@ -71,6 +75,9 @@ class JobConfig:
             raise ConfigError(f"label source must be one of {', '.join(LABEL_SOURCES)}, got {self.labels!r}")
         if self.epochs is not None and self.epochs < 1:
             raise ConfigError(f"job epochs must be >= 1 (or None for the preset's), got {self.epochs}")
+        if self.max_batches is not None and (isinstance(self.max_batches, bool) or not isinstance(self.max_batches, int)
+                                             or self.max_batches < 1):
+            raise ConfigError(f"job max_batches must be a whole number >= 1 (or None: every batch), got {self.max_batches!r}")
         if not 0.0 < self.holdout_fraction < 1.0:
             raise ConfigError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
         if not 0.0 <= self.val_fraction < 1.0 - self.holdout_fraction:

@@ -93,6 +93,9 @@ class TrainConfig:
     eval_every: int = 1
     seed: int = 0
     num_workers: int = 0
+    # At most this many batches an epoch (each epoch's shuffled order, cut): a fit's cost then
+    # stops growing with a large buffer. None: every batch.
+    max_batches: int | None = None
 
 
 @dataclass

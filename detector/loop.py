@@ -152,8 +152,9 @@ def fit(*, module: torch.nn.Module, params: Iterable[torch.nn.Parameter],
     rank, world = _rank()
     torch.manual_seed(cfg.seed + rank)
     steps_per_epoch = len(epoch_batches(0))
-    if max_steps_per_epoch:
-        steps_per_epoch = min(steps_per_epoch, max_steps_per_epoch)
+    cap = max_steps_per_epoch or cfg.max_batches
+    if cap:
+        steps_per_epoch = min(steps_per_epoch, cap)
     if steps_per_epoch == 0:
         raise ModelError(f"{label}: no training batches")
     total = max(1, steps_per_epoch * cfg.max_epochs)

@@ -6,6 +6,7 @@ source folder) is opened first, so a bad input changes nothing on disk. Progress
 """
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Optional
 
@@ -15,7 +16,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from adapt.cli._common import emit as _emit
 from adapt.cli._common import log_line
-from adapt.config import ADAPT_MODES, DEFAULT_SCORE, LABEL_SOURCES, AgentConfig, JobConfig
+from adapt.config import ADAPT_MODES, DEFAULT_SCORE, LABEL_SOURCES, AgentConfig
 
 err = Console(stderr=True)
 monitor_app = typer.Typer(help="Fit the novelty monitor of a models directory, or compare scores.",
@@ -75,7 +76,7 @@ def drive(
         with Store.open(agent, create=False) as st:
             cfg = AgentConfig.saved_in(st)
     cfg = cfg or AgentConfig()
-    cfg.job = JobConfig(**{**cfg.job.__dict__, "labels": labels})
+    cfg.job = dataclasses.replace(cfg.job, labels=labels)  # __post_init__ checks it again
     if trigger_frames is not None:
         cfg.trigger_frames = trigger_frames
         cfg.min_frames = min(cfg.min_frames, trigger_frames)
@@ -228,23 +229,56 @@ def agent_bench(
     frames: int = typer.Option(100, "--frames", help="frames streamed for the loop benchmark"),
     job_scene: Optional[str] = typer.Option(None, "--job-scene", help="also time one adaptation job on this scene"),
     job_frames: int = typer.Option(200, "--job-frames", help="buffered frames of that job"),
+    module: str = typer.Option("xnorm", "--module", help="xnorm (the demo plan's job: X normalisation and a set, "
+                               "refit when accepted) | set (a fusion set alone)"),
+    max_batches: str = typer.Option("all", "--max-batches", metavar="N[,N...]",
+                                    help="batches per epoch of the job's fits: 'all' or a number; a comma list "
+                                         "times one job per value on the same frames and prints each one's time "
+                                         "as a ratio to the first's"),
     device: str = typer.Option("auto", "--device"),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Agent loop frames/s vs bare adaptive inference on the same frames; adaptation job time by step."""
+    from adapt.config import JOB_MODULES
     from adapt.study.agent_bench import bench_job, bench_loop
 
+    if module not in JOB_MODULES:
+        raise typer.BadParameter(f"expected one of {', '.join(JOB_MODULES)}, got {module!r}", param_hint="--module")
+    caps = _max_batches(max_batches)
     res = {"loop": bench_loop(models, frames, device=device)}
     if job_scene:
-        res["job"] = bench_job(models, job_scene, job_frames, device=device)
+        jobs = [bench_job(models, job_scene, job_frames, device=device, module=module, refit=module == "xnorm",
+                          max_batches=c) for c in caps]
+        res["job"] = jobs[0]
+        if len(jobs) > 1:
+            res["jobs"] = jobs
+            for j in jobs:
+                j["wall_ratio_to_first"] = round(j["wall_seconds"] / jobs[0]["wall_seconds"], 3)
     lp = res["loop"]
     lines = [f"loop: agent {lp['agent_fps']} fps vs bare adaptive {lp['bare_fps']} fps on {lp['frames']} frames "
              f"(overhead {100 * lp['overhead']:.1f} %)"]
-    if "job" in res:
-        j = res["job"]
-        lines.append(f"job on {j['frames']} {j['scene']} frames: {j['status']} in {j['wall_seconds']:.1f} s ("
-                     + ", ".join(f"{k} {v:.1f}" for k, v in j["steps"].items()) + ")")
+    for j in res.get("jobs", [res["job"]] if "job" in res else []):
+        held = ", ".join(f"{k} {v:.3f}" for k, v in j["map50_held"].items() if v is not None)
+        lines.append(f"job ({j['module']}, max batches {j['max_batches'] or 'all'}) on {j['frames']} {j['scene']} "
+                     f"frames: {j['status']} in {j['wall_seconds']:.1f} s"
+                     + (f" = {j['wall_ratio_to_first']:.2f} x the first" if "wall_ratio_to_first" in j else "")
+                     + " (" + ", ".join(f"{k} {v:.1f}" for k, v in j["steps"].items()) + ")"
+                     + (f"; held-out mAP@0.5 {held}" if held else ""))
     _emit(res, as_json, "\n".join(lines))
+
+
+def _max_batches(text: str) -> list[int | None]:
+    out = []
+    for part in text.split(","):
+        part = part.strip()
+        if part == "all":
+            out.append(None)
+        elif part.isdigit() and int(part) >= 1:
+            out.append(int(part))
+        else:
+            raise typer.BadParameter(f"expected 'all' or whole numbers >= 1, comma-separated, got {text!r}",
+                                     param_hint="--max-batches")
+    return out
 
 
 def adapt_candidate(

@@ -268,7 +268,7 @@ class AdaptationJob:
             cfg = get_preset(self.model.config.preset).fusion_train
             if self.cfg.epochs is not None:
                 cfg.max_epochs = self.cfg.epochs
-            cfg.seed = self.cfg.seed
+            cfg.seed, cfg.max_batches = self.cfg.seed, self.cfg.max_batches
             stop = (f"early stopping on {len(val)} frames between, {split['gap_frames']} frames apart" if split["val_frames"]
                     else "early stopping on the held-out frames" + (" (buffer too short for its own block)"
                                                                    if self.cfg.val_fraction else ""))
@@ -299,6 +299,7 @@ class AdaptationJob:
         train_ps, val_ps, _ = self.block_samples
         cfg = get_preset(self.model.config.preset).train
         cfg.max_epochs, cfg.patience, cfg.warmup_steps, cfg.seed = self.cfg.epochs or 20, 4, 10, self.cfg.seed
+        cfg.max_batches = self.cfg.max_batches
         self.log(f"train: X normalisation for {self.set_name} on {len(train_ps)} frames, {held} held out, {stop}")
         pairs, m = train_x_norm(self.model, train_ps, val_ps, cfg, progress=self.heartbeat)
         states, scores = {}, {}
@@ -315,7 +316,7 @@ class AdaptationJob:
         fcfg = get_preset(self.model.config.preset).fusion_train
         if self.cfg.epochs is not None:
             fcfg.max_epochs = self.cfg.epochs
-        fcfg.seed = self.cfg.seed
+        fcfg.seed, fcfg.max_batches = self.cfg.seed, self.cfg.max_batches
         own_train = FeatureCache.build(self.model, train_ps, progress=self.heartbeat, x_set=self.set_name)
         fm = train_fusion_set(self.model, self.set_name, own_train, self.cache_for(self.set_name, "val"), cfg=fcfg,
                               progress=self.heartbeat)
@@ -489,6 +490,7 @@ class AdaptationJob:
             cfg = get_preset(self.model.config.preset).train
             epochs = train["xnorm_fit"]["best_epoch"] + 1
             cfg.max_epochs, cfg.patience, cfg.warmup_steps, cfg.seed = epochs, epochs, 10, self.cfg.seed
+            cfg.max_batches = self.cfg.max_batches
             self.log(f"refit: X normalisation on all {len(every)} buffered frames for {epochs} epochs")
             pairs, m = train_x_norm(self.model, every, held, cfg, progress=self.heartbeat)
             kept = train["module_kept"]
@@ -500,6 +502,7 @@ class AdaptationJob:
                     fcfg = get_preset(self.model.config.preset).fusion_train
                     set_epochs = train["set_fit"]["best_epoch"] + 1
                     fcfg.max_epochs, fcfg.patience, fcfg.seed = set_epochs, set_epochs, self.cfg.seed
+                    fcfg.max_batches = self.cfg.max_batches
                     own = FeatureCache.build(self.model, every, progress=self.heartbeat, x_set=self.set_name)
                     own_held = FeatureCache.build(self.model, held, progress=self.heartbeat, x_set=self.set_name)
                     train_fusion_set(self.model, self.set_name, own, own_held, cfg=fcfg, progress=self.heartbeat)

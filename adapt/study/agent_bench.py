@@ -55,12 +55,14 @@ def bench_loop(models: Path, frames: int = 100, scene: str | None = None, seed: 
 
 
 def bench_job(models: Path, scene: str, frames: int = 200, seed: int = 0, device: str = "auto",
-              labels: str = "gt") -> dict:
-    """One adaptation job on ``frames`` buffered frames of ``scene`` (an unseen scene), timed per step."""
+              labels: str = "gt", module: str = "xnorm", refit: bool = True, max_batches: int | None = None) -> dict:
+    """One adaptation job on ``frames`` buffered frames of ``scene`` (an unseen scene), timed per
+    step. Its gate accepts whatever trained (margin -1), so every step runs, the refit too."""
     tmp = Path(tempfile.mkdtemp(prefix="rgbx-bench-"))
     try:
         cfg = AgentConfig(trigger_frames=frames, min_frames=min(60, frames), min_span_s=0.0,
-                          job=JobConfig(labels=labels, gate_margin=-1.0))
+                          job=JobConfig(labels=labels, gate_margin=-1.0, module=module, refit=refit,
+                                        max_batches=max_batches))
         agent = Agent(models, tmp / "agent", cfg, adapt="off", device=device)
         cand = agent.store.candidate_open(0.0, capacity=frames)
         for s in _frames(scene, frames, agent.model.image_size, seed):
@@ -80,5 +82,8 @@ def bench_job(models: Path, scene: str, frames: int = 200, seed: int = 0, device
         agent.close()
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    return {"frames": frames, "scene": scene, "labels": labels, "status": job.status, "wall_seconds": round(wall, 2),
-            "steps": (job.metrics or {}).get("seconds", {}), "error": job.error}
+    m = job.metrics or {}
+    return {"frames": frames, "scene": scene, "labels": labels, "module": module, "refit": refit,
+            "max_batches": max_batches, "status": job.status, "wall_seconds": round(wall, 2),
+            "steps": m.get("seconds", {}), "error": job.error,
+            "map50_held": {k: m.get("gate", {}).get(f"map50_{k}") for k in ("new", "fallback", "unknown_set")}}
