@@ -495,9 +495,9 @@ class AdaptationJob:
             pairs, m = train_x_norm(self.model, every, held, cfg, progress=self.heartbeat)
             kept = train["module_kept"]
             parent = train["init_from"] if kept == "trained" else kept
-            self.model.put_set(self.set_name, self.model.bank[parent].with_xnorm(pairs), {"parent": parent}, replace=True)
             set_epochs = None
             try:
+                self.model.put_set(self.set_name, self.model.bank[parent].with_xnorm(pairs), {"parent": parent}, replace=True)
                 if kept == "trained":
                     fcfg = get_preset(self.model.config.preset).fusion_train
                     set_epochs = train["set_fit"]["best_epoch"] + 1
