@@ -62,9 +62,14 @@ def _quiet():
 class CocoScorer:
     """pycocotools bbox evaluation of one detection run; ``stats``/``bootstrap`` on subsets.
 
-    Positions refer to ``image_ids`` as given (one entry per image, ids unique)."""
+    Positions refer to ``image_ids`` as given (one entry per image, ids unique). ``map50_only``:
+    match at IoU 0.5, area "all" and 100 detections only, the one cell mAP@0.5 reads, so its
+    value is the full evaluation's; map75 and map are then None. For the scores read every epoch
+    (early stopping, the gate), where the full matching over 10 thresholds and 4 areas was a
+    quarter of an adaptation job."""
 
-    def __init__(self, gt: dict, results: list[dict]):
+    def __init__(self, gt: dict, results: list[dict], map50_only: bool = False):
+        self.map50_only = map50_only
         with _quiet():
             self.gt = COCO()
             self.gt.dataset = copy.deepcopy(gt)
@@ -76,6 +81,11 @@ class CocoScorer:
                 self.ev.cocoDt.dataset = {"images": gt["images"], "annotations": [], "categories": gt["categories"]}
                 self.ev.cocoDt.createIndex()
             self.ev.params.imgIds = sorted(img["id"] for img in gt["images"])
+            if map50_only:
+                pr = self.ev.params
+                a_all = list(pr.areaRngLbl).index("all")
+                pr.iouThrs = np.array([0.5])
+                pr.areaRng, pr.areaRngLbl, pr.maxDets = [pr.areaRng[a_all]], ["all"], [max(pr.maxDets)]
             self.ev.evaluate()
         self.sorted_ids = list(self.ev._paramsEval.imgIds)
         self._pos_of = {iid: k for k, iid in enumerate(self.sorted_ids)}
@@ -113,6 +123,9 @@ class CocoScorer:
             a = a[a > -1]
             return float(a.mean()) if a.size else None
 
+        if self.map50_only:
+            return {"map50": mean(prec[t50]), "map75": None, "map": None,
+                    "ap50_per_class": {n: mean(prec[t50, :, k]) for k, n in enumerate(self.class_names)}}
         return {"map50": mean(prec[t50]), "map75": mean(prec[t75]), "map": mean(prec),
                 "ap50_per_class": {n: mean(prec[t50, :, k]) for k, n in enumerate(self.class_names)}}
 
@@ -153,8 +166,8 @@ def map_of(gt: dict, results: list[dict]) -> dict:
     return CocoScorer(gt, results).stats()
 
 
-def score_prepared(ps, dets: Sequence[ImageDetections]) -> "CocoScorer":
+def score_prepared(ps, dets: Sequence[ImageDetections], map50_only: bool = False) -> "CocoScorer":
     """A scorer for detections on a ``detector.data.PreparedSet`` (ground truth in original pixels)."""
     gts = [ps.gt_original(i) for i in range(len(ps))]
     gt = ground_truth_dict(ps.image_ids, ps.orig_size, [g[0] for g in gts], [g[1] for g in gts], ps.class_names)
-    return CocoScorer(gt, results_list(ps.image_ids, dets))
+    return CocoScorer(gt, results_list(ps.image_ids, dets), map50_only=map50_only)

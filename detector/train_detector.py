@@ -100,7 +100,7 @@ def train_detector(model: RGBXDetector, modality: str, train: PreparedSet, val: 
         return net(branch_input(model, modality, b), b.target)["loss"]
 
     def score() -> float:
-        v = score_prepared(val, branch_detections(model, val, modality)).stats()["map50"]
+        v = score_prepared(val, branch_detections(model, val, modality), map50_only=True).stats()["map50"]
         return 0.0 if v is None else v
 
     ckpt = None
@@ -162,7 +162,7 @@ def fit_branch_params(model: RGBXDetector, branch: str, params: list[torch.nn.Pa
         return loss
 
     def score() -> float:
-        v = score_prepared(val, branch_detections(model, val, branch)).stats()["map50"]
+        v = score_prepared(val, branch_detections(model, val, branch), map50_only=True).stats()["map50"]
         return 0.0 if v is None else v
 
     try:

@@ -74,13 +74,13 @@ def cache_detections(model: RGBXDetector, set_names, cache: FeatureCache, batch_
     return dets
 
 
-def cache_scorer(cache: FeatureCache, dets) -> CocoScorer:
+def cache_scorer(cache: FeatureCache, dets, map50_only: bool = False) -> CocoScorer:
     """pycocotools scorer of detections against the cache's ground truth."""
     gts = [cache.gt(i) for i in range(len(cache))]
     ids = cache.data["image_id"].tolist()
     gt = ground_truth_dict(ids, cache.data["orig_size"].tolist(), [g[0] for g in gts], [g[1] for g in gts],
                            cache.class_names)
-    return CocoScorer(gt, results_list(ids, dets))
+    return CocoScorer(gt, results_list(ids, dets), map50_only=map50_only)
 
 
 def evaluate_set_on_cache(model: RGBXDetector, name: str, cache: FeatureCache) -> float:
@@ -92,7 +92,7 @@ def score_set_on_cache(model: RGBXDetector, name: str, cache: FeatureCache, draw
                        seed: int = 0) -> tuple[float, list[float | None]]:
     """(mAP@0.5, its value on ``draws`` bootstrap resamples of the cache's items). The resamples
     depend only on the cache and the seed, so two sets scored alike give paired draws."""
-    s = cache_scorer(cache, cache_detections(model, name, cache))
+    s = cache_scorer(cache, cache_detections(model, name, cache), map50_only=True)
     v = s.stats()["map50"]
     return (0.0 if v is None else float(v)), s.bootstrap_values(n=draws, seed=seed)
 

@@ -142,3 +142,19 @@ def test_written_detections_load_in_pycocotools(tmp_path):
     assert set(rows[0]) == {"image_id", "category_id", "bbox", "score"}
     ref = _reference(gt, rows)
     assert map_of(gt, results_list(ids, dets))["map50"] == pytest.approx(ref[1], abs=1e-3)
+
+
+@pytest.mark.parametrize("seed", [0, 3, 7])
+def test_map50_only_scorer_equals_the_full_evaluation(seed):
+    """The epoch and gate scorer matches one IoU threshold and area only: its mAP@0.5, per-class
+    AP@0.5 and bootstrap draws are the full evaluation's, on the whole set and on subsets."""
+    ids, _, _, gt, dets = _case(seed=seed, n_images=10)
+    res = results_list(ids, dets)
+    full, fast = CocoScorer(gt, res), CocoScorer(gt, res, map50_only=True)
+    assert fast.ev.params.iouThrs.tolist() == [0.5] and fast.ev.params.areaRngLbl == ["all"]
+    for sub in (None, [0, 2, 3], [1, 1, 4, 9]):
+        a, b = full.stats(sub), fast.stats(sub)
+        assert b["map50"] == a["map50"] and b["ap50_per_class"] == a["ap50_per_class"]
+        assert b["map75"] is None and b["map"] is None
+    assert fast.bootstrap_values(n=20, seed=1) == full.bootstrap_values(n=20, seed=1)
+    assert CocoScorer(gt, [], map50_only=True).stats()["map50"] == full.__class__(gt, []).stats()["map50"]
