@@ -4,6 +4,7 @@ thread setting and opening a dataset folder."""
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from contextlib import contextmanager
@@ -27,12 +28,39 @@ def emit(obj, as_json: bool, text: str = "") -> None:
         typer.echo(text)
 
 
-def set_threads(threads: int | None) -> None:
-    """``--threads``: torch's CPU threads for this process (None: torch's default)."""
-    if threads:
-        import torch
+# One torch thread per process unless told: two rgbx processes sharing the cores then keep most of
+# their speed instead of collapsing to a fraction (docs/results/threads.md).
+DEFAULT_THREADS = 1
+_told: list[str] = []
 
+
+def threads_option():
+    """The ``--threads`` option every torch command takes."""
+    return typer.Option(None, "--threads", min=1, show_default=False,
+                        help=f"torch CPU threads (default {DEFAULT_THREADS}, or OMP_NUM_THREADS when set: "
+                             "processes sharing the cores keep their speed)")
+
+
+def set_threads(threads: int | None) -> int:
+    """torch's CPU threads for this process: ``--threads``, else OMP_NUM_THREADS (torch read it at
+    import), else DEFAULT_THREADS. Says the choice once per process on stderr; returns it."""
+    import torch
+
+    env = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if threads:
         torch.set_num_threads(threads)
+        why = "--threads"
+    elif env:
+        why = f"OMP_NUM_THREADS={env}"
+    else:
+        torch.set_num_threads(DEFAULT_THREADS)
+        why = "the default; --threads N for more when nothing else runs"
+    n = torch.get_num_threads()
+    line = f"torch threads: {n} ({why})"
+    if line not in _told:  # once per process, again only if it changes
+        _told.append(line)
+        log_line(line)
+    return n
 
 
 def open_data(data, class_names=None):

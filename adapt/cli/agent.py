@@ -15,7 +15,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from adapt.cli._common import emit as _emit
-from adapt.cli._common import log_line
+from adapt.cli._common import log_line, set_threads, threads_option
 from adapt.config import ADAPT_MODES, DEFAULT_SCORE, LABEL_SOURCES, AgentConfig
 
 err = Console(stderr=True)
@@ -54,9 +54,11 @@ def drive(
                                               "(default: the fallback set; x-adapter = thermal path only)"),
     max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1, help="stop after this many frames"),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+    threads: Optional[int] = threads_option(),
     as_json: bool = typer.Option(False, "--json", help="print the summary as one JSON object"),
 ) -> None:
     """Stream a drive or a folder through the agent: route, flag unknown scenes, buffer, adapt."""
+    set_threads(threads)
     from adapt.agent.runtime import Agent
     from adapt.agent.sources import open_source
 
@@ -120,9 +122,11 @@ def worker(
     once: bool = typer.Option(False, "--once", help="exit when the queue is empty"),
     poll: float = typer.Option(2.0, "--poll", help="seconds between queue checks"),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+    threads: Optional[int] = threads_option(),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Serve an agent's adaptation jobs in this process (the agent keeps driving)."""
+    set_threads(threads)
     from adapt.agent.worker import work
 
     ran = work(agent, models, device, once=once, poll_s=poll, log=_log)
@@ -137,9 +141,11 @@ def monitor_fit(
     score: str = typer.Option(DEFAULT_SCORE, "--score", help="msp | energy | mahalanobis | knn"),
     tpr: float = typer.Option(0.95, "--tpr", help="fraction of known validation frames accepted"),
     device: str = typer.Option("auto", "--device"),
+    threads: Optional[int] = threads_option(),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Fit and calibrate the novelty monitor; writes monitor.json and replay.safetensors."""
+    set_threads(threads)
     from adapt.novelty.base_fit import fit_base_monitor
     from adapt.novelty.monitor import MonitorConfig
     from detector.checkpoint import load_models
@@ -164,9 +170,11 @@ def monitor_eval(
     novel: Optional[str] = typer.Option(None, "--novel", help="comma list of novel scenes (default: all unknown)"),
     split: str = typer.Option("test", "--split", help="split of the frames scored"),
     device: str = typer.Option("auto", "--device"),
+    threads: Optional[int] = threads_option(),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """AUROC and FPR@95TPR of every novelty score (msp, energy, mahalanobis, knn)."""
+    set_threads(threads)
     from adapt.novelty.base_fit import monitor_evidence
     from detector.checkpoint import load_models
     from detector.model import resolve_device
@@ -189,6 +197,7 @@ def demo(
     hidden: str = typer.Option("night", "--hidden", help="the scene held out of training and driven into"),
     labels: str = typer.Option("gt", "--labels", help="gt | pseudo: labels of the adaptation job"),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+    threads: Optional[int] = threads_option(),
     retrain: bool = typer.Option(False, "--retrain", help="train the base stack in --work even when the zoo "
                                  "ships it (about 32 min at demo size on 2 cores)"),
     as_json: bool = typer.Option(False, "--json", help="end with one JSON object on stdout"),
@@ -197,6 +206,7 @@ def demo(
 
     The base stack comes from the zoo when it ships one (`rgbx zoo list`), else it is trained in --work.
     """
+    set_threads(threads)
     from adapt.study.demo import run_demo
 
     _choice(labels, ("gt", "pseudo"), "--labels")
@@ -236,19 +246,23 @@ def agent_bench(
                                          "times one job per value on the same frames and prints each one's time "
                                          "as a ratio to the first's"),
     device: str = typer.Option("auto", "--device"),
+    threads: Optional[int] = threads_option(),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Agent loop frames/s vs bare adaptive inference on the same frames; adaptation job time by step."""
+    set_threads(threads)
     from adapt.config import JOB_MODULES
     from adapt.study.agent_bench import bench_job, bench_loop
 
     if module not in JOB_MODULES:
         raise typer.BadParameter(f"expected one of {', '.join(JOB_MODULES)}, got {module!r}", param_hint="--module")
     caps = _max_batches(max_batches)
+    _log(f"agent-bench: loop on {frames} frames")
     res = {"loop": bench_loop(models, frames, device=device)}
     if job_scene:
+        _log(f"agent-bench: {len(caps)} job(s) on {job_frames} {job_scene} frames (minutes each)")
         jobs = [bench_job(models, job_scene, job_frames, device=device, module=module, refit=module == "xnorm",
-                          max_batches=c) for c in caps]
+                          max_batches=c, log=_log) for c in caps]
         res["job"] = jobs[0]
         if len(jobs) > 1:
             res["jobs"] = jobs
@@ -287,6 +301,7 @@ def adapt_candidate(
     labels: str = typer.Option("import", "--labels", help="import (labels from rgbx memory import-labels) | gt | pseudo"),
     run: bool = typer.Option(False, "--run", help="run the job now in this process instead of leaving it to a worker"),
     device: str = typer.Option("auto", "--device"),
+    threads: Optional[int] = threads_option(),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Queue an adaptation job for a buffered candidate (e.g. after labelling its exported frames)."""
@@ -304,6 +319,8 @@ def adapt_candidate(
     res = {"job": jid, "candidate": candidate, "labels": labels, "status": "pending"}
     if run:
         from adapt.agent.worker import work
+
+        set_threads(threads)
 
         ran = work(agent, None, device, once=True, log=_log)
         res["status"] = next((r["status"] for r in ran if r["id"] == jid), "pending")

@@ -6,11 +6,12 @@ and stage lines go to stderr, ``--json`` prints results.json's object on stdout.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Optional
 
 import typer
 from rich.console import Console
 
-from adapt.cli._common import emit, log_line, progress_bar
+from adapt.cli._common import emit, log_line, progress_bar, set_threads, threads_option
 from adapt.study.exposure_variants import VARIANTS
 
 err = Console(stderr=True)
@@ -27,6 +28,7 @@ def loso(
     protocol: str = typer.Option(None, "--protocol", help="deploy | paper (default: the plan's)", show_default=False),
     out: Path = typer.Option(..., "--out", help="report folder (reused: finished stages are skipped)"),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+    threads: Optional[int] = threads_option(),
     as_json: bool = typer.Option(False, "--json", help="print results.json's object on stdout"),
     only: str = typer.Option(None, "--only", show_default=False,
                              help="world | oracle | baselines: run that part and stop; the whole command "
@@ -48,6 +50,7 @@ def loso(
     """Leave-one-scene-out: train without a scene, drive into it, adapt, and report before/after/oracle.
 
     With --exposure: the learning curve of the hidden scene (how many frames before a module pays)."""
+    set_threads(threads)
     from adapt.study.loso import resolve_hidden, resolve_labels, resolve_protocol, run_loso
     from adapt.study.loso_report import recovery_null_of
     from scenarios.errors import DataError

@@ -14,7 +14,7 @@ import typer
 from rich.console import Console
 
 from adapt.cli._common import emit as _emit
-from adapt.cli._common import open_data, progress_bar, set_threads
+from adapt.cli._common import open_data, progress_bar, set_threads, threads_option
 from adapt.config import DEFAULT_SCORE
 from detector.errors import ModelError
 
@@ -34,7 +34,7 @@ def train_base_cmd(
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
     max_epochs: Optional[int] = typer.Option(None, "--max-epochs", help="cap detector and set epochs"),
     seed: int = typer.Option(0, "--seed"),
-    threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads"),
+    threads: Optional[int] = threads_option(),
     score: str = typer.Option(DEFAULT_SCORE, "--score", help="novelty score of the monitor fitted afterwards "
                               "(msp | energy | mahalanobis | knn)"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as one JSON object"),
@@ -82,7 +82,7 @@ def train_detector_cmd(
     device: str = typer.Option("auto", "--device"),
     max_epochs: Optional[int] = typer.Option(None, "--max-epochs"),
     seed: int = typer.Option(0, "--seed"),
-    threads: Optional[int] = typer.Option(None, "--threads"),
+    threads: Optional[int] = threads_option(),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Train one single-modal detector (early stopping on val mAP@0.5). Under torchrun it runs
@@ -133,7 +133,7 @@ def train_fusion_cmd(
     max_epochs: Optional[int] = typer.Option(None, "--max-epochs"),
     device: str = typer.Option("auto", "--device"),
     seed: int = typer.Option(0, "--seed"),
-    threads: Optional[int] = typer.Option(None, "--threads"),
+    threads: Optional[int] = threads_option(),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Train (or retrain) one fusion set on cached features and save it into the model directory."""
@@ -207,7 +207,7 @@ def eval_cmd(
     n_boot: int = typer.Option(200, "--n-boot", help="bootstrap resamples for the 95 % intervals (0 = none)"),
     seed: int = typer.Option(0, "--seed"),
     device: str = typer.Option("auto", "--device"),
-    threads: Optional[int] = typer.Option(None, "--threads"),
+    threads: Optional[int] = threads_option(),
     as_json: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
 ) -> None:
     """COCO mAP per scene and mode (pycocotools), bootstrap intervals, classifier top-1."""
@@ -254,7 +254,7 @@ def bench_cmd(
     repeats: int = typer.Option(5, "--repeats"),
     train_items: int = typer.Option(64, "--train-items", help="items of the fusion-epoch timing"),
     device: str = typer.Option("auto", "--device"),
-    threads: Optional[int] = typer.Option(None, "--threads"),
+    threads: Optional[int] = threads_option(),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Speed in one run on the same frames: latency per mode, ratios vs the sequential bound.

@@ -13,6 +13,7 @@ from typing import Optional
 import numpy as np
 import typer
 
+from adapt.cli._common import threads_option
 from detector.errors import ModelError
 
 
@@ -44,7 +45,7 @@ def viz_cmd(
     attention_frames: int = typer.Option(64, "--attention-frames", help="frames per scene averaged for attention"),
     min_confidence: float = typer.Option(0.5, "--min-confidence", min=0.0, max=1.0, help="adaptive: route to a scene set only above this"),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
-    threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads"),
+    threads: Optional[int] = threads_option(),
     as_json: bool = typer.Option(False, "--json", help="print files and X shares as one JSON object"),
 ) -> None:
     """Detections per mode on RGB | X, and normalised channel attention per scene (PNG)."""

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from adapt.cli._common import emit
+from adapt.cli._common import emit, threads_option
 
 zoo_app = typer.Typer(help="Trained base stacks shipped with rgbx: what they are, where they came from, "
                            "whether they still match the code.", no_args_is_help=True)
@@ -75,7 +75,7 @@ def zoo_train(name: str = typer.Argument(..., help="Stack name: PLAN-oracle or P
               into: Optional[Path] = typer.Option(None, "--into", help="where the stack is written (default: the "
                                                   "installed zoo, adapt/stacks/)"),
               device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
-              threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads (1 beside other jobs)"),
+              threads: Optional[int] = threads_option(),
               as_json: bool = typer.Option(False, "--json", help="print the manifest as one JSON object")) -> None:
     """Train a stack from nothing with its plan's recipe and store it in fp16 with its manifest.
 

@@ -55,15 +55,17 @@ def bench_loop(models: Path, frames: int = 100, scene: str | None = None, seed: 
 
 
 def bench_job(models: Path, scene: str, frames: int = 200, seed: int = 0, device: str = "auto",
-              labels: str = "gt", module: str = "xnorm", refit: bool = True, max_batches: int | None = None) -> dict:
+              labels: str = "gt", module: str = "xnorm", refit: bool = True, max_batches: int | None = None,
+              log=None) -> dict:
     """One adaptation job on ``frames`` buffered frames of ``scene`` (an unseen scene), timed per
-    step. Its gate accepts whatever trained (margin -1), so every step runs, the refit too."""
+    step. Its gate accepts whatever trained (margin -1), so every step runs, the refit too.
+    ``log``: the job's own lines (one per step), e.g. to stderr."""
     tmp = Path(tempfile.mkdtemp(prefix="rgbx-bench-"))
     try:
         cfg = AgentConfig(trigger_frames=frames, min_frames=min(60, frames), min_span_s=0.0,
                           job=JobConfig(labels=labels, gate_margin=-1.0, module=module, refit=refit,
                                         max_batches=max_batches))
-        agent = Agent(models, tmp / "agent", cfg, adapt="off", device=device)
+        agent = Agent(models, tmp / "agent", cfg, adapt="off", device=device, log=log)
         cand = agent.store.candidate_open(0.0, capacity=frames)
         for s in _frames(scene, frames, agent.model.image_size, seed):
             _probs, pooled, _st, set_name, det = agent._infer(s)
