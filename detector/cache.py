@@ -99,6 +99,31 @@ class FeatureCache:
         offsets = np.concatenate([[0], np.cumsum([len(g[1]) for g in gts])])
         return cls(data, offsets, ps.scenes, ps.class_names, model.num_levels)
 
+    @torch.no_grad()
+    def with_x_set(self, model: RGBXDetector, ps: PreparedSet, x_set: str, batch_size: int = 16,
+                   progress: Progress | None = None) -> "FeatureCache":
+        """This cache with its X maps as set ``x_set`` sees them (its own X normalisation),
+        recomputed from ``ps``, the same frames in the same order; the RGB maps, pooled vector
+        and anchor labels do not depend on the X branch and are shared, not recomputed (what
+        ``build(..., x_set=)`` gives, at the X branch's cost alone)."""
+        if list(np.asarray(ps.image_ids).tolist()) != self.data["image_id"].tolist():
+            raise ModelError("with_x_set: the prepared frames are not this cache's frames in its order")
+        was = model.training
+        model.eval()
+        maps: dict[str, list[np.ndarray]] = {}
+        try:
+            for start in range(0, len(ps), batch_size):
+                b = make_batch(ps, range(start, min(len(ps), start + batch_size)))
+                _, t = model.inputs(b.rgb.to(model.device), b.x.to(model.device))
+                for l, m in enumerate(model.x_maps(t, [x_set] * t.shape[0])):
+                    maps.setdefault(f"x_{l}", []).append(m.half().cpu().numpy())
+                if progress is not None:
+                    progress(min(len(ps), start + batch_size), len(ps), "cache")
+        finally:
+            model.train(was)
+        data = dict(self.data) | {k: np.concatenate(v) for k, v in maps.items()}
+        return FeatureCache(data, self.offsets, self.scenes, self.class_names, self.num_levels)
+
     # ------------------------------------------------------------------ items as plain arrays
     def arrays(self, i: int) -> dict[str, np.ndarray]:
         """Sample i as a dict of arrays (copies), self-contained: scene and class names included."""

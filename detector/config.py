@@ -88,8 +88,10 @@ class TrainConfig:
     weight_decay: float = 1e-3
     warmup_steps: int = 50
     max_epochs: int = 60
-    patience: int = 4  # epochs without val mAP gain before early stopping
+    patience: int = 4  # scored epochs without val mAP gain before early stopping
     min_delta: float = 0.002
+    # Score every N-th epoch and the last; the best scored epoch is kept. A fit run for a fixed
+    # number of epochs sets N to that number: one score, the last epoch kept.
     eval_every: int = 1
     seed: int = 0
     num_workers: int = 0

@@ -180,16 +180,17 @@ def fit(*, module: torch.nn.Module, params: Iterable[torch.nn.Parameter],
         te = time.perf_counter()
         losses = _train_epoch(epoch_batches(epoch)[:steps_per_epoch], opt, sched, params, step_loss, label, epoch)
         epoch_s = time.perf_counter() - te
-        value = torch.tensor([score() if rank == 0 else 0.0], dtype=torch.float64)
-        if world > 1:
-            dist.broadcast(value, 0)
-        value = float(value.item())
-        improved = value > best + cfg.min_delta or best_state is None
-        if improved:
-            best, best_epoch, bad = value, epoch, 0
-            best_state = {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
-        elif best > 0:  # patience counts only once the score has left zero (learning began)
-            bad += 1
+        value = None
+        if (epoch + 1) % max(1, cfg.eval_every) == 0 or epoch == cfg.max_epochs - 1:
+            scored = torch.tensor([score() if rank == 0 else 0.0], dtype=torch.float64)
+            if world > 1:
+                dist.broadcast(scored, 0)
+            value = float(scored.item())
+            if value > best + cfg.min_delta or best_state is None:
+                best, best_epoch, bad = value, epoch, 0
+                best_state = {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
+            elif best > 0:  # patience counts only once the score has left zero (learning began)
+                bad += 1
         seconds += time.perf_counter() - t0
         t0 = time.perf_counter()
         history.append({"epoch": epoch, "loss": sum(losses) / len(losses), f"val_{score_name}": value,
@@ -205,7 +206,8 @@ def fit(*, module: torch.nn.Module, params: Iterable[torch.nn.Parameter],
                           "best_state": best_state, "rng": torch.get_rng_state(),
                           "stopped": stopped if done else None, "seconds": seconds}, checkpoint)
         if progress is not None:
-            progress(epoch + 1, cfg.max_epochs, f"{label} loss {history[-1]['loss']:.3f} val {score_name} {value:.3f}")
+            val = "not scored" if value is None else f"{value:.3f}"
+            progress(epoch + 1, cfg.max_epochs, f"{label} loss {history[-1]['loss']:.3f} val {score_name} {val}")
         if stopped == "patience":
             break
     module.load_state_dict(best_state)

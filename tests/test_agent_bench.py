@@ -55,3 +55,28 @@ def test_max_batches_cuts_every_epoch_of_a_fit():
     fit(module=lin, params=lin.parameters(), step_loss=step_loss, epoch_batches=lambda e: [(e, k) for k in range(5)],
         score=lambda: 0.5, cfg=cfg)
     assert seen == [(e, k) for e in range(3) for k in range(2)]
+
+
+def test_eval_every_scores_every_nth_epoch_and_the_last_and_keeps_the_best_scored():
+    import torch
+
+    from detector.config import TrainConfig
+    from detector.loop import fit
+
+    lin, epochs_scored = torch.nn.Linear(1, 1), []
+    values = iter([0.3, 0.9, 0.1])  # epochs 2, 5 and the last (6)
+
+    def score():
+        epochs_scored.append(len(epochs_scored))
+        return next(values)
+
+    cfg = TrainConfig(max_epochs=7, patience=10, warmup_steps=1, eval_every=3)
+    r = fit(module=lin, params=lin.parameters(), step_loss=lambda b: (lin(torch.ones(1, 1)) ** 2).sum(),
+            epoch_batches=lambda e: [0, 1], score=score, cfg=cfg)
+    assert len(epochs_scored) == 3 and r.epochs == 7
+    assert [h["val_map50"] for h in r.history] == [None, None, 0.3, None, None, 0.9, 0.1]
+    assert r.best_epoch == 5 and r.best_score == 0.9
+    cfg.eval_every, values = 7, iter([0.2])  # a fixed-length fit: one score, the last epoch kept
+    r = fit(module=lin, params=lin.parameters(), step_loss=lambda b: (lin(torch.ones(1, 1)) ** 2).sum(),
+            epoch_batches=lambda e: [0, 1], score=score, cfg=cfg)
+    assert r.best_epoch == 6 and [h["val_map50"] for h in r.history].count(None) == 6

@@ -59,6 +59,33 @@ def test_routed_frames_get_the_sets_x_maps_and_nothing_else_moves(model):
     assert all(torch.equal(a, b) for a, b in zip(before, model.x.parameters()))  # restored after each group
 
 
+def test_a_cache_given_a_sets_x_maps_equals_one_built_with_them(model):
+    """with_x_set recomputes the X maps only; what it shares (RGB maps, pooled, anchor labels)
+    does not depend on the X branch, so it equals a cache built for the set from scratch."""
+    import numpy as np
+
+    from detector.cache import FeatureCache
+    from detector.data import prepare_samples
+    from scenarios.sample import Sample
+
+    rng = np.random.default_rng(0)
+    samples = [Sample(f"s{i}", rng.integers(0, 255, (SIZE, SIZE, 3), np.uint8), rng.integers(0, 255, (SIZE, SIZE), np.uint8),
+                      np.array([[4.0, 6.0, 30.0, 40.0]], np.float32), np.array([i % 2]), scene="day", image_id=i + 1)
+               for i in range(5)]
+    ps = prepare_samples(samples, 5, SIZE, model.class_names)
+    model.put_set("moved", model.bank["agnostic"].with_xnorm(shifted(model)), replace=True)
+    base = FeatureCache.build(model, ps, batch_size=2)
+    built = FeatureCache.build(model, ps, batch_size=2, x_set="moved")
+    shared = base.with_x_set(model, ps, "moved", batch_size=3)
+    assert set(shared.data) == set(built.data)
+    for k in built.data:
+        assert np.allclose(np.asarray(shared.data[k], np.float32), np.asarray(built.data[k], np.float32),
+                           rtol=4e-3, atol=1e-2), k  # fp16 storage: a batch of another size may round one ULP apart
+    assert not np.allclose(np.asarray(shared.data["x_0"], np.float32), np.asarray(base.data["x_0"], np.float32), atol=1e-2)
+    with pytest.raises(ModelError, match="not this cache's frames"):
+        base.with_x_set(model, prepare_samples(samples[::-1], 5, SIZE, model.class_names), "moved")
+
+
 def test_a_set_with_x_normalisation_round_trips_strictly(model, tmp_path):
     model.put_set("moved", model.bank["agnostic"].with_xnorm(shifted(model)), replace=True)
     path = tmp_path / "moved.safetensors"

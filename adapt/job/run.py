@@ -228,8 +228,8 @@ class AdaptationJob:
         key = f"{name}/{block}"
         if key not in self._own_caches:
             _, vps, hps = self.block_samples
-            self._own_caches[key] = FeatureCache.build(self.model, vps if block == "val" else hps,
-                                                       progress=self.heartbeat, x_set=name)
+            self._own_caches[key] = base.with_x_set(self.model, vps if block == "val" else hps, name,
+                                                    progress=self.heartbeat)
         return self._own_caches[key]
 
     def splits(self) -> tuple[FeatureCache, FeatureCache]:
@@ -317,7 +317,7 @@ class AdaptationJob:
         if self.cfg.epochs is not None:
             fcfg.max_epochs = self.cfg.epochs
         fcfg.seed, fcfg.max_batches = self.cfg.seed, self.cfg.max_batches
-        own_train = FeatureCache.build(self.model, train_ps, progress=self.heartbeat, x_set=self.set_name)
+        own_train = self._splits[0].with_x_set(self.model, train_ps, self.set_name, progress=self.heartbeat)
         fm = train_fusion_set(self.model, self.set_name, own_train, self.cache_for(self.set_name, "val"), cfg=fcfg,
                               progress=self.heartbeat)
         scores["trained"] = fm["best_map50"]
@@ -475,8 +475,9 @@ class AdaptationJob:
         recipe the gate accepted (same start, each fit for its chosen number of epochs) on every
         buffered frame, the gate's tail included: the gate judged the recipe on frames it did not
         train on, and the bank gets it fitted on all of the scene's frames, as a model selection
-        refits on all its data. Its own file, and the gated set stays in the model: a job regated
-        after a classifier conflict scores the gated set, never the refit one."""
+        refits on all its data. Each fit keeps its last epoch (no frame is left to choose one on).
+        Its own file, and the gated set stays in the model: a job regated after a classifier
+        conflict scores the gated set, never the refit one."""
         g = _load(self.dir / "gate.json")
         if not (self.cfg.refit and self.cfg.module == "xnorm" and g.get("adopted", "trained") == "trained"):
             return {}
@@ -490,7 +491,7 @@ class AdaptationJob:
             cfg = get_preset(self.model.config.preset).train
             epochs = train["xnorm_fit"]["best_epoch"] + 1
             cfg.max_epochs, cfg.patience, cfg.warmup_steps, cfg.seed = epochs, epochs, 10, self.cfg.seed
-            cfg.max_batches = self.cfg.max_batches
+            cfg.max_batches, cfg.eval_every = self.cfg.max_batches, epochs  # fixed epochs: the last kept, scored once
             self.log(f"refit: X normalisation on all {len(every)} buffered frames for {epochs} epochs")
             pairs, m = train_x_norm(self.model, every, held, cfg, progress=self.heartbeat)
             kept = train["module_kept"]
@@ -502,9 +503,10 @@ class AdaptationJob:
                     fcfg = get_preset(self.model.config.preset).fusion_train
                     set_epochs = train["set_fit"]["best_epoch"] + 1
                     fcfg.max_epochs, fcfg.patience, fcfg.seed = set_epochs, set_epochs, self.cfg.seed
-                    fcfg.max_batches = self.cfg.max_batches
-                    own = FeatureCache.build(self.model, every, progress=self.heartbeat, x_set=self.set_name)
-                    own_held = FeatureCache.build(self.model, held, progress=self.heartbeat, x_set=self.set_name)
+                    fcfg.max_batches, fcfg.eval_every = self.cfg.max_batches, set_epochs
+                    own = FeatureCache.load(self.dir / "cache").with_x_set(self.model, every, self.set_name,
+                                                                           progress=self.heartbeat)
+                    own_held = own.subset(self._ranges(len(own))[2])  # scored once, the last epoch kept
                     train_fusion_set(self.model, self.set_name, own, own_held, cfg=fcfg, progress=self.heartbeat)
                 save_set(self.model, self.set_name, self.dir / REFIT_FILE,
                          {"scene": self.name, "parent": parent, "job": self.job.id, "module": self.cfg.module, "refit": True})
