@@ -4,8 +4,8 @@ under thread counts and OpenMP wait policies (measures, never asserts).
     python docs/results/threads/share.py [STEPS] [--defaults]
 
 Workload "train": the demo preset's X backbone, forward and backward of a batch of 8 at 128 px,
-SGD step, seeded. Workload "infer": the demo stack's adaptive prediction of one frame at 128 px
-(the agent's load). Each configuration starts its processes at once and prints each one's
+SGD step, seeded. Workload "infer": the shipped demo-deploy-night stack's adaptive prediction of
+one frame at 128 px (the agent's load). Run from the repository root. Each configuration starts its processes at once and prints each one's
 ms/step. ``--defaults`` runs only the before/after pair of rgbx's thread default: torch's own
 (before) and rgbx's set_threads(None) (after), alone and two side by side, both workloads.
 """
@@ -52,7 +52,8 @@ if sys.argv[2] == "train":
         loss = sum(o.float().mean() for o in m.x.backbone(x))
         opt.zero_grad(); loss.backward(); opt.step()
 else:
-    m.eval()
+    from detector.checkpoint import load_models
+    m = load_models("adapt/stacks/demo-deploy-night", "cpu").eval()  # the shipped stack: sets and classifier
     rgb, x = torch.rand(1, 3, 128, 128), torch.rand(1, 1, 128, 128)
     def step():
         with torch.no_grad():
@@ -74,8 +75,12 @@ def run(procs: list[tuple[int | str, str | None]], steps: int, work: str = "trai
         if policy:
             env["OMP_WAIT_POLICY"] = policy
         ps.append(subprocess.Popen([sys.executable, "-c", WORK, str(steps), work, str(threads)], env=env,
-                                   stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True))
-    return [float(p.communicate()[0].strip()) for p in ps]
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    outs = [p.communicate() for p in ps]
+    for p, (_, err) in zip(ps, outs):
+        if p.returncode:
+            sys.exit(f"workload {work} failed:\n{err}")
+    return [float(out.strip()) for out, _ in outs]
 
 
 def table(configs, steps: int, work: str, base: str) -> None:
