@@ -90,6 +90,42 @@ def latency(model: RGBXDetector, ps: PreparedSet, order: list[int], batch: int, 
     return {"per_frame_s": out, "components_s": comp, "frames": frames}
 
 
+@torch.no_grad()
+def runtime_latency(model: RGBXDetector, onnx, ps: PreparedSet, order: list[int], repeats: int,
+                    batches: tuple[int, ...] = (1, 8)) -> dict:
+    """Seconds per frame of rgb / agnostic / adaptive on eager torch and on ``onnx`` (a
+    detector.onnx_runtime.OnnxDetector of the same stack), interleaved on the same frames, and
+    the ratio eager/onnx (how many times faster ONNX Runtime is)."""
+    model.eval()
+    out: dict = {}
+    for batch in batches:
+        data = [make_batch(ps, order[i: i + batch]) for i in range(0, len(order) - batch + 1, batch)]
+        frames = sum(len(b.index) for b in data)
+        fns = {}
+        for mode in ("rgb", "agnostic", "adaptive"):
+            fns[f"eager/{mode}"] = lambda m=mode: [model.predict(b.rgb, b.x, mode=m) for b in data]
+            fns[f"onnx/{mode}"] = lambda m=mode: [onnx.predict(b.rgb, b.x, mode=m) for b in data]
+        t = {k: v / frames for k, v in timed_many(fns, model.device, repeats).items()}
+        row = {rt: {m: t[f"{rt}/{m}"] for m in ("rgb", "agnostic", "adaptive")} for rt in ("eager", "onnx")}
+        row["eager_over_onnx"] = {m: t[f"eager/{m}"] / t[f"onnx/{m}"] for m in ("rgb", "agnostic", "adaptive")}
+        row["adaptive_over_agnostic"] = {rt: row[rt]["adaptive"] / row[rt]["agnostic"] for rt in ("eager", "onnx")}
+        row["frames"] = frames
+        out[f"batch{batch}"] = row
+    return out
+
+
+def format_runtime(res: dict) -> str:
+    """The eager-vs-ONNX table as lines."""
+    lines = [f"runtime (ms/frame, {res['image_size']} px, {res['threads']} threads): eager | onnx | eager/onnx"]
+    for key, row in res["runtimes"].items():
+        for m in ("rgb", "agnostic", "adaptive"):
+            lines.append(f"  {key} {m:<9} {row['eager'][m] * 1000:7.2f} | {row['onnx'][m] * 1000:7.2f} | "
+                         f"{row['eager_over_onnx'][m]:.2f}x")
+        a = row["adaptive_over_agnostic"]
+        lines.append(f"  {key} adaptive/agnostic: eager {a['eager']:.3f}, onnx {a['onnx']:.3f} (goal <= 1.03)")
+    return "\n".join(lines)
+
+
 def peak_memory() -> dict:
     """Peak resident memory of this process (and CUDA allocations when on a GPU), in MiB."""
     out = {"peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}

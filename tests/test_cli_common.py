@@ -34,15 +34,18 @@ def test_progress_in_a_log_is_a_line_per_epoch_and_per_tenth(capsys):
 ])
 def test_thread_default_is_one_and_said_once(arg, env, expect):
     """One torch thread per process unless --threads or OMP_NUM_THREADS says otherwise (two
-    processes sharing the cores then keep their speed), said once on stderr."""
+    processes sharing the cores then keep their speed), said once on stderr with the first
+    progress line (so bad input, refused before any, stays one line)."""
     e = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}  # conftest sets both
     if env:
         e["OMP_NUM_THREADS"] = env
-    code = ("import torch; from adapt.cli._common import set_threads; "
-            f"n = set_threads({arg!r}); set_threads({arg!r}); print(n, torch.get_num_threads())")
+    code = ("import torch; from adapt.cli._common import log_line, set_threads; "
+            f"n = set_threads({arg!r}); set_threads({arg!r}); log_line('step'); log_line('step'); "
+            "print(n, torch.get_num_threads())")
     r = subprocess.run([sys.executable, "-c", code], env=e, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     n = int(expect.split(": ")[1].split(" ")[0])
     assert r.stdout.split() == [str(n), str(n)]
     said = [ln for ln in r.stderr.splitlines() if "torch threads" in ln]
     assert len(said) == 1 and said[0].startswith(expect), r.stderr
+    assert r.stderr.splitlines().index(said[0]) == 0  # with the first progress line, not before an error

@@ -32,6 +32,7 @@ def emit(obj, as_json: bool, text: str = "") -> None:
 # their speed instead of collapsing to a fraction (docs/results/threads.md).
 DEFAULT_THREADS = 1
 _told: list[str] = []
+_pending: list[str] = []  # said with the command's first progress line: bad input stays one line
 
 
 def threads_option():
@@ -43,7 +44,8 @@ def threads_option():
 
 def set_threads(threads: int | None) -> int:
     """torch's CPU threads for this process: ``--threads``, else OMP_NUM_THREADS (torch read it at
-    import), else DEFAULT_THREADS. Says the choice once per process on stderr; returns it."""
+    import), else DEFAULT_THREADS. Says the choice once per process on stderr, before the
+    command's first progress line; returns it."""
     import torch
 
     env = os.environ.get("OMP_NUM_THREADS", "").strip()
@@ -59,8 +61,13 @@ def set_threads(threads: int | None) -> int:
     line = f"torch threads: {n} ({why})"
     if line not in _told:  # once per process, again only if it changes
         _told.append(line)
-        log_line(line)
+        _pending.append(line)
     return n
+
+
+def _say_pending() -> None:
+    while _pending:
+        err.print(f"[dim]{escape(_pending.pop(0))}[/dim]", highlight=False, soft_wrap=True)
 
 
 def open_data(data, class_names=None):
@@ -72,6 +79,7 @@ def open_data(data, class_names=None):
 
 
 def log_line(line: str) -> None:
+    _say_pending()
     err.print(f"[dim]{escape(line)}[/dim]", highlight=False, soft_wrap=True)  # a log file gets whole lines
 
 
@@ -103,6 +111,7 @@ class _Lines:
 def progress_bar(label: str):
     """Yields a ``progress(done, total, info)`` callback (with ``set_label``): a rich bar on a
     terminal, plain lines when stderr is a file or a pipe (nohup, a scheduler, CI)."""
+    _say_pending()
     if not err.is_terminal:
         yield _Lines(label)
         return

@@ -255,11 +255,14 @@ def bench_cmd(
     train_items: int = typer.Option(64, "--train-items", help="items of the fusion-epoch timing"),
     device: str = typer.Option("auto", "--device"),
     threads: Optional[int] = threads_option(),
+    runtime: str = typer.Option("torch", "--runtime", help="torch | onnx: onnx also times rgb, agnostic and "
+                                "adaptive on ONNX Runtime beside eager, on the same frames (needs rgbx's onnx extra)"),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Speed in one run on the same frames: latency per mode, ratios vs the sequential bound.
 
-    Also: fusion training per epoch from cache vs full forward, and peak memory.
+    Also: fusion training per epoch from cache vs full forward, and peak memory; with
+    --runtime onnx, eager vs ONNX Runtime per mode at batch 1 and 8.
     """
     import torch
 
@@ -267,7 +270,9 @@ def bench_cmd(
     from detector.checkpoint import load_models
     from detector.data import prepare
 
-    set_threads(threads)
+    n_threads = set_threads(threads)
+    if runtime not in ("torch", "onnx"):
+        raise ModelError(f"bench: --runtime must be torch or onnx, got {runtime!r}")
     if (models is None) == (preset is None):
         raise ModelError("bench: give exactly one of --models or --preset")
     if models is None and image_size is not None and (image_size <= 0 or image_size % 128):
@@ -284,7 +289,54 @@ def bench_cmd(
     with progress_bar("bench") as progress:
         res = bench(model, ps, frames=frames, repeats=repeats, train_items=train_items, progress=progress)
     res["torch"] = torch.__version__
-    _emit(res, as_json, format_bench(res))
+    text = format_bench(res)
+    if runtime == "onnx":
+        import tempfile
+
+        from detector.bench import format_runtime, mixed_order, runtime_latency
+        from detector.onnx_runtime import OnnxDetector, export
+
+        if model.device.type != "cpu":
+            raise ModelError("bench: --runtime onnx times the CPU (give --device cpu)")
+        with tempfile.TemporaryDirectory(prefix="rgbx-onnx-") as tmp:
+            export(model, Path(tmp), models)
+            onnx = OnnxDetector(model, Path(tmp), threads=n_threads)
+            res["runtimes"] = runtime_latency(model, onnx, ps, mixed_order(ps, frames), repeats)
+        text += "\n" + format_runtime(res)
+    _emit(res, as_json, text)
+
+
+def export_cmd(
+    models: Path = typer.Option(..., "--models", help="trained models directory (or a shipped zoo stack's folder)"),
+    out: Path = typer.Option(..., "--out", help="folder to write (a previous export there is replaced)"),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Export the stack's networks to ONNX for `rgbx bench --runtime onnx` and deployment.
+
+    One graph per part (RGB branch with the frame vector, RGB head, X branch and each set's own
+    X normalisation, each fusion set, fused head, scene classifier), each checked by
+    onnx.checker, and manifest.json (opset, sha256 of every graph and of the model files).
+    Decoding and NMS stay in torch. Needs onnx and onnxruntime (rgbx's onnx extra)."""
+    import shutil
+    import tempfile
+
+    from detector.checkpoint import load_models
+    from detector.onnx_runtime import MANIFEST, export
+
+    model = load_models(models, "cpu")
+    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / MANIFEST).is_file())):
+        raise ModelError(f"--out {out}: exists and is not an rgbx ONNX export (choose an empty or new folder)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
+    try:
+        m = export(model, tmp, models)
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    _emit(m | {"out": str(out)}, as_json,
+          f"wrote {len(m['graphs'])} ONNX graphs (opset {m['opset']}) and {MANIFEST} to {out}")
 
 
 def _untrained(preset: str, data: Path, image_size: Optional[int], backbone: Optional[str], device: str):
@@ -309,3 +361,4 @@ def register(app: typer.Typer) -> None:
     app.add_typer(train_app, name="train")
     app.command("eval")(eval_cmd)
     app.command("bench")(bench_cmd)
+    app.command("export")(export_cmd)

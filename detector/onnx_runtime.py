@@ -1,0 +1,213 @@
+"""The stack on ONNX Runtime: every frozen part exported as its own ONNX graph, and a detector
+that runs them for the ``rgb``, ``agnostic`` and ``adaptive`` modes.
+
+Graphs (opset ``OPSET``, batch axis dynamic, image size fixed): ``rgb`` (normalised RGB -> its
+BiFPN maps and the frame vector), ``rgb_head`` (the RGB branch's own head), ``x`` (normalised X
+-> BiFPN maps) and ``x@SET`` for a set with its own X normalisation, ``set@SET`` (both branches'
+maps -> fused maps), ``head`` (fused maps -> class and box outputs) and ``classifier`` (frame
+vector -> scene probabilities). Input normalisation, routing, box decoding and NMS stay in
+torch, shared with the eager detector, so both decode the same raw outputs the same way.
+``manifest.json`` holds the opset, the sha256 of every graph and of the model files it came
+from. onnx and onnxruntime are an optional extra (``pip install 'rgbx[onnx]'``).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from detector.errors import ModelError
+from detector.files import write_json
+from detector.model import RGBXDetector
+
+OPSET = 17
+MODES = ("rgb", "agnostic", "adaptive")
+MANIFEST = "manifest.json"
+
+
+def _need(module: str):
+    try:
+        return __import__(module)
+    except ImportError:
+        raise ModelError(f"the ONNX runtime needs {module}: pip install 'rgbx[onnx]'") from None
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+class _RGB(nn.Module):
+    def __init__(self, m: RGBXDetector):
+        super().__init__()
+        self.m = m
+
+    def forward(self, r):
+        rb = self.m.backbone("rgb", r)
+        return (*self.m.bifpn("rgb", rb), self.m.pool(rb, r))
+
+
+class _X(nn.Module):
+    def __init__(self, m: RGBXDetector):
+        super().__init__()
+        self.m = m
+
+    def forward(self, t):
+        return tuple(self.m.bifpn("x", self.m.backbone("x", t)))
+
+
+class _Set(nn.Module):
+    def __init__(self, fs: nn.Module, levels: int):
+        super().__init__()
+        self.fs, self.levels = fs, levels
+
+    def forward(self, *maps):
+        return tuple(self.fs(list(maps[: self.levels]), list(maps[self.levels:])))
+
+
+class _Head(nn.Module):
+    def __init__(self, class_net: nn.Module, box_net: nn.Module):
+        super().__init__()
+        self.class_net, self.box_net = class_net, box_net
+
+    def forward(self, *maps):
+        return (*self.class_net(list(maps)), *self.box_net(list(maps)))
+
+
+class _Classifier(nn.Module):
+    def __init__(self, m: RGBXDetector):
+        super().__init__()
+        self.m = m
+
+    def forward(self, pooled):
+        return self.m.classify(pooled)
+
+
+def _export(module: nn.Module, inputs: tuple[torch.Tensor, ...], path: Path, in_names: list[str],
+            out_names: list[str]) -> None:
+    onnx = _need("onnx")
+    axes = {n: {0: "batch"} for n in in_names + out_names}
+    with warnings.catch_warnings():  # the TorchScript exporter warns that it is legacy, and on traced branches
+        warnings.simplefilter("ignore")
+        torch.onnx.export(module.eval(), inputs, str(path), dynamo=False, opset_version=OPSET,
+                          input_names=in_names, output_names=out_names, dynamic_axes=axes)
+    onnx.checker.check_model(onnx.load(str(path)))
+
+
+def export(model: RGBXDetector, out: Path, models_dir: Path | None = None) -> dict:
+    """Write every graph of ``model`` into ``out`` with its manifest; returns the manifest.
+    ``models_dir``: where the model was loaded from (its files' sha256 go into the manifest)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    model.eval()
+    s, levels = model.image_size, model.num_levels
+    r, t = model.inputs(torch.rand(2, 3, s, s), torch.rand(2, 1, s, s))
+    lv = [f"l{k}" for k in range(levels)]
+    graphs = {}
+    with torch.no_grad():
+        rgb_maps = model.bifpn("rgb", model.backbone("rgb", r))
+        x_maps = model.bifpn("x", model.backbone("x", t))
+        pooled = model.pool(model.backbone("rgb", r), r)
+    _export(_RGB(model), (r,), out / "rgb.onnx", ["rgb"], [f"rgb_{k}" for k in lv] + ["pooled"])
+    graphs["rgb"] = "rgb.onnx"
+    _export(_Head(model.rgb.class_net, model.rgb.box_net), tuple(rgb_maps), out / "rgb_head.onnx",
+            [f"map_{k}" for k in lv], [f"cls_{k}" for k in lv] + [f"box_{k}" for k in lv])
+    graphs["rgb_head"] = "rgb_head.onnx"
+    _export(_X(model), (t,), out / "x.onnx", ["x"], [f"x_{k}" for k in lv])
+    graphs["x"] = "x.onnx"
+    _export(_Classifier(model), (pooled,), out / "classifier.onnx", ["pooled"], ["probs"])
+    graphs["classifier"] = "classifier.onnx"
+    for name in model.sets:
+        fs = model.bank[name]
+        if fs.has_xnorm:
+            with model._x_norm_of(name):
+                _export(_X(model), (t,), out / f"x@{name}.onnx", ["x"], [f"x_{k}" for k in lv])
+            graphs[f"x@{name}"] = f"x@{name}.onnx"
+        _export(_Set(fs, levels), (*rgb_maps, *x_maps), out / f"set@{name}.onnx",
+                [f"rgb_{k}" for k in lv] + [f"x_{k}" for k in lv], [f"fused_{k}" for k in lv])
+        graphs[f"set@{name}"] = f"set@{name}.onnx"
+    _export(_Head(model.head.class_net, model.head.box_net), tuple(rgb_maps), out / "head.onnx", [f"map_{k}" for k in lv],
+            [f"cls_{k}" for k in lv] + [f"box_{k}" for k in lv])
+    graphs["head"] = "head.onnx"
+    sources = {}
+    if models_dir is not None:
+        sources = {p.relative_to(models_dir).as_posix(): _sha256(p) for p in sorted(Path(models_dir).rglob("*"))
+                   if p.is_file() and p.suffix in (".safetensors", ".json")}
+    m = {"kind": "rgbx_onnx", "opset": OPSET, "image_size": s, "levels": levels, "sets": list(model.sets),
+         "scenes": list(model.scenes), "graphs": graphs,
+         "sha256": {k: _sha256(out / v) for k, v in graphs.items()}, "sources": sources,
+         "torch": torch.__version__, "onnx": _need("onnx").__version__}
+    write_json(out / MANIFEST, m)
+    return m
+
+
+class OnnxDetector:
+    """``predict`` of an RGBXDetector for the modes in MODES, with every network on ONNX
+    Runtime. ``model`` is the eager stack the graphs came from: its input normalisation,
+    routing and decoding are used as they are, so only the networks differ."""
+
+    def __init__(self, model: RGBXDetector, onnx_dir: Path, threads: int | None = None):
+        ort = _need("onnxruntime")
+        onnx_dir = Path(onnx_dir)
+        try:
+            m = json.loads((onnx_dir / MANIFEST).read_text())
+        except (OSError, ValueError) as e:
+            raise ModelError(f"{onnx_dir}: not an rgbx ONNX export ({e})") from None
+        if m.get("kind") != "rgbx_onnx" or m.get("image_size") != model.image_size or m.get("sets") != list(model.sets):
+            raise ModelError(f"{onnx_dir}: exported from another stack (image size {m.get('image_size')}, sets "
+                             f"{m.get('sets')}); export this one again with rgbx export")
+        for k, v in m["graphs"].items():
+            if _sha256(onnx_dir / v) != m["sha256"][k]:
+                raise ModelError(f"{onnx_dir / v}: its sha256 differs from the manifest's; export again")
+        so = ort.SessionOptions()
+        n = threads or torch.get_num_threads()
+        so.intra_op_num_threads, so.inter_op_num_threads = n, 1
+        self.model, self.manifest = model, m
+        self.sessions = {k: ort.InferenceSession(str(onnx_dir / v), so, providers=["CPUExecutionProvider"])
+                         for k, v in m["graphs"].items()}
+        self.levels = m["levels"]
+
+    def _run(self, graph: str, *arrays: np.ndarray) -> list[np.ndarray]:
+        sess = self.sessions[graph]
+        return sess.run(None, {i.name: a for i, a in zip(sess.get_inputs(), arrays)})
+
+    def raw(self, rgb: torch.Tensor, x: torch.Tensor, mode: str = "adaptive", min_confidence: float = 0.5):
+        """(class_out, box_out, probs, set names) of a batch: what decoding reads."""
+        if mode not in MODES:
+            raise ModelError(f"the ONNX runtime runs modes {', '.join(MODES)}, not {mode!r}")
+        r, t = self.model.inputs(rgb, x)
+        r, t = r.cpu().numpy(), t.cpu().numpy()
+        *rgb_maps, pooled = self._run("rgb", r)
+        probs = torch.from_numpy(self._run("classifier", pooled)[0])
+        L = self.levels
+        if mode == "rgb":
+            out = self._run("rgb_head", *rgb_maps)
+            return [torch.from_numpy(o) for o in out[:L]], [torch.from_numpy(o) for o in out[L:]], probs, \
+                [None] * len(r)
+        names = self.model.route(probs, mode, min_confidence)
+        groups: dict[str, list[int]] = {}
+        for i, n in enumerate(names):
+            groups.setdefault(n, []).append(i)
+        cls = [None] * L
+        box = [None] * L
+        for name, idx in groups.items():
+            sel = np.asarray(idx)
+            xg = self._run(f"x@{name}" if f"x@{name}" in self.sessions else "x", t[sel])
+            fused = self._run(f"set@{name}", *[m[sel] for m in rgb_maps], *xg)
+            out = self._run("head", *fused)
+            for k in range(L):
+                for store, o in ((cls, out[k]), (box, out[L + k])):
+                    if store[k] is None:
+                        store[k] = np.empty((len(r), *o.shape[1:]), o.dtype)
+                    store[k][sel] = o
+        return [torch.from_numpy(c) for c in cls], [torch.from_numpy(b) for b in box], probs, names
+
+    def predict(self, rgb: torch.Tensor, x: torch.Tensor, mode: str = "adaptive", min_confidence: float = 0.5,
+                img_scale: torch.Tensor | None = None):
+        """Detections per frame (boxes, scores, classes), decoded as the eager detector decodes."""
+        cls, box, _probs, _names = self.raw(rgb, x, mode, min_confidence)
+        return self.model.decode(cls, box, img_scale=img_scale)

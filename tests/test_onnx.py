@@ -1,0 +1,93 @@
+"""The stack on ONNX Runtime gives what eager torch gives: raw head outputs within 1e-3 and
+mAP@0.5 per mode within 0.002, on the shipped night-deploy stack and freshly rendered stills;
+`rgbx export` writes checked graphs with a manifest and refuses a folder that is not one."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("onnxruntime")
+
+from adapt.cli import main  # noqa: E402
+from adapt.zoo import STACKS  # noqa: E402
+from detector.checkpoint import load_models  # noqa: E402
+from detector.coco import score_prepared  # noqa: E402
+from detector.data import make_batch, prepare  # noqa: E402
+from detector.onnx_runtime import MODES, OnnxDetector, export  # noqa: E402
+
+STACK = STACKS / "demo-deploy-night"
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    from scenarios.paired import PairedDataset
+    from scenarios.world import render_dataset
+
+    model = load_models(STACK, "cpu").eval()
+    out = tmp_path_factory.mktemp("onnx")
+    export(model, out / "graphs", STACK)
+    stills = render_dataset(out / "stills", ["day", "night", "fog"], 12, size=model.image_size, seed=11,
+                            classes=model.class_names)
+    return model, OnnxDetector(model, out / "graphs", threads=1), PairedDataset(stills)
+
+
+def test_raw_outputs_and_map_per_mode_match_eager(exported):
+    model, onnx, ds = exported
+    ps = prepare(ds, None, model.image_size)
+    batches = [make_batch(ps, range(i, min(len(ps), i + 8))) for i in range(0, len(ps), 8)]
+    for mode in MODES:
+        eager, ort = [], []
+        for b in batches:
+            scale = torch.from_numpy(1.0 / ps.scale[b.index])
+            cls, box, _probs, names = onnx.raw(b.rgb, b.x, mode)
+            with torch.no_grad():
+                out = model.predict(b.rgb, b.x, mode, img_scale=scale)
+                r, t = model.inputs(b.rgb, b.x)
+                rb = model.backbone("rgb", r)
+                if mode == "rgb":
+                    ref = model.branch_outputs("rgb", model.bifpn("rgb", rb))
+                else:
+                    from detector.model import Features
+
+                    assert names == [o.set_name for o in out]
+                    ref = model.head_outputs(model.fuse(Features(model.bifpn("rgb", rb), model.x_maps(t, names), None),
+                                                        names))
+            diff = max(float((a - e).abs().max()) for a, e in zip(cls + box, list(ref[0]) + list(ref[1])))
+            assert diff < 1e-3, (mode, diff)
+            eager += out
+            ort += onnx.predict(b.rgb, b.x, mode, img_scale=scale)
+        m_eager = score_prepared(ps, eager).stats()["map50"]
+        m_onnx = score_prepared(ps, ort).stats()["map50"]
+        assert m_eager > 0.1, (mode, m_eager)  # a trained stack: the comparison means something
+        assert abs(m_eager - m_onnx) <= 0.002, (mode, m_eager, m_onnx)
+
+
+def test_export_command_writes_checked_graphs_and_refuses_a_foreign_folder(tmp_path, capsys):
+    main(["export", "--models", str(STACK), "--out", str(tmp_path / "onnx"), "--json"])
+    m = json.loads(capsys.readouterr().out)
+    assert m["opset"] == 17 and {"rgb", "x", "head", "classifier", "set@agnostic"} <= set(m["graphs"])
+    assert all((tmp_path / "onnx" / f).is_file() for f in m["graphs"].values())
+    assert m["sources"] and all(len(h) == 64 for h in m["sha256"].values())
+    foreign = tmp_path / "notes"
+    foreign.mkdir()
+    (foreign / "keep.txt").write_text("mine")
+    with pytest.raises(SystemExit) as e:
+        main(["export", "--models", str(STACK), "--out", str(foreign)])
+    assert e.value.code == 2 and "not an rgbx ONNX export" in capsys.readouterr().err
+    assert [p.name for p in foreign.iterdir()] == ["keep.txt"]
+    graph = tmp_path / "onnx" / m["graphs"]["head"]
+    graph.write_bytes(graph.read_bytes() + b"\0")  # an edited graph is refused, never run
+    with pytest.raises(Exception, match="sha256"):
+        OnnxDetector(load_models(STACK, "cpu"), tmp_path / "onnx")
+
+
+def test_a_mode_it_does_not_run_is_refused(exported):
+    model, onnx, _ = exported
+    with pytest.raises(Exception, match="modes"):
+        onnx.raw(torch.rand(1, 3, model.image_size, model.image_size), torch.rand(1, 1, model.image_size,
+                 model.image_size), "late")
+    assert np.isfinite(onnx.raw(torch.rand(1, 3, model.image_size, model.image_size),
+                                torch.rand(1, 1, model.image_size, model.image_size), "adaptive")[0][0].numpy()).all()
