@@ -29,6 +29,7 @@ from adapt.envinfo import environment
 from detector.checkpoint import file_sha256
 from detector.config import get_preset, to_dict
 from detector.errors import ModelError
+from detector.files import atomic_folder
 from detector.model import preset_config
 from scenarios.loso import LosoPlan, get_plan
 from scenarios.world import RENDER_VERSION
@@ -161,14 +162,9 @@ def materialize(name: str, dest: Path) -> Path:
     marker = dest / MARKER
     if marker.is_file() and json.loads(marker.read_text()).get("manifest_sha256") == sha:
         return dest
-    if dest.exists():
-        shutil.rmtree(dest)
-    tmp = dest.with_name(f".{dest.name}.tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    shutil.copytree(stack_dir(name), tmp, ignore=shutil.ignore_patterns(MANIFEST))
-    (tmp / MARKER).write_text(json.dumps({"stack": name, "manifest_sha256": sha, "commit": m.get("commit")}))
-    tmp.rename(dest)
+    with atomic_folder(dest) as tmp:
+        shutil.copytree(stack_dir(name), tmp, ignore=shutil.ignore_patterns(MANIFEST), dirs_exist_ok=True)
+        (tmp / MARKER).write_text(json.dumps({"stack": name, "manifest_sha256": sha, "commit": m.get("commit")}))
     return dest
 
 

@@ -10,7 +10,6 @@ dict of arrays so the agent can keep cache items in its own store.
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 from typing import Sequence
 
@@ -20,6 +19,7 @@ from effdet.anchors import AnchorLabeler
 
 from detector.data import PreparedSet, make_batch
 from detector.errors import ModelError
+from detector.files import atomic_folder
 from detector.loop import Progress
 from detector.model import Features, RGBXDetector
 
@@ -176,19 +176,13 @@ class FeatureCache:
     def save(self, path: str | Path) -> Path:
         """Write ``KEY.npy`` files + ``cache.json`` into a temp folder, then rename into place."""
         path = Path(path)
-        tmp = path.with_name(f".{path.name}.tmp")
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        tmp.mkdir(parents=True)
-        for k, v in self.data.items():
-            np.save(tmp / f"{k}.npy", np.ascontiguousarray(v))
-        np.save(tmp / "offsets.npy", self.offsets)
-        (tmp / "cache.json").write_text(json.dumps({"version": CACHE_VERSION, "scenes": self.scenes,
-                                                    "class_names": self.class_names, "num_levels": self.num_levels,
-                                                    "keys": sorted(self.data)}))
-        if path.exists():
-            shutil.rmtree(path)
-        tmp.replace(path)
+        with atomic_folder(path) as tmp:
+            for k, v in self.data.items():
+                np.save(tmp / f"{k}.npy", np.ascontiguousarray(v))
+            np.save(tmp / "offsets.npy", self.offsets)
+            (tmp / "cache.json").write_text(json.dumps({"version": CACHE_VERSION, "scenes": self.scenes,
+                                                        "class_names": self.class_names,
+                                                        "num_levels": self.num_levels, "keys": sorted(self.data)}))
         return path
 
     @classmethod

@@ -20,13 +20,12 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Sequence
 
 import numpy as np
-from safetensors.numpy import load_file, save_file
+from safetensors.numpy import load_file, save
 from scipy.special import logsumexp
 from sklearn.covariance import LedoitWolf
 from sklearn.neighbors import NearestNeighbors
@@ -36,6 +35,7 @@ from adapt.novelty.hysteresis import Hysteresis, HysteresisConfig
 from adapt.novelty.metrics import evaluate_scores, threshold_at_tpr
 from adapt.errors import ConfigError, strict_kwargs
 from detector.errors import ModelError
+from detector.files import atomic_write, write_json
 
 FORMAT = "rgbx-novelty-monitor"
 FORMAT_VERSION = 1
@@ -426,7 +426,7 @@ class NoveltyMonitor:
 
     def save(self, directory: str | os.PathLike, name: str = "monitor") -> Path:
         """Write `<name>.<sha16>.safetensors` (arrays, named by content) then `<name>.json`, each
-        to a temp name + rename. The JSON rename is the one commit point: a crash before it leaves
+        atomically. The JSON rename is the one commit point: a crash before it leaves
         the previous monitor loadable; older arrays files are removed after it. Returns the JSON
         path."""
         meta, arrays = self.to_state()
@@ -434,18 +434,11 @@ class NoveltyMonitor:
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         json_path = d / f"{name}.json"
-        tmp = _temp_in(d, f"{name}.safetensors")
-        try:
-            save_file(arrays, str(tmp))
-            sha = _sha256(tmp)
-            arr_path = d / f"{name}.{sha[:16]}.safetensors"
-            os.replace(tmp, arr_path)
-            meta["arrays"] = {"file": arr_path.name, "sha256": sha}
-            tmp = _temp_in(d, json_path.name)
-            tmp.write_text(json.dumps(meta, indent=2, sort_keys=True))
-            os.replace(tmp, json_path)
-        finally:
-            tmp.unlink(missing_ok=True)
+        data = save(arrays)  # bytes first: the file is named by its content
+        sha = hashlib.sha256(data).hexdigest()
+        arr_path = atomic_write(d / f"{name}.{sha[:16]}.safetensors", lambda tmp: tmp.write_bytes(data))
+        meta["arrays"] = {"file": arr_path.name, "sha256": sha}
+        write_json(json_path, meta, indent=2, sort_keys=True)
         for old in d.glob(f"{name}.*.safetensors"):
             if old != arr_path:
                 old.unlink(missing_ok=True)
@@ -471,12 +464,6 @@ class NoveltyMonitor:
         except Exception as e:  # safetensors raises its own error types
             raise ModelError(f"{arr_path}: unreadable arrays ({e})") from None
         return cls.from_state(meta, arrays)
-
-
-def _temp_in(d: Path, name: str) -> Path:
-    fd, p = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=d)
-    os.close(fd)
-    return Path(p)
 
 
 def _sha256(path: Path) -> str:
