@@ -39,8 +39,9 @@ def available_modes(model: RGBXDetector, modes: Sequence[str]) -> list[str]:
 
 @torch.no_grad()
 def run_modes(model: RGBXDetector, ps: PreparedSet, modes: Sequence[str], batch_size: int = 8,
-              min_confidence: float = 0.5, progress: Progress | None = None) -> dict:
-    """Detections of every mode on ``ps`` plus scene probabilities and chosen sets.
+              min_confidence: float = 0.5, progress: Progress | None = None, onnx=None) -> dict:
+    """Detections of every mode on ``ps`` plus scene probabilities and chosen sets; with ``onnx``
+    (a detector.onnx_runtime.OnnxDetector of ``model``) its networks run on ONNX Runtime.
 
     Returns {"detections": mode -> [Detections], "sets": mode -> [set name or None],
     "probs": (N, S) array}."""
@@ -52,6 +53,15 @@ def run_modes(model: RGBXDetector, ps: PreparedSet, modes: Sequence[str], batch_
     try:
         for start in range(0, len(ps), batch_size):
             b = make_batch(ps, range(start, min(len(ps), start + batch_size)))
+            if onnx is not None:
+                for m in modes:
+                    cls, box, probs, names = onnx.raw(b.rgb, b.x, m, min_confidence)
+                    dets[m] += model.decode(cls, box, img_scale=b.target["img_scale"])
+                    sets[m] += names
+                probs_all.append(probs.float().numpy())
+                if progress is not None:
+                    progress(min(len(ps), start + batch_size), len(ps), "evaluate (onnx)")
+                continue
             r, t = model.inputs(b.rgb.to(model.device), b.x.to(model.device))
             rb = model.backbone("rgb", r)
             pooled = model.pool(rb, r)
@@ -129,7 +139,7 @@ def _r(v):
 def evaluate(model: RGBXDetector, dataset, modes: Sequence[str] = DEFAULT_MODES, split: str | None = "test",
              indices: Sequence[int] | None = None, batch_size: int = 8, min_confidence: float = 0.5,
              n_boot: int = 200, seed: int = 0, progress: Progress | None = None,
-             prepared: PreparedSet | None = None, keep_detections: bool = False) -> dict:
+             prepared: PreparedSet | None = None, keep_detections: bool = False, onnx=None) -> dict:
     """Score ``modes`` on ``dataset`` (items of ``split``, or ``indices``; all when both None).
 
     Returns a JSON-ready dict: map50 / map75 / map as mode -> scene -> value with an ``all``
@@ -137,7 +147,8 @@ def evaluate(model: RGBXDetector, dataset, modes: Sequence[str] = DEFAULT_MODES,
     bootstrap over images, ``n_boot`` resamples), classifier_top1 (scene -> top-1, ``all``;
     scenes the classifier does not know are left out), routing (mode -> scene -> set -> count),
     images per scene, and modes_skipped (fusion modes whose set the bank lacks). With
-    ``keep_detections`` the raw per-mode detections are returned under ``_detections`` (not JSON)."""
+    ``keep_detections`` the raw per-mode detections are returned under ``_detections`` (not JSON).
+    ``onnx``: run the networks on ONNX Runtime (see ``run_modes``)."""
     if list(dataset.class_names) != list(model.class_names):
         raise ModelError(f"dataset classes {list(dataset.class_names)} differ from the model's {model.class_names}")
     if prepared is None:
@@ -148,7 +159,9 @@ def evaluate(model: RGBXDetector, dataset, modes: Sequence[str] = DEFAULT_MODES,
         prepared = prepare(dataset, indices, model.image_size)
     ps = prepared
     run = available_modes(model, modes)
-    out = run_modes(model, ps, run, batch_size, min_confidence, progress)
+    if onnx is not None and not all(onnx.runs(m) for m in run):
+        raise ModelError(f"the ONNX runtime does not run mode {next(m for m in run if not onnx.runs(m))!r}")
+    out = run_modes(model, ps, run, batch_size, min_confidence, progress, onnx=onnx)
     scenes = [s if s is not None else "(none)" for s in ps.scenes]
     scene_names = list(dict.fromkeys(scenes))
     groups = {s: [i for i, x in enumerate(scenes) if x == s] for s in scene_names}

@@ -1,9 +1,9 @@
 """The stack on ONNX Runtime: every frozen part exported as its own ONNX graph, and a detector
-that runs them for the ``rgb``, ``agnostic`` and ``adaptive`` modes.
+that runs them for every mode but ``late``.
 
 Graphs (opset ``OPSET``, batch axis dynamic, image size fixed): ``rgb`` (normalised RGB -> its
-BiFPN maps and the frame vector), ``rgb_head`` (the RGB branch's own head), ``x`` (normalised X
--> BiFPN maps) and ``x@SET`` for a set with its own X normalisation, ``set@SET`` (both branches'
+BiFPN maps and the frame vector), ``rgb_head`` and ``x_head`` (each branch's own head), ``x``
+(normalised X -> BiFPN maps) and ``x@SET`` for a set with its own X normalisation, ``set@SET`` (both branches'
 maps -> fused maps), ``head`` (fused maps -> class and box outputs) and ``classifier`` (frame
 vector -> scene probabilities). Input normalisation, routing, box decoding and NMS stay in
 torch, shared with the eager detector, so both decode the same raw outputs the same way.
@@ -26,7 +26,7 @@ from detector.files import write_json
 from detector.model import RGBXDetector
 
 OPSET = 17
-MODES = ("rgb", "agnostic", "adaptive")
+MODES = ("rgb", "x", "agnostic", "adaptive", "x-adapter")  # and fixed:NAME; not "late"
 MANIFEST = "manifest.json"
 
 
@@ -119,6 +119,9 @@ def export(model: RGBXDetector, out: Path, models_dir: Path | None = None) -> di
     graphs["rgb_head"] = "rgb_head.onnx"
     _export(_X(model), (t,), out / "x.onnx", ["x"], [f"x_{k}" for k in lv])
     graphs["x"] = "x.onnx"
+    _export(_Head(model.x.class_net, model.x.box_net), tuple(x_maps), out / "x_head.onnx",
+            [f"map_{k}" for k in lv], [f"cls_{k}" for k in lv] + [f"box_{k}" for k in lv])
+    graphs["x_head"] = "x_head.onnx"
     _export(_Classifier(model), (pooled,), out / "classifier.onnx", ["pooled"], ["probs"])
     graphs["classifier"] = "classifier.onnx"
     for name in model.sets:
@@ -175,17 +178,21 @@ class OnnxDetector:
         sess = self.sessions[graph]
         return sess.run(None, {i.name: a for i, a in zip(sess.get_inputs(), arrays)})
 
+    @staticmethod
+    def runs(mode: str) -> bool:
+        return mode in MODES or mode.startswith("fixed:")
+
     def raw(self, rgb: torch.Tensor, x: torch.Tensor, mode: str = "adaptive", min_confidence: float = 0.5):
         """(class_out, box_out, probs, set names) of a batch: what decoding reads."""
-        if mode not in MODES:
-            raise ModelError(f"the ONNX runtime runs modes {', '.join(MODES)}, not {mode!r}")
+        if not self.runs(mode):
+            raise ModelError(f"the ONNX runtime runs modes {', '.join(MODES)} and fixed:NAME, not {mode!r}")
         r, t = self.model.inputs(rgb, x)
         r, t = r.cpu().numpy(), t.cpu().numpy()
         *rgb_maps, pooled = self._run("rgb", r)
         probs = torch.from_numpy(self._run("classifier", pooled)[0])
         L = self.levels
-        if mode == "rgb":
-            out = self._run("rgb_head", *rgb_maps)
+        if mode in ("rgb", "x"):
+            out = self._run(f"{mode}_head", *(rgb_maps if mode == "rgb" else self._run("x", t)))
             return [torch.from_numpy(o) for o in out[:L]], [torch.from_numpy(o) for o in out[L:]], probs, \
                 [None] * len(r)
         names = self.model.route(probs, mode, min_confidence)

@@ -1,6 +1,7 @@
 """The stack on ONNX Runtime gives what eager torch gives: raw head outputs within 1e-3 and
-mAP@0.5 per mode within 0.002, on the shipped night-deploy stack and freshly rendered stills;
-`rgbx export` writes checked graphs with a manifest and refuses a folder that is not one."""
+mAP@0.5 per mode within 0.002 (also through `rgbx eval --runtime onnx`), on the shipped
+night-deploy stack and freshly rendered stills; `rgbx export` writes checked graphs with a
+manifest and refuses a folder that is not one."""
 from __future__ import annotations
 
 import json
@@ -31,11 +32,30 @@ def exported(tmp_path_factory):
     export(model, out / "graphs", STACK)
     stills = render_dataset(out / "stills", ["day", "night", "fog"], 12, size=model.image_size, seed=11,
                             classes=model.class_names)
-    return model, OnnxDetector(model, out / "graphs", threads=1), PairedDataset(stills)
+    return model, OnnxDetector(model, out / "graphs", threads=1), PairedDataset(stills), out
+
+
+def test_eval_on_onnx_runtime_gives_eagers_map_per_mode(exported, capsys):
+    """`rgbx eval --runtime onnx` (every mode but late) against `rgbx eval` on the same stills."""
+    *_, out = exported
+    args = ["eval", "--models", str(STACK), "--data", str(out / "stills"), "--split", "all", "--n-boot", "0",
+            "--modes", "rgb,x,agnostic,adaptive,x-adapter", "--device", "cpu", "--json"]
+    main(args)
+    eager = json.loads(capsys.readouterr().out)
+    main(args + ["--runtime", "onnx", "--onnx", str(out / "graphs")])
+    ort = json.loads(capsys.readouterr().out)
+    assert ort["runtime"] == "onnx" and eager["runtime"] == "torch"
+    for mode in ("rgb", "x", "agnostic", "adaptive", "x-adapter"):
+        for scene, v in eager["map50"][mode].items():
+            assert abs(v - ort["map50"][mode][scene]) <= 0.002, (mode, scene, v, ort["map50"][mode][scene])
+    assert ort["routing"] == eager["routing"] and ort["classifier_top1"] == eager["classifier_top1"]
+    with pytest.raises(SystemExit) as e:
+        main(args[:-1] + ["--modes", "late", "--runtime", "onnx", "--onnx", str(out / "graphs")])
+    assert e.value.code == 2 and "does not run mode 'late'" in capsys.readouterr().err
 
 
 def test_raw_outputs_and_map_per_mode_match_eager(exported):
-    model, onnx, ds = exported
+    model, onnx, ds, _ = exported
     ps = prepare(ds, None, model.image_size)
     batches = [make_batch(ps, range(i, min(len(ps), i + 8))) for i in range(0, len(ps), 8)]
     for mode in MODES:
@@ -49,6 +69,8 @@ def test_raw_outputs_and_map_per_mode_match_eager(exported):
                 rb = model.backbone("rgb", r)
                 if mode == "rgb":
                     ref = model.branch_outputs("rgb", model.bifpn("rgb", rb))
+                elif mode == "x":
+                    ref = model.branch_outputs("x", model.bifpn("x", model.backbone("x", t)))
                 else:
                     from detector.model import Features
 
@@ -85,7 +107,7 @@ def test_export_command_writes_checked_graphs_and_refuses_a_foreign_folder(tmp_p
 
 
 def test_a_mode_it_does_not_run_is_refused(exported):
-    model, onnx, _ = exported
+    model, onnx, *_ = exported
     with pytest.raises(Exception, match="modes"):
         onnx.raw(torch.rand(1, 3, model.image_size, model.image_size), torch.rand(1, 1, model.image_size,
                  model.image_size), "late")

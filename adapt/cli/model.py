@@ -208,14 +208,25 @@ def eval_cmd(
     seed: int = typer.Option(0, "--seed"),
     device: str = typer.Option("auto", "--device"),
     threads: Optional[int] = threads_option(),
+    runtime: str = typer.Option("torch", "--runtime", help="torch | onnx: the networks on ONNX Runtime (rgbx's onnx "
+                                "extra; every mode but late); normalisation, routing and decoding stay torch's"),
+    onnx_dir: Optional[Path] = typer.Option(None, "--onnx", help="with --runtime onnx: an `rgbx export` folder of "
+                                            "these models (default: exported into a temporary folder first)"),
     as_json: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
 ) -> None:
     """COCO mAP per scene and mode (pycocotools), bootstrap intervals, classifier top-1."""
+    import contextlib
+    import tempfile
+
     from detector.checkpoint import load_models
     from detector.evaluate import available_modes, evaluate, format_table, write_detections
     from detector.model import MODES
 
-    set_threads(threads)
+    if runtime not in ("torch", "onnx"):
+        raise ModelError(f"eval: --runtime must be torch or onnx, got {runtime!r}")
+    if onnx_dir is not None and runtime != "onnx":
+        raise ModelError("eval: --onnx goes with --runtime onnx")
+    n_threads = set_threads(threads)
     mode_list = [m.strip() for m in modes.split(",") if m.strip()]
     if detections is not None and mode not in mode_list:
         mode_list.append(mode)
@@ -226,9 +237,21 @@ def eval_cmd(
     if detections is not None and mode not in available_modes(model, [mode]):
         raise ModelError(f"--mode {mode!r}: the model in {models} has no set for it ({', '.join(model.sets)})")
     ds = open_data(data, model.class_names)
-    with progress_bar("evaluate") as progress:
-        res = evaluate(model, ds, mode_list, split=None if split == "all" else split, min_confidence=min_confidence,
-                       n_boot=n_boot, seed=seed, progress=progress, keep_detections=detections is not None)
+    with contextlib.ExitStack() as stack:
+        onnx = None
+        if runtime == "onnx":
+            from detector.onnx_runtime import OnnxDetector, export
+
+            if model.device.type != "cpu":
+                raise ModelError("eval: --runtime onnx runs on the CPU (give --device cpu)")
+            if onnx_dir is None:
+                onnx_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rgbx-onnx-")))
+                export(model, onnx_dir, models)
+            onnx = OnnxDetector(model, onnx_dir, threads=n_threads)
+        with progress_bar("evaluate") as progress:
+            res = evaluate(model, ds, mode_list, split=None if split == "all" else split, min_confidence=min_confidence,
+                           n_boot=n_boot, seed=seed, progress=progress, keep_detections=detections is not None, onnx=onnx)
+    res["runtime"] = runtime
     res.pop("draws")  # 200 values per mode and scene: for pairing in code, too bulky to print
     if detections is not None:
         write_detections(detections, res.pop("_image_ids"), res.pop("_detections")[mode])
@@ -317,24 +340,15 @@ def export_cmd(
     X normalisation, each fusion set, fused head, scene classifier), each checked by
     onnx.checker, and manifest.json (opset, sha256 of every graph and of the model files).
     Decoding and NMS stay in torch. Needs onnx and onnxruntime (rgbx's onnx extra)."""
-    import shutil
-    import tempfile
-
     from detector.checkpoint import load_models
+    from detector.files import atomic_folder
     from detector.onnx_runtime import MANIFEST, export
 
     model = load_models(models, "cpu")
     if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / MANIFEST).is_file())):
         raise ModelError(f"--out {out}: exists and is not an rgbx ONNX export (choose an empty or new folder)")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
-    try:
+    with atomic_folder(out) as tmp:
         m = export(model, tmp, models)
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     _emit(m | {"out": str(out)}, as_json,
           f"wrote {len(m['graphs'])} ONNX graphs (opset {m['opset']}) and {MANIFEST} to {out}")
 
