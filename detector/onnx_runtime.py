@@ -5,7 +5,7 @@ Graphs (opset ``OPSET``, batch axis dynamic, image size fixed): ``rgb`` (normali
 BiFPN maps and the frame vector), ``rgb_head`` and ``x_head`` (each branch's own head), ``x``
 (normalised X -> BiFPN maps) and ``x@SET`` for a set with its own X normalisation, ``set@SET`` (both branches'
 maps -> fused maps), ``head`` (fused maps -> class and box outputs) and ``classifier`` (frame
-vector -> scene probabilities). Input normalisation, routing, box decoding and NMS stay in
+vector -> scene logits). Input normalisation, routing, box decoding and NMS stay in
 torch, shared with the eager detector, so both decode the same raw outputs the same way.
 ``manifest.json`` holds the opset, the sha256 of every graph and of the model files it came
 from. onnx and onnxruntime are an optional extra (``pip install 'rgbx[onnx]'``).
@@ -84,7 +84,7 @@ class _Classifier(nn.Module):
         self.m = m
 
     def forward(self, pooled):
-        return self.m.classify(pooled)
+        return self.m.classifier(pooled)  # logits: the novelty monitor reads them too
 
 
 def _export(module: nn.Module, inputs: tuple[torch.Tensor, ...], path: Path, in_names: list[str],
@@ -122,7 +122,7 @@ def export(model: RGBXDetector, out: Path, models_dir: Path | None = None) -> di
     _export(_Head(model.x.class_net, model.x.box_net), tuple(x_maps), out / "x_head.onnx",
             [f"map_{k}" for k in lv], [f"cls_{k}" for k in lv] + [f"box_{k}" for k in lv])
     graphs["x_head"] = "x_head.onnx"
-    _export(_Classifier(model), (pooled,), out / "classifier.onnx", ["pooled"], ["probs"])
+    _export(_Classifier(model), (pooled,), out / "classifier.onnx", ["pooled"], ["logits"])
     graphs["classifier"] = "classifier.onnx"
     for name in model.sets:
         fs = model.bank[name]
@@ -182,36 +182,48 @@ class OnnxDetector:
     def runs(mode: str) -> bool:
         return mode in MODES or mode.startswith("fixed:")
 
+    def frame(self, r: np.ndarray) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+        """Normalised RGB (B, 3, S, S) -> (RGB BiFPN maps, frame vector, classifier logits)."""
+        *rgb_maps, pooled = self._run("rgb", r)
+        return rgb_maps, pooled, self._run("classifier", pooled)[0]
+
     def raw(self, rgb: torch.Tensor, x: torch.Tensor, mode: str = "adaptive", min_confidence: float = 0.5):
         """(class_out, box_out, probs, set names) of a batch: what decoding reads."""
         if not self.runs(mode):
             raise ModelError(f"the ONNX runtime runs modes {', '.join(MODES)} and fixed:NAME, not {mode!r}")
         r, t = self.model.inputs(rgb, x)
         r, t = r.cpu().numpy(), t.cpu().numpy()
-        *rgb_maps, pooled = self._run("rgb", r)
-        probs = torch.from_numpy(self._run("classifier", pooled)[0])
+        rgb_maps, _pooled, logits = self.frame(r)
+        probs = torch.softmax(torch.from_numpy(logits), dim=1)
         L = self.levels
         if mode in ("rgb", "x"):
             out = self._run(f"{mode}_head", *(rgb_maps if mode == "rgb" else self._run("x", t)))
             return [torch.from_numpy(o) for o in out[:L]], [torch.from_numpy(o) for o in out[L:]], probs, \
                 [None] * len(r)
         names = self.model.route(probs, mode, min_confidence)
+        cls, box = self.fused_outputs(rgb_maps, t, names)
+        return cls, box, probs, names
+
+    def fused_outputs(self, rgb_maps: list[np.ndarray], t: np.ndarray, names: list[str]):
+        """Fused head outputs (class_out, box_out as tensors) of frames routed to ``names``, one
+        set per frame; each set runs on its own frames with its own X maps."""
+        L = self.levels
         groups: dict[str, list[int]] = {}
         for i, n in enumerate(names):
             groups.setdefault(n, []).append(i)
-        cls = [None] * L
-        box = [None] * L
+        cls: list = [None] * L
+        box: list = [None] * L
         for name, idx in groups.items():
-            sel = np.asarray(idx)
+            sel = slice(None) if len(groups) == 1 else np.asarray(idx)  # one set: no copies
             xg = self._run(f"x@{name}" if f"x@{name}" in self.sessions else "x", t[sel])
             fused = self._run(f"set@{name}", *[m[sel] for m in rgb_maps], *xg)
             out = self._run("head", *fused)
             for k in range(L):
                 for store, o in ((cls, out[k]), (box, out[L + k])):
                     if store[k] is None:
-                        store[k] = np.empty((len(r), *o.shape[1:]), o.dtype)
+                        store[k] = np.empty((len(t), *o.shape[1:]), o.dtype)
                     store[k][sel] = o
-        return [torch.from_numpy(c) for c in cls], [torch.from_numpy(b) for b in box], probs, names
+        return [torch.from_numpy(c) for c in cls], [torch.from_numpy(b) for b in box]
 
     def predict(self, rgb: torch.Tensor, x: torch.Tensor, mode: str = "adaptive", min_confidence: float = 0.5,
                 img_scale: torch.Tensor | None = None):

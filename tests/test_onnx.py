@@ -113,3 +113,28 @@ def test_a_mode_it_does_not_run_is_refused(exported):
                  model.image_size), "late")
     assert np.isfinite(onnx.raw(torch.rand(1, 3, model.image_size, model.image_size),
                                 torch.rand(1, 1, model.image_size, model.image_size), "adaptive")[0][0].numpy()).all()
+
+
+def test_the_agent_drives_on_onnx_runtime_as_on_torch(tmp_path):
+    """Same frames through an agent on each runtime: the same scenes, routes and novelty states,
+    novelty scores and confidences within float noise; bad runtime names are refused."""
+    from adapt.agent.runtime import Agent
+    from adapt.study.agent_bench import _frames
+
+    frames = _frames("night", 6, 128, seed=5) + _frames("day", 6, 128, seed=6)
+    runs = {}
+    for rt in ("torch", "onnx"):
+        with Agent(STACK, tmp_path / rt, adapt="off", device="cpu", runtime=rt) as agent:
+            runs[rt] = [agent.step(s) for s in frames]
+            if rt == "onnx":
+                onnx_dir = agent._onnx_dir
+                assert onnx_dir.is_dir()
+        if rt == "onnx":
+            assert not onnx_dir.exists()  # the agent's own export goes with it
+    for a, b in zip(runs["torch"], runs["onnx"]):
+        assert (a.scene, a.set_name, a.state) == (b.scene, b.set_name, b.state)
+        assert b.confidence == pytest.approx(a.confidence, abs=1e-4)
+        assert b.novelty == pytest.approx(a.novelty, rel=1e-3)
+    with pytest.raises(Exception, match="runtime"):
+        Agent(STACK, tmp_path / "bad", adapt="off", device="cpu", runtime="tensorrt")
+    assert not (tmp_path / "bad").exists()

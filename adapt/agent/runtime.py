@@ -30,6 +30,8 @@ from memory.errors import StoreError
 from memory.store import Store
 from scenarios.sample import Sample
 
+RUNTIMES = ("torch", "onnx")  # what runs the frame loop's networks (jobs always train on torch)
+
 
 
 @dataclass
@@ -65,9 +67,11 @@ class Agent:
 
     def __init__(self, models_dir: str | Path, agent_dir: str | Path, config: AgentConfig | None = None,
                  adapt: str = "inline", device: str = "auto", log: Callable[[str], None] | None = None,
-                 before_step: Callable[[str], None] | None = None):
+                 before_step: Callable[[str], None] | None = None, runtime: str = "torch"):
         if adapt not in ADAPT_MODES:
             raise ValueError(f"unknown adapt mode {adapt!r}; choose from {', '.join(ADAPT_MODES)}")
+        if runtime not in RUNTIMES:
+            raise ModelError(f"unknown runtime {runtime!r}; choose from {', '.join(RUNTIMES)}")
         self.models_dir = Path(models_dir).resolve()
         self.device = resolve_device(device)
         self.model = load_models(self.models_dir, self.device)  # validates before the store is touched
@@ -96,7 +100,29 @@ class Agent:
         self.bank = BankSync(self.model, base_monitor)
         self.bank.sync(self.store, force=True)
         self._bad_bank_version: int | None = None
+        self.runtime, self.onnx, self._onnx_dir = runtime, None, None
+        if runtime == "onnx":
+            if self.device.type != "cpu":
+                self.store.close()
+                raise ModelError("the onnx runtime runs on the CPU (give --device cpu)")
+            self._export_onnx()
         self._new_stream()
+
+    def _export_onnx(self) -> None:
+        """The bank's networks as ONNX graphs for the frame loop (again after every bank
+        change); jobs still train on the eager model. A temp folder of this process's own."""
+        import tempfile
+
+        from detector.files import atomic_folder
+        from detector.onnx_runtime import OnnxDetector, export
+
+        t0 = _time.perf_counter()
+        if self._onnx_dir is None:
+            self._onnx_dir = Path(tempfile.mkdtemp(prefix="rgbx-agent-onnx-")) / "graphs"
+        with atomic_folder(self._onnx_dir) as tmp:
+            export(self.model, tmp, self.models_dir)
+        self.onnx = OnnxDetector(self.model, self._onnx_dir, threads=torch.get_num_threads())
+        self.log(f"onnx runtime: {len(self.onnx.sessions)} graphs exported in {_time.perf_counter() - t0:.1f} s")
 
     def _check_fallback(self, config: AgentConfig) -> None:
         for what, name in (("fallback", config.fallback), ("unknown-scene", config.unknown_set)):
@@ -128,6 +154,8 @@ class Agent:
             self._bad_bank_version = version
             self.log(f"bank version {version} not loaded, driving on with the current bank: {e}")
             return False
+        if changed and self.runtime == "onnx":
+            self._export_onnx()
         if changed and self.bank.state.classifier_ref != before:
             self.log(f"bank reloaded: sets {', '.join(self.model.sets)}; classifier knows {', '.join(self.model.scenes)}")
             self.end_stream()  # an open candidate was judged by the old monitor: queue or discard it now
@@ -140,9 +168,13 @@ class Agent:
         m = self.model
         ps = prepare_samples([s], 1, m.image_size, m.class_names)
         r, t = m.inputs(to_unit(ps.rgb).to(self.device), to_unit(ps.x).to(self.device))
-        rb = m.backbone("rgb", r)
-        pooled = m.pool(rb, r)
-        logits = m.classifier(pooled)
+        if self.onnx is not None:
+            rgb_maps, pooled_np, logits_np = self.onnx.frame(r.numpy())
+            pooled, logits = torch.from_numpy(pooled_np), torch.from_numpy(logits_np)
+        else:
+            rb = m.backbone("rgb", r)
+            pooled = m.pool(rb, r)
+            logits = m.classifier(pooled)
         probs = torch.softmax(logits, dim=1)
         score = float(self.monitor.score(logits=logits.float().cpu().numpy(), features=pooled.float().cpu().numpy())[0])
         status = self.tracker.step(score)
@@ -150,9 +182,12 @@ class Agent:
             set_name = self.config.unknown_route
         else:
             set_name = m.route(probs, "adaptive", self.config.min_confidence)[0]
-        feats = Features(m.bifpn("rgb", rb), m.x_maps(t, [set_name]), pooled)
         scale = torch.as_tensor([1.0 / float(ps.scale[0])], device=self.device)
-        det = m.decode(*m.head_outputs(m.fuse(feats, [set_name])), img_scale=scale)[0]
+        if self.onnx is not None:
+            det = m.decode(*self.onnx.fused_outputs(rgb_maps, t.numpy(), [set_name]), img_scale=scale)[0]
+        else:
+            feats = Features(m.bifpn("rgb", rb), m.x_maps(t, [set_name]), pooled)
+            det = m.decode(*m.head_outputs(m.fuse(feats, [set_name])), img_scale=scale)[0]
         return probs[0].cpu().numpy(), pooled[0].float().cpu().numpy(), status, set_name, det
 
     def step(self, s: Sample) -> FrameResult:
@@ -334,6 +369,10 @@ class Agent:
 
     def close(self) -> None:
         self.store.close()
+        if self._onnx_dir is not None:
+            import shutil
+
+            shutil.rmtree(self._onnx_dir.parent, ignore_errors=True)
 
     def __enter__(self) -> "Agent":
         return self

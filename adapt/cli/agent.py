@@ -55,6 +55,8 @@ def drive(
     max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1, help="stop after this many frames"),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
     threads: Optional[int] = threads_option(),
+    runtime: str = typer.Option("torch", "--runtime", help="torch | onnx: the frame loop's networks on ONNX "
+                                "Runtime (rgbx's onnx extra; exported again after every bank change); jobs train on torch"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as one JSON object"),
 ) -> None:
     """Stream a drive or a folder through the agent: route, flag unknown scenes, buffer, adapt."""
@@ -64,6 +66,7 @@ def drive(
 
     _choice(labels, LABEL_SOURCES, "--labels")
     _choice(adapt, ADAPT_MODES, "--adapt")
+    _choice(runtime, ("torch", "onnx"), "--runtime")
     if (drive_spec is None) == (source is None):
         raise typer.BadParameter("give exactly one of --drive SPEC or --source ROOT")
     from detector.checkpoint import load_models
@@ -86,7 +89,7 @@ def drive(
         cfg.min_confidence = min_confidence
     if unknown_set is not None:
         cfg.unknown_set = unknown_set
-    ag = Agent(models, agent, cfg, adapt=adapt, device=device, log=_log)
+    ag = Agent(models, agent, cfg, adapt=adapt, device=device, log=_log, runtime=runtime)
     try:
         with Progress(TextColumn("[bold]drive {task.fields[name]}"), BarColumn(), MofNCompleteColumn(),
                       TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=err,
@@ -247,6 +250,8 @@ def agent_bench(
                                          "as a ratio to the first's"),
     device: str = typer.Option("auto", "--device"),
     threads: Optional[int] = threads_option(),
+    runtime: str = typer.Option("torch", "--runtime", help="torch | onnx: the loop benchmark's networks (bare "
+                                "and agent alike) on ONNX Runtime; the job trains on torch either way"),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Agent loop frames/s vs bare adaptive inference on the same frames; adaptation job time by step."""
@@ -256,9 +261,10 @@ def agent_bench(
 
     if module not in JOB_MODULES:
         raise typer.BadParameter(f"expected one of {', '.join(JOB_MODULES)}, got {module!r}", param_hint="--module")
+    _choice(runtime, ("torch", "onnx"), "--runtime")
     caps = _max_batches(max_batches)
-    _log(f"agent-bench: loop on {frames} frames")
-    res = {"loop": bench_loop(models, frames, device=device)}
+    _log(f"agent-bench: loop on {frames} frames ({runtime})")
+    res = {"loop": bench_loop(models, frames, device=device, runtime=runtime)}
     if job_scene:
         _log(f"agent-bench: {len(caps)} job(s) on {job_frames} {job_scene} frames (minutes each)")
         jobs = [bench_job(models, job_scene, job_frames, device=device, module=module, refit=module == "xnorm",
@@ -269,8 +275,8 @@ def agent_bench(
             for j in jobs:
                 j["wall_ratio_to_first"] = round(j["wall_seconds"] / jobs[0]["wall_seconds"], 3)
     lp = res["loop"]
-    lines = [f"loop: agent {lp['agent_fps']} fps vs bare adaptive {lp['bare_fps']} fps on {lp['frames']} frames "
-             f"(overhead {100 * lp['overhead']:.1f} %)"]
+    lines = [f"loop ({lp['runtime']}): agent {lp['agent_fps']} fps vs bare adaptive {lp['bare_fps']} fps on "
+             f"{lp['frames']} frames (overhead {100 * lp['overhead']:.1f} %)"]
     for j in res.get("jobs", [res["job"]] if "job" in res else []):
         held = ", ".join(f"{k} {v:.3f}" for k, v in j["map50_held"].items() if v is not None)
         lines.append(f"job ({j['module']}, max batches {j['max_batches'] or 'all'}) on {j['frames']} {j['scene']} "

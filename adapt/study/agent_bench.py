@@ -22,24 +22,31 @@ def _frames(scene: str, n: int, size: int, seed: int):
     return list(iter_drive(drive_from_segments(f"bench-{scene}", [(scene, n)], seed=seed, size=size)))
 
 
-def bench_loop(models: Path, frames: int = 100, scene: str | None = None, seed: int = 0, device: str = "auto") -> dict:
-    """Frames/s of the agent loop vs bare adaptive inference (batch 1) on the same frames."""
+def bench_loop(models: Path, frames: int = 100, scene: str | None = None, seed: int = 0, device: str = "auto",
+               runtime: str = "torch") -> dict:
+    """Frames/s of the agent loop vs bare adaptive inference (batch 1) on the same frames, both
+    on ``runtime`` (torch, or onnx: the networks on ONNX Runtime)."""
     model = load_models(models, resolve_device(device))
     model.eval()
     scene = scene or model.scenes[0]
     samples = _frames(scene, frames, model.image_size, seed)
     ps = prepare_samples(samples, len(samples), model.image_size, model.class_names)
     rgb, x = to_unit(ps.rgb).to(model.device), to_unit(ps.x).to(model.device)
-    with torch.no_grad():
-        model.predict(rgb[:1], x[:1], "adaptive")  # warm up
-    t0 = _time.perf_counter()
-    with torch.no_grad():
-        for i in range(len(samples)):
-            model.predict(rgb[i:i + 1], x[i:i + 1], "adaptive")
-    bare = _time.perf_counter() - t0
     tmp = Path(tempfile.mkdtemp(prefix="rgbx-bench-"))
     try:
-        agent = Agent(models, tmp / "agent", AgentConfig(), adapt="off", device=device)
+        predictor = model
+        if runtime == "onnx":
+            from detector.onnx_runtime import OnnxDetector, export
+
+            export(model, tmp / "onnx", models)
+            predictor = OnnxDetector(model, tmp / "onnx", threads=torch.get_num_threads())
+        with torch.no_grad():
+            predictor.predict(rgb[:1], x[:1], "adaptive")  # warm up
+            t0 = _time.perf_counter()
+            for i in range(len(samples)):
+                predictor.predict(rgb[i:i + 1], x[i:i + 1], "adaptive")
+        bare = _time.perf_counter() - t0
+        agent = Agent(models, tmp / "agent", AgentConfig(), adapt="off", device=device, runtime=runtime)
         agent.step(samples[0])
         agent._new_stream()
         t0 = _time.perf_counter()
@@ -49,7 +56,7 @@ def bench_loop(models: Path, frames: int = 100, scene: str | None = None, seed: 
         agent.close()
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    return {"frames": len(samples), "scene": scene, "bare_fps": round(len(samples) / bare, 2),
+    return {"frames": len(samples), "scene": scene, "runtime": runtime, "bare_fps": round(len(samples) / bare, 2),
             "agent_fps": round(len(samples) / loop, 2), "overhead": round(loop / bare - 1.0, 4),
             "bare_ms": round(1000 * bare / len(samples), 2), "agent_ms": round(1000 * loop / len(samples), 2)}
 
