@@ -111,7 +111,6 @@ class _Lines:
 def progress_bar(label: str):
     """Yields a ``progress(done, total, info)`` callback (with ``set_label``): a rich bar on a
     terminal, plain lines when stderr is a file or a pipe (nohup, a scheduler, CI)."""
-    _say_pending()
     if not err.is_terminal:
         yield _Lines(label)
         return
@@ -120,6 +119,7 @@ def progress_bar(label: str):
         task = bar.add_task(label, total=None, info="")
 
         def progress(done: int, total: int, info: str = "") -> None:
+            _say_pending()  # with the first step, not before an error refused earlier in the block
             bar.update(task, completed=done, total=total or None, info=info)
 
         progress.set_label = lambda text: bar.update(task, description=text, completed=0, total=None)  # type: ignore[attr-defined]
