@@ -11,6 +11,7 @@ LABEL_SOURCES = ("gt", "pseudo", "import", "none")
 # on the frame vector's style statistics beat msp/energy on every tiny and demo model measured.
 DEFAULT_SCORE = "mahalanobis"
 ADAPT_MODES = ("inline", "worker", "off")
+RUNTIMES = ("torch", "onnx")  # what runs the frame loop's networks (jobs always train on torch)
 META_KEY = "agent_config"  # where an agent's config lives in its store's meta table
 JOB_MODULES = ("set", "xnorm")
 

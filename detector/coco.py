@@ -123,10 +123,8 @@ class CocoScorer:
             a = a[a > -1]
             return float(a.mean()) if a.size else None
 
-        if self.map50_only:
-            return {"map50": mean(prec[t50]), "map75": None, "map": None,
-                    "ap50_per_class": {n: mean(prec[t50, :, k]) for k, n in enumerate(self.class_names)}}
-        return {"map50": mean(prec[t50]), "map75": mean(prec[t75]), "map": mean(prec),
+        full = not self.map50_only  # with one threshold matched, only mAP@0.5 is defined
+        return {"map50": mean(prec[t50]), "map75": mean(prec[t75]) if full else None, "map": mean(prec) if full else None,
                 "ap50_per_class": {n: mean(prec[t50, :, k]) for k, n in enumerate(self.class_names)}}
 
     def bootstrap_values(self, positions: Sequence[int] | None = None, n: int = 200, seed: int = 0,

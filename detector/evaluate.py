@@ -54,8 +54,11 @@ def run_modes(model: RGBXDetector, ps: PreparedSet, modes: Sequence[str], batch_
         for start in range(0, len(ps), batch_size):
             b = make_batch(ps, range(start, min(len(ps), start + batch_size)))
             if onnx is not None:
+                r, t = (a.cpu().numpy() for a in model.inputs(b.rgb, b.x))
+                rgb_maps, _pooled, logits = onnx.frame(r)
+                probs = torch.softmax(torch.from_numpy(logits), dim=1)
                 for m in modes:
-                    cls, box, probs, names = onnx.raw(b.rgb, b.x, m, min_confidence)
+                    cls, box, names = onnx.outputs(m, rgb_maps, t, probs, min_confidence)
                     dets[m] += model.decode(cls, box, img_scale=b.target["img_scale"])
                     sets[m] += names
                 probs_all.append(probs.float().numpy())

@@ -12,15 +12,18 @@ from. onnx and onnxruntime are an optional extra (``pip install 'rgbx[onnx]'``).
 """
 from __future__ import annotations
 
-import hashlib
 import json
+import tempfile
 import warnings
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import torch
 from torch import nn
 
+from detector.checkpoint import file_sha256
 from detector.errors import ModelError
 from detector.files import write_json
 from detector.model import RGBXDetector
@@ -35,10 +38,6 @@ def _need(module: str):
         return __import__(module)
     except ImportError:
         raise ModelError(f"the ONNX runtime needs {module}: pip install 'rgbx[onnx]'") from None
-
-
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 class _RGB(nn.Module):
@@ -106,43 +105,39 @@ def export(model: RGBXDetector, out: Path, models_dir: Path | None = None) -> di
     model.eval()
     s, levels = model.image_size, model.num_levels
     r, t = model.inputs(torch.rand(2, 3, s, s), torch.rand(2, 1, s, s))
-    lv = [f"l{k}" for k in range(levels)]
-    graphs = {}
+    graphs: dict[str, str] = {}
+
+    def names(prefix: str) -> list[str]:
+        return [f"{prefix}_{k}" for k in range(levels)]
+
+    def graph(key: str, module: nn.Module, inputs: tuple, in_names: list[str], out_names: list[str]) -> None:
+        graphs[key] = f"{key}.onnx"
+        _export(module, inputs, out / graphs[key], in_names, out_names)
+
     with torch.no_grad():
-        rgb_maps = model.bifpn("rgb", model.backbone("rgb", r))
+        rb = model.backbone("rgb", r)
+        rgb_maps, pooled = model.bifpn("rgb", rb), model.pool(rb, r)
         x_maps = model.bifpn("x", model.backbone("x", t))
-        pooled = model.pool(model.backbone("rgb", r), r)
-    _export(_RGB(model), (r,), out / "rgb.onnx", ["rgb"], [f"rgb_{k}" for k in lv] + ["pooled"])
-    graphs["rgb"] = "rgb.onnx"
-    _export(_Head(model.rgb.class_net, model.rgb.box_net), tuple(rgb_maps), out / "rgb_head.onnx",
-            [f"map_{k}" for k in lv], [f"cls_{k}" for k in lv] + [f"box_{k}" for k in lv])
-    graphs["rgb_head"] = "rgb_head.onnx"
-    _export(_X(model), (t,), out / "x.onnx", ["x"], [f"x_{k}" for k in lv])
-    graphs["x"] = "x.onnx"
-    _export(_Head(model.x.class_net, model.x.box_net), tuple(x_maps), out / "x_head.onnx",
-            [f"map_{k}" for k in lv], [f"cls_{k}" for k in lv] + [f"box_{k}" for k in lv])
-    graphs["x_head"] = "x_head.onnx"
-    _export(_Classifier(model), (pooled,), out / "classifier.onnx", ["pooled"], ["logits"])
-    graphs["classifier"] = "classifier.onnx"
+    heads = names("cls") + names("box")
+    graph("rgb", _RGB(model), (r,), ["rgb"], names("rgb") + ["pooled"])
+    graph("rgb_head", _Head(model.rgb.class_net, model.rgb.box_net), tuple(rgb_maps), names("map"), heads)
+    graph("x", _X(model), (t,), ["x"], names("x"))
+    graph("x_head", _Head(model.x.class_net, model.x.box_net), tuple(x_maps), names("map"), heads)
+    graph("classifier", _Classifier(model), (pooled,), ["pooled"], ["logits"])
     for name in model.sets:
         fs = model.bank[name]
         if fs.has_xnorm:
             with model._x_norm_of(name):
-                _export(_X(model), (t,), out / f"x@{name}.onnx", ["x"], [f"x_{k}" for k in lv])
-            graphs[f"x@{name}"] = f"x@{name}.onnx"
-        _export(_Set(fs, levels), (*rgb_maps, *x_maps), out / f"set@{name}.onnx",
-                [f"rgb_{k}" for k in lv] + [f"x_{k}" for k in lv], [f"fused_{k}" for k in lv])
-        graphs[f"set@{name}"] = f"set@{name}.onnx"
-    _export(_Head(model.head.class_net, model.head.box_net), tuple(rgb_maps), out / "head.onnx", [f"map_{k}" for k in lv],
-            [f"cls_{k}" for k in lv] + [f"box_{k}" for k in lv])
-    graphs["head"] = "head.onnx"
+                graph(f"x@{name}", _X(model), (t,), ["x"], names("x"))
+        graph(f"set@{name}", _Set(fs, levels), (*rgb_maps, *x_maps), names("rgb") + names("x"), names("fused"))
+    graph("head", _Head(model.head.class_net, model.head.box_net), tuple(rgb_maps), names("map"), heads)
     sources = {}
     if models_dir is not None:
-        sources = {p.relative_to(models_dir).as_posix(): _sha256(p) for p in sorted(Path(models_dir).rglob("*"))
+        sources = {p.relative_to(models_dir).as_posix(): file_sha256(p) for p in sorted(Path(models_dir).rglob("*"))
                    if p.is_file() and p.suffix in (".safetensors", ".json")}
     m = {"kind": "rgbx_onnx", "opset": OPSET, "image_size": s, "levels": levels, "sets": list(model.sets),
          "scenes": list(model.scenes), "graphs": graphs,
-         "sha256": {k: _sha256(out / v) for k, v in graphs.items()}, "sources": sources,
+         "sha256": {k: file_sha256(out / v) for k, v in graphs.items()}, "sources": sources,
          "torch": torch.__version__, "onnx": _need("onnx").__version__}
     write_json(out / MANIFEST, m)
     return m
@@ -164,7 +159,7 @@ class OnnxDetector:
             raise ModelError(f"{onnx_dir}: exported from another stack (image size {m.get('image_size')}, sets "
                              f"{m.get('sets')}); export this one again with rgbx export")
         for k, v in m["graphs"].items():
-            if _sha256(onnx_dir / v) != m["sha256"][k]:
+            if file_sha256(onnx_dir / v) != m["sha256"][k]:
                 raise ModelError(f"{onnx_dir / v}: its sha256 differs from the manifest's; export again")
         so = ort.SessionOptions()
         n = threads or torch.get_num_threads()
@@ -189,20 +184,25 @@ class OnnxDetector:
 
     def raw(self, rgb: torch.Tensor, x: torch.Tensor, mode: str = "adaptive", min_confidence: float = 0.5):
         """(class_out, box_out, probs, set names) of a batch: what decoding reads."""
-        if not self.runs(mode):
-            raise ModelError(f"the ONNX runtime runs modes {', '.join(MODES)} and fixed:NAME, not {mode!r}")
         r, t = self.model.inputs(rgb, x)
         r, t = r.cpu().numpy(), t.cpu().numpy()
         rgb_maps, _pooled, logits = self.frame(r)
         probs = torch.softmax(torch.from_numpy(logits), dim=1)
+        cls, box, names = self.outputs(mode, rgb_maps, t, probs, min_confidence)
+        return cls, box, probs, names
+
+    def outputs(self, mode: str, rgb_maps: list[np.ndarray], t: np.ndarray, probs: torch.Tensor,
+                min_confidence: float = 0.5):
+        """(class_out, box_out, set names) of ``mode`` from a batch's ``frame`` and normalised X
+        ``t``: several modes share one RGB pass."""
+        if not self.runs(mode):
+            raise ModelError(f"the ONNX runtime runs modes {', '.join(MODES)} and fixed:NAME, not {mode!r}")
         L = self.levels
         if mode in ("rgb", "x"):
             out = self._run(f"{mode}_head", *(rgb_maps if mode == "rgb" else self._run("x", t)))
-            return [torch.from_numpy(o) for o in out[:L]], [torch.from_numpy(o) for o in out[L:]], probs, \
-                [None] * len(r)
+            return [torch.from_numpy(o) for o in out[:L]], [torch.from_numpy(o) for o in out[L:]], [None] * len(t)
         names = self.model.route(probs, mode, min_confidence)
-        cls, box = self.fused_outputs(rgb_maps, t, names)
-        return cls, box, probs, names
+        return (*self.fused_outputs(rgb_maps, t, names), names)
 
     def fused_outputs(self, rgb_maps: list[np.ndarray], t: np.ndarray, names: list[str]):
         """Fused head outputs (class_out, box_out as tensors) of frames routed to ``names``, one
@@ -230,3 +230,11 @@ class OnnxDetector:
         """Detections per frame (boxes, scores, classes), decoded as the eager detector decodes."""
         cls, box, _probs, _names = self.raw(rgb, x, mode, min_confidence)
         return self.model.decode(cls, box, img_scale=img_scale)
+
+
+@contextmanager
+def exported(model: RGBXDetector, models_dir: Path | None = None, threads: int | None = None) -> Iterator[OnnxDetector]:
+    """An OnnxDetector of ``model`` on graphs exported into a temporary folder, removed after."""
+    with tempfile.TemporaryDirectory(prefix="rgbx-onnx-") as tmp:
+        export(model, Path(tmp), models_dir)
+        yield OnnxDetector(model, Path(tmp), threads=threads)

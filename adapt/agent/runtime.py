@@ -18,7 +18,7 @@ import torch
 from adapt.bank_files import SET_KIND, BankSync
 from adapt.novelty.base_fit import load_base_monitor
 from adapt.agent.conditions import find_conditions
-from adapt.config import ADAPT_MODES, AgentConfig
+from adapt.config import ADAPT_MODES, RUNTIMES, AgentConfig
 from adapt.errors import ConfigError
 from adapt.agent.sources import Source
 from adapt.job.params import JOB_KIND, JobParams, enqueue
@@ -29,8 +29,6 @@ from detector.model import Features, resolve_device
 from memory.errors import StoreError
 from memory.store import Store
 from scenarios.sample import Sample
-
-RUNTIMES = ("torch", "onnx")  # what runs the frame loop's networks (jobs always train on torch)
 
 
 

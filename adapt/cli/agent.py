@@ -16,7 +16,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from adapt.cli._common import emit as _emit
 from adapt.cli._common import log_line, set_threads, threads_option
-from adapt.config import ADAPT_MODES, DEFAULT_SCORE, LABEL_SOURCES, AgentConfig
+from adapt.config import ADAPT_MODES, DEFAULT_SCORE, LABEL_SOURCES, RUNTIMES, AgentConfig
 
 err = Console(stderr=True)
 monitor_app = typer.Typer(help="Fit the novelty monitor of a models directory, or compare scores.",
@@ -66,7 +66,7 @@ def drive(
 
     _choice(labels, LABEL_SOURCES, "--labels")
     _choice(adapt, ADAPT_MODES, "--adapt")
-    _choice(runtime, ("torch", "onnx"), "--runtime")
+    _choice(runtime, RUNTIMES, "--runtime")
     if (drive_spec is None) == (source is None):
         raise typer.BadParameter("give exactly one of --drive SPEC or --source ROOT")
     from detector.checkpoint import load_models
@@ -261,7 +261,7 @@ def agent_bench(
 
     if module not in JOB_MODULES:
         raise typer.BadParameter(f"expected one of {', '.join(JOB_MODULES)}, got {module!r}", param_hint="--module")
-    _choice(runtime, ("torch", "onnx"), "--runtime")
+    _choice(runtime, RUNTIMES, "--runtime")
     caps = _max_batches(max_batches)
     _log(f"agent-bench: loop on {frames} frames ({runtime})")
     res = {"loop": bench_loop(models, frames, device=device, runtime=runtime)}

@@ -15,7 +15,7 @@ from rich.console import Console
 
 from adapt.cli._common import emit as _emit
 from adapt.cli._common import open_data, progress_bar, set_threads, threads_option
-from adapt.config import DEFAULT_SCORE
+from adapt.config import DEFAULT_SCORE, RUNTIMES
 from detector.errors import ModelError
 
 train_app = typer.Typer(help="Train the base stack or one part of it.", no_args_is_help=True)
@@ -216,14 +216,13 @@ def eval_cmd(
 ) -> None:
     """COCO mAP per scene and mode (pycocotools), bootstrap intervals, classifier top-1."""
     import contextlib
-    import tempfile
 
     from detector.checkpoint import load_models
     from detector.evaluate import available_modes, evaluate, format_table, write_detections
     from detector.model import MODES
 
-    if runtime not in ("torch", "onnx"):
-        raise ModelError(f"eval: --runtime must be torch or onnx, got {runtime!r}")
+    if runtime not in RUNTIMES:
+        raise ModelError(f"eval: --runtime must be one of {', '.join(RUNTIMES)}, got {runtime!r}")
     if onnx_dir is not None and runtime != "onnx":
         raise ModelError("eval: --onnx goes with --runtime onnx")
     n_threads = set_threads(threads)
@@ -240,14 +239,12 @@ def eval_cmd(
     with contextlib.ExitStack() as stack:
         onnx = None
         if runtime == "onnx":
-            from detector.onnx_runtime import OnnxDetector, export
+            from detector.onnx_runtime import OnnxDetector, exported
 
             if model.device.type != "cpu":
                 raise ModelError("eval: --runtime onnx runs on the CPU (give --device cpu)")
-            if onnx_dir is None:
-                onnx_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rgbx-onnx-")))
-                export(model, onnx_dir, models)
-            onnx = OnnxDetector(model, onnx_dir, threads=n_threads)
+            onnx = (stack.enter_context(exported(model, models, n_threads)) if onnx_dir is None
+                    else OnnxDetector(model, onnx_dir, threads=n_threads))
         with progress_bar("evaluate") as progress:
             res = evaluate(model, ds, mode_list, split=None if split == "all" else split, min_confidence=min_confidence,
                            n_boot=n_boot, seed=seed, progress=progress, keep_detections=detections is not None, onnx=onnx)
@@ -294,8 +291,8 @@ def bench_cmd(
     from detector.data import prepare
 
     n_threads = set_threads(threads)
-    if runtime not in ("torch", "onnx"):
-        raise ModelError(f"bench: --runtime must be torch or onnx, got {runtime!r}")
+    if runtime not in RUNTIMES:
+        raise ModelError(f"bench: --runtime must be one of {', '.join(RUNTIMES)}, got {runtime!r}")
     if (models is None) == (preset is None):
         raise ModelError("bench: give exactly one of --models or --preset")
     if models is None and image_size is not None and (image_size <= 0 or image_size % 128):
@@ -309,21 +306,17 @@ def bench_cmd(
         model, ds = _untrained(preset, data, image_size, backbone, device)
     idx = ds.indices(split=None if split == "all" else split) or list(range(len(ds)))
     ps = prepare(ds, idx[: max(frames, train_items) * 4], model.image_size)
+    if runtime == "onnx" and model.device.type != "cpu":  # before minutes of eager timing
+        raise ModelError("bench: --runtime onnx times the CPU (give --device cpu)")
     with progress_bar("bench") as progress:
         res = bench(model, ps, frames=frames, repeats=repeats, train_items=train_items, progress=progress)
     res["torch"] = torch.__version__
     text = format_bench(res)
     if runtime == "onnx":
-        import tempfile
-
         from detector.bench import format_runtime, mixed_order, runtime_latency
-        from detector.onnx_runtime import OnnxDetector, export
+        from detector.onnx_runtime import exported
 
-        if model.device.type != "cpu":
-            raise ModelError("bench: --runtime onnx times the CPU (give --device cpu)")
-        with tempfile.TemporaryDirectory(prefix="rgbx-onnx-") as tmp:
-            export(model, Path(tmp), models)
-            onnx = OnnxDetector(model, Path(tmp), threads=n_threads)
+        with exported(model, models, n_threads) as onnx:
             res["runtimes"] = runtime_latency(model, onnx, ps, mixed_order(ps, frames), repeats)
         text += "\n" + format_runtime(res)
     _emit(res, as_json, text)

@@ -22,6 +22,16 @@ def _frames(scene: str, n: int, size: int, seed: int):
     return list(iter_drive(drive_from_segments(f"bench-{scene}", [(scene, n)], seed=seed, size=size)))
 
 
+@torch.no_grad()
+def _bare_seconds(predictor, rgb: torch.Tensor, x: torch.Tensor) -> float:
+    """Seconds of adaptive ``predict`` over every frame, one at a time, after one warm-up call."""
+    predictor.predict(rgb[:1], x[:1], "adaptive")
+    t0 = _time.perf_counter()
+    for i in range(len(rgb)):
+        predictor.predict(rgb[i:i + 1], x[i:i + 1], "adaptive")
+    return _time.perf_counter() - t0
+
+
 def bench_loop(models: Path, frames: int = 100, scene: str | None = None, seed: int = 0, device: str = "auto",
                runtime: str = "torch") -> dict:
     """Frames/s of the agent loop vs bare adaptive inference (batch 1) on the same frames, both
@@ -32,20 +42,15 @@ def bench_loop(models: Path, frames: int = 100, scene: str | None = None, seed: 
     samples = _frames(scene, frames, model.image_size, seed)
     ps = prepare_samples(samples, len(samples), model.image_size, model.class_names)
     rgb, x = to_unit(ps.rgb).to(model.device), to_unit(ps.x).to(model.device)
+    if runtime == "onnx":
+        from detector.onnx_runtime import exported
+
+        with exported(model, models, torch.get_num_threads()) as onnx:
+            bare = _bare_seconds(onnx, rgb, x)
+    else:
+        bare = _bare_seconds(model, rgb, x)
     tmp = Path(tempfile.mkdtemp(prefix="rgbx-bench-"))
     try:
-        predictor = model
-        if runtime == "onnx":
-            from detector.onnx_runtime import OnnxDetector, export
-
-            export(model, tmp / "onnx", models)
-            predictor = OnnxDetector(model, tmp / "onnx", threads=torch.get_num_threads())
-        with torch.no_grad():
-            predictor.predict(rgb[:1], x[:1], "adaptive")  # warm up
-            t0 = _time.perf_counter()
-            for i in range(len(samples)):
-                predictor.predict(rgb[i:i + 1], x[i:i + 1], "adaptive")
-        bare = _time.perf_counter() - t0
         agent = Agent(models, tmp / "agent", AgentConfig(), adapt="off", device=device, runtime=runtime)
         agent.step(samples[0])
         agent._new_stream()
