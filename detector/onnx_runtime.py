@@ -78,12 +78,12 @@ class _Head(nn.Module):
 
 
 class _Classifier(nn.Module):
-    def __init__(self, m: RGBXDetector):
+    def __init__(self, classifier: nn.Module):
         super().__init__()
-        self.m = m
+        self.classifier = classifier
 
     def forward(self, pooled):
-        return self.m.classifier(pooled)  # logits: the novelty monitor reads them too
+        return self.classifier(pooled)  # logits: the novelty monitor reads them too
 
 
 def _export(module: nn.Module, inputs: tuple[torch.Tensor, ...], path: Path, in_names: list[str],
@@ -97,46 +97,78 @@ def _export(module: nn.Module, inputs: tuple[torch.Tensor, ...], path: Path, in_
     onnx.checker.check_model(onnx.load(str(path)))
 
 
+class _Examples:
+    """Example inputs every graph is traced with (batch 2: the batch axis stays dynamic)."""
+
+    def __init__(self, model: RGBXDetector):
+        model.eval()
+        s, self.levels = model.image_size, model.num_levels
+        self.r, self.t = model.inputs(torch.rand(2, 3, s, s), torch.rand(2, 1, s, s))
+        with torch.no_grad():
+            rb = model.backbone("rgb", self.r)
+            self.rgb_maps, self.pooled = model.bifpn("rgb", rb), model.pool(rb, self.r)
+            self.x_maps = model.bifpn("x", model.backbone("x", self.t))
+
+    def names(self, prefix: str) -> list[str]:
+        return [f"{prefix}_{k}" for k in range(self.levels)]
+
+
+def _set_graphs(model: RGBXDetector, name: str, ex: _Examples, out: Path, stem: str) -> dict[str, str]:
+    """One bank set's graphs: its fusion and, if it has one, its own X normalisation."""
+    graphs = {}
+    fs = model.bank[name]
+    if fs.has_xnorm:
+        graphs["x"] = f"{stem.format('x')}.onnx"
+        with model._x_norm_of(name):
+            _export(_X(model), (ex.t,), out / graphs["x"], ["x"], ex.names("x"))
+    graphs["set"] = f"{stem.format('set')}.onnx"
+    _export(_Set(fs, ex.levels), (*ex.rgb_maps, *ex.x_maps), out / graphs["set"], ex.names("rgb") + ex.names("x"),
+            ex.names("fused"))
+    return graphs
+
+
+def export_entry(model: RGBXDetector, name: str, out: Path) -> dict[str, str]:
+    """The graphs a bank entry adds: set ``name``'s (``set``, and ``x`` when it has its own X
+    normalisation) and the model's classifier (``classifier``), written into ``out``; returns
+    {graph: file name}. A job calls it before it registers, so an agent on ONNX Runtime loads
+    these (``OnnxDetector.load_entry``) instead of exporting the whole stack again."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ex = _Examples(model)
+    graphs = _set_graphs(model, name, ex, out, "{}")
+    graphs["classifier"] = "classifier.onnx"
+    _export(_Classifier(model.classifier), (ex.pooled,), out / graphs["classifier"], ["pooled"], ["logits"])
+    return graphs
+
+
 def export(model: RGBXDetector, out: Path, models_dir: Path | None = None) -> dict:
     """Write every graph of ``model`` into ``out`` with its manifest; returns the manifest.
     ``models_dir``: where the model was loaded from (its files' sha256 go into the manifest)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    model.eval()
-    s, levels = model.image_size, model.num_levels
-    r, t = model.inputs(torch.rand(2, 3, s, s), torch.rand(2, 1, s, s))
+    ex = _Examples(model)
     graphs: dict[str, str] = {}
-
-    def names(prefix: str) -> list[str]:
-        return [f"{prefix}_{k}" for k in range(levels)]
 
     def graph(key: str, module: nn.Module, inputs: tuple, in_names: list[str], out_names: list[str]) -> None:
         graphs[key] = f"{key}.onnx"
         _export(module, inputs, out / graphs[key], in_names, out_names)
 
-    with torch.no_grad():
-        rb = model.backbone("rgb", r)
-        rgb_maps, pooled = model.bifpn("rgb", rb), model.pool(rb, r)
-        x_maps = model.bifpn("x", model.backbone("x", t))
-    heads = names("cls") + names("box")
-    graph("rgb", _RGB(model), (r,), ["rgb"], names("rgb") + ["pooled"])
-    graph("rgb_head", _Head(model.rgb.class_net, model.rgb.box_net), tuple(rgb_maps), names("map"), heads)
-    graph("x", _X(model), (t,), ["x"], names("x"))
-    graph("x_head", _Head(model.x.class_net, model.x.box_net), tuple(x_maps), names("map"), heads)
-    graph("classifier", _Classifier(model), (pooled,), ["pooled"], ["logits"])
+    heads = ex.names("cls") + ex.names("box")
+    graph("rgb", _RGB(model), (ex.r,), ["rgb"], ex.names("rgb") + ["pooled"])
+    graph("rgb_head", _Head(model.rgb.class_net, model.rgb.box_net), tuple(ex.rgb_maps), ex.names("map"), heads)
+    graph("x", _X(model), (ex.t,), ["x"], ex.names("x"))
+    graph("x_head", _Head(model.x.class_net, model.x.box_net), tuple(ex.x_maps), ex.names("map"), heads)
+    graph("classifier", _Classifier(model.classifier), (ex.pooled,), ["pooled"], ["logits"])
     for name in model.sets:
-        fs = model.bank[name]
-        if fs.has_xnorm:
-            with model._x_norm_of(name):
-                graph(f"x@{name}", _X(model), (t,), ["x"], names("x"))
-        graph(f"set@{name}", _Set(fs, levels), (*rgb_maps, *x_maps), names("rgb") + names("x"), names("fused"))
-    graph("head", _Head(model.head.class_net, model.head.box_net), tuple(rgb_maps), names("map"), heads)
+        for part, file in _set_graphs(model, name, ex, out, f"{{}}@{name}").items():
+            graphs[f"{part}@{name}"] = file
+    graph("head", _Head(model.head.class_net, model.head.box_net), tuple(ex.rgb_maps), ex.names("map"), heads)
     sources = {}
     if models_dir is not None:
         sources = {p.relative_to(models_dir).as_posix(): file_sha256(p) for p in sorted(Path(models_dir).rglob("*"))
                    if p.is_file() and p.suffix in (".safetensors", ".json")}
-    m = {"kind": "rgbx_onnx", "opset": OPSET, "image_size": s, "levels": levels, "sets": list(model.sets),
-         "scenes": list(model.scenes), "graphs": graphs,
+    m = {"kind": "rgbx_onnx", "opset": OPSET, "image_size": model.image_size, "levels": ex.levels,
+         "sets": list(model.sets), "scenes": list(model.scenes), "graphs": graphs,
          "sha256": {k: file_sha256(out / v) for k, v in graphs.items()}, "sources": sources,
          "torch": torch.__version__, "onnx": _need("onnx").__version__}
     write_json(out / MANIFEST, m)
@@ -161,13 +193,31 @@ class OnnxDetector:
         for k, v in m["graphs"].items():
             if file_sha256(onnx_dir / v) != m["sha256"][k]:
                 raise ModelError(f"{onnx_dir / v}: its sha256 differs from the manifest's; export again")
-        so = ort.SessionOptions()
-        n = threads or torch.get_num_threads()
-        so.intra_op_num_threads, so.inter_op_num_threads = n, 1
+        self._ort, self._options = ort, ort.SessionOptions()
+        self._options.intra_op_num_threads = threads or torch.get_num_threads()
+        self._options.inter_op_num_threads = 1
         self.model, self.manifest = model, m
-        self.sessions = {k: ort.InferenceSession(str(onnx_dir / v), so, providers=["CPUExecutionProvider"])
-                         for k, v in m["graphs"].items()}
+        self.sessions = {k: self._session(onnx_dir / v) for k, v in m["graphs"].items()}
         self.levels = m["levels"]
+
+    def _session(self, path: Path):
+        return self._ort.InferenceSession(str(path), self._options, providers=["CPUExecutionProvider"])
+
+    def load_entry(self, name: str, files: dict[str, Path], sha256: dict[str, str]) -> None:
+        """Run set ``name`` (and the classifier, when ``files`` has one) on a bank entry's own
+        graphs (``export_entry``'s parts -> paths), each checked against its recorded sha256."""
+        for part, path in files.items():
+            if not Path(path).is_file() or file_sha256(path) != sha256[part]:
+                raise ModelError(f"{path}: the {part} graph of bank set {name!r} is missing or differs "
+                                 f"from its recorded sha256")
+        fresh = {("classifier" if part == "classifier" else f"{part}@{name}"): self._session(path)
+                 for part, path in files.items()}
+        self.drop_set(name)  # a new version may lack the old one's own X normalisation
+        self.sessions.update(fresh)
+
+    def drop_set(self, name: str) -> None:
+        for key in (f"set@{name}", f"x@{name}"):
+            self.sessions.pop(key, None)
 
     def _run(self, graph: str, *arrays: np.ndarray) -> list[np.ndarray]:
         sess = self.sessions[graph]

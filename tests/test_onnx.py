@@ -138,3 +138,43 @@ def test_the_agent_drives_on_onnx_runtime_as_on_torch(tmp_path):
     with pytest.raises(Exception, match="runtime"):
         Agent(STACK, tmp_path / "bad", adapt="off", device="cpu", runtime="tensorrt")
     assert not (tmp_path / "bad").exists()
+
+
+def test_a_job_exports_its_entrys_graphs_and_the_agent_runs_them(agent_world, drive_frames, tmp_path):
+    """An accepted job writes its set's and grown classifier's graphs beside the entry before it
+    registers (their sha256 in the entry); the agent on ONNX Runtime loads them at its hot
+    reload instead of exporting the stack again, and they give the eager model's outputs."""
+    from conftest import agent_config
+
+    from adapt.agent.runtime import Agent
+    from adapt.bank_files import SET_KIND
+    from detector.checkpoint import file_sha256
+    from detector.data import to_unit
+    from detector.model import Features
+
+    lines: list[str] = []
+    with Agent(agent_world.models, tmp_path / "agent", agent_config(), adapt="inline", device="cpu",
+               runtime="onnx", log=lines.append) as ag:
+        jobs = [j for s in drive_frames[25:75] for j in ag.step(s).jobs]
+        (jid,) = jobs
+        assert ag.store.job(jid).status == "done", ag.store.job(jid).error
+        (entry,) = ag.store.active_sets(SET_KIND)
+        graphs = entry.metrics["onnx"]
+        assert {"set", "classifier"} <= set(graphs)
+        assert all(file_sha256(ag.store.root / g["file"]) == g["sha256"] for g in graphs.values())
+        ag.step(drive_frames[75])  # the reload happened after the job; this frame runs the new bank
+        runtime = [line for line in lines if line.startswith("onnx runtime:")]
+        assert len(runtime) == 2 and "exported" in runtime[0], runtime  # the stack once, at the start
+        assert "bank entries' graphs loaded" in runtime[1], runtime
+        assert any(f"register: {len(graphs)} ONNX graphs exported" in line for line in lines), lines
+        name, m = entry.name, ag.model
+        rgb = to_unit(np.stack([s.rgb for s in drive_frames[40:44]]))
+        x = to_unit(np.stack([s.x for s in drive_frames[40:44]]))
+        cls, box, probs, _ = ag.onnx.raw(rgb, x, f"fixed:{name}")
+        with torch.no_grad():
+            r, t = m.inputs(rgb, x)
+            rb = m.backbone("rgb", r)
+            ref = m.head_outputs(m.fuse(Features(m.bifpn("rgb", rb), m.x_maps(t, [name] * 4), None), [name] * 4))
+            ref_probs = torch.softmax(m.classifier(m.pool(rb, r)), dim=1)
+        assert max(float((a - e).abs().max()) for a, e in zip(cls + box, list(ref[0]) + list(ref[1]))) < 1e-3
+        assert probs.shape[1] == len(m.scenes) == 3 and float((probs - ref_probs).abs().max()) < 1e-4

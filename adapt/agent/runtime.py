@@ -99,6 +99,7 @@ class Agent:
         self.bank.sync(self.store, force=True)
         self._bad_bank_version: int | None = None
         self.runtime, self.onnx, self._onnx_dir = runtime, None, None
+        self._onnx_state: tuple[dict, str | None] = ({}, None)  # (set refs, classifier ref) the sessions run
         if runtime == "onnx":
             if self.device.type != "cpu":
                 self.store.close()
@@ -107,20 +108,48 @@ class Agent:
         self._new_stream()
 
     def _export_onnx(self) -> None:
-        """The bank's networks as ONNX graphs for the frame loop (again after every bank
-        change); jobs still train on the eager model. A temp folder of this process's own."""
+        """The bank's networks as ONNX graphs for the frame loop; jobs still train on the eager
+        model. The whole stack is exported once, into a temp folder of this process's own; after
+        a bank change the new entries' own graphs (written by their jobs) are loaded, and the
+        stack is exported again only when an entry has none (onnx missing when its job ran)."""
         import tempfile
 
         from detector.files import atomic_folder
         from detector.onnx_runtime import OnnxDetector, export
 
         t0 = _time.perf_counter()
+        if self.onnx is not None and self._load_entry_graphs():
+            self.log(f"onnx runtime: the new bank entries' graphs loaded in {_time.perf_counter() - t0:.1f} s")
+            return
         if self._onnx_dir is None:
             self._onnx_dir = Path(tempfile.mkdtemp(prefix="rgbx-agent-onnx-")) / "graphs"
         with atomic_folder(self._onnx_dir) as tmp:
             export(self.model, tmp, self.models_dir)
         self.onnx = OnnxDetector(self.model, self._onnx_dir, threads=torch.get_num_threads())
+        self._onnx_state = (dict(self.bank.state.sets), self.bank.state.classifier_ref)
         self.log(f"onnx runtime: {len(self.onnx.sessions)} graphs exported in {_time.perf_counter() - t0:.1f} s")
+
+    def _load_entry_graphs(self) -> bool:
+        """Bring the ONNX sessions in step with the bank from the entries' own graphs; False
+        (nothing changed) when a changed set or classifier has none."""
+        sets, cls_ref = self.bank.state.sets, self.bank.state.classifier_ref
+        loaded, loaded_cls = self._onnx_state
+        entries = {e.ref: e for e in self.store.active_sets(SET_KIND)}
+        changed = [ref for name, ref in sets.items() if loaded.get(name) != ref]
+        if cls_ref != loaded_cls and cls_ref not in changed:
+            return False  # the classifier went back to an older entry's or the base's
+        if any("onnx" not in getattr(entries.get(ref), "metrics", {}) for ref in changed):
+            return False
+        for name in [n for n in loaded if n not in sets]:
+            self.onnx.drop_set(name)
+        for name, ref in sets.items():
+            if ref in changed:
+                graphs = entries[ref].metrics["onnx"]
+                parts = {p: g for p, g in graphs.items() if p != "classifier" or ref == cls_ref}
+                self.onnx.load_entry(name, {p: self.store.root / g["file"] for p, g in parts.items()},
+                                     {p: g["sha256"] for p, g in parts.items()})
+        self._onnx_state = (dict(sets), cls_ref)
+        return True
 
     def _check_fallback(self, config: AgentConfig) -> None:
         for what, name in (("fallback", config.fallback), ("unknown-scene", config.unknown_set)):

@@ -8,7 +8,9 @@ crash anywhere leaves the bank as it was.
 """
 from __future__ import annotations
 
+import copy
 import functools
+import importlib.util
 import json
 import shutil
 import time as _time
@@ -36,7 +38,7 @@ from detector.train_detector import train_x_norm
 from detector.train_fusion import score_set_on_cache, train_fusion_set
 from memory.store import BankEntry, Job, Store
 from scenarios.sample import Sample
-from detector.files import atomic_write, write_json
+from detector.files import atomic_folder, atomic_write, write_json
 
 STEPS = ("labels", "cache", "train", "classifier", "monitor", "gate", "refit", "register")
 SET_FILE = "set.safetensors"  # the trained set, in the job folder and in its bank entry
@@ -533,6 +535,8 @@ class AdaptationJob:
         for name, src in files.items():
             atomic_write(dest / name, lambda tmp, src=src: shutil.copyfile(self.dir / src, tmp))
         rel = lambda p: str(p.relative_to(self.store.root))  # noqa: E731
+        graphs = {part: {"file": rel(path), "sha256": file_sha256(path)}
+                  for part, path in self._export_graphs(dest).items()}
         train = _load(self.dir / "train.json")
         cls = _load(self.dir / "classifier.json")
 
@@ -552,9 +556,27 @@ class AdaptationJob:
                      "cls_drop": g["cls_drop"], "candidate": self.job.candidate_id, "refit": refit,
                      "classifier_file": rel(dest / "classifier.safetensors"),
                      "classifier_sha256": file_sha256(dest / "classifier.safetensors"),
-                     "monitor_file": rel(dest / "monitor.json"), "monitor_sha256": file_sha256(dest / "monitor.json")})
+                     "monitor_file": rel(dest / "monitor.json"), "monitor_sha256": file_sha256(dest / "monitor.json"),
+                     **({"onnx": graphs} if graphs else {})})
         self.log(f"registered {entry.ref} in the bank")
         return {"bank_entry": entry.ref}
+
+    def _export_graphs(self, dest: Path) -> dict[str, Path]:
+        """The entry's ONNX graphs (set, own X normalisation, grown classifier) beside its weights
+        and before the registry names them, when onnx is installed: an agent on ONNX Runtime loads
+        them at its hot reload, and a crash leaves no entry without its graphs."""
+        if importlib.util.find_spec("onnx") is None:
+            return {}
+        from detector.onnx_runtime import export_entry
+
+        t0 = _time.perf_counter()
+        model = copy.deepcopy(self.model)  # the job's model stays as the job left it
+        add_set_file(model, dest / SET_FILE, name=self.name, replace=self.name in model.sets)
+        model.classifier = load_classifier(dest / "classifier.safetensors", model.pooled_dim).to(model.device)
+        with atomic_folder(dest / "onnx") as tmp:
+            files = export_entry(model, self.name, tmp)
+        self.log(f"register: {len(files)} ONNX graphs exported in {_time.perf_counter() - t0:.1f} s")
+        return {part: dest / "onnx" / f for part, f in files.items()}
 
 
 def run_claimed(store: Store, job: Job, owner: str, model: RGBXDetector, models_dir: Path,
