@@ -304,3 +304,23 @@ def test_single_channel_x_branch():
     assert m.normalize_x(_images()[1]).shape == (2, 1, SIZE, SIZE)
     out = m.predict(*_images(), mode="agnostic")
     assert len(out) == 2 and out[0].set_name == "agnostic"
+
+
+def test_a_passthrough_set_decodes_as_the_x_detector_alone():
+    """With the fused head a copy of the X head (FusionConfig.head "x"), a fresh x-passthrough set
+    gives the X detector's own outputs: the start of the exposure study's set-x variants."""
+    import dataclasses
+
+    from detector.model import Features
+
+    torch.manual_seed(0)
+    m = RGBXDetector.from_preset("tiny", CLASSES, ["day"], image_size=SIZE).eval()
+    assert m.config.fusion.head == "x"
+    m.put_set("x-start", m.bank.new_set(cfg=dataclasses.replace(m.bank.cfg, conv_init="x-passthrough")))
+    rgb, x = torch.rand(2, 3, SIZE, SIZE), torch.rand(2, 1, SIZE, SIZE)
+    with torch.no_grad():
+        r, t = m.inputs(rgb, x)
+        x_maps = m.bifpn("x", m.backbone("x", t))
+        fused = m.fuse(Features(m.bifpn("rgb", m.backbone("rgb", r)), x_maps, None), ["x-start"] * 2)
+        got, want = m.head_outputs(fused), m.branch_outputs("x", x_maps)
+    assert max(float((a - b).abs().max()) for a, b in zip(got[0] + got[1], want[0] + want[1])) < 1e-4

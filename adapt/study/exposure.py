@@ -16,6 +16,10 @@ validation data). Seeds fixed (training seed 0, bootstrap seed 0 with 200 resamp
 Variants (each on a fresh copy of the stack; parameters counted against the stack's):
   set           a fusion set trained as the job trains it today (from the fallback)
   set-l2        the same, starting at the fallback with an L2 pull toward it (a residual delta)
+  set-x         a fresh set whose 1x1 conv starts as the X features (x-passthrough): in front of
+                the fused head, a copy of the X head, it starts exactly at the X detector alone,
+                the best single modality where the RGB branch never saw the scene
+  set-x-l2      the same with an L2 pull toward that start (a residual delta on thermal alone)
   x-adabn       X backbone + BiFPN BatchNorm statistics mixed with the buffer's by a prior
                 alpha (no labels), alpha chosen on validation from 0.1, 0.3, 1.0
   x-bn          the X branch's BatchNorm affine parameters trained (statistics frozen), X loss
@@ -42,6 +46,7 @@ only, nothing is chosen on them).
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
 import time
@@ -140,13 +145,16 @@ def x_fit(model, train_ps, val_ps, module: nn.Module, params: list, cfg, l2: flo
     return {f"best_val_{branch}": round(r.best_score, 4), "epochs": r.epochs, "seconds": round(r.seconds, 1)}
 
 
-def fit_set(m, train_ps, val_ps, epochs: int | None, l2: float = 0.0) -> dict:
-    """A fusion set "new" trained from the fallback on the features ``m`` gives (the job's recipe)."""
+def fit_set(m, train_ps, val_ps, epochs: int | None, l2: float = 0.0, init: str = "fallback") -> dict:
+    """A fusion set "new" trained on the features ``m`` gives: from the fallback (the job's
+    recipe) or, with ``init="x"``, from a fresh x-passthrough set (out == X maps at the start)."""
     cfg = copy.deepcopy(get_preset(m.config.preset).fusion_train)
     cfg.seed = 0
     cfg.max_epochs = epochs or cfg.max_epochs
+    if init == "x":
+        m.put_set("new", m.bank.new_set(cfg=dataclasses.replace(m.bank.cfg, conv_init="x-passthrough")))
     return train_fusion_set(m, "new", FeatureCache.build(m, train_ps), FeatureCache.build(m, val_ps),
-                            init_from=m.config.fallback, cfg=cfg, l2_to_init=l2)
+                            init_from=m.config.fallback if init == "fallback" else None, cfg=cfg, l2_to_init=l2)
 
 
 @torch.no_grad()
@@ -178,8 +186,9 @@ def run_variant(name: str, base, train_ps, val_ps, world, modes_eval, epochs: in
     info: dict = {}
     det_cfg = copy.deepcopy(get_preset(m.config.preset).train)
     det_cfg.max_epochs, det_cfg.patience, det_cfg.warmup_steps, det_cfg.seed = epochs or 20, 4, 10, 0
-    if name in ("set", "set-l2"):
-        r = fit_set(m, train_ps, val_ps, epochs, l2=1.0 if name == "set-l2" else 0.0)
+    if name in ("set", "set-l2", "set-x", "set-x-l2"):
+        r = fit_set(m, train_ps, val_ps, epochs, l2=1.0 if name.endswith("-l2") else 0.0,
+                    init="x" if name.startswith("set-x") else "fallback")
         info |= {"params": count_parameters(m.bank["new"]), "epochs": r["epochs"], "seconds": round(r["seconds"], 1)}
         return m, ["fixed:new"], info
     if name.endswith("+set"):  # the X part first, then a set on the features it gives
