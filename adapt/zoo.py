@@ -223,10 +223,12 @@ def package(models: Path, name: str, ds, seconds: float | None, into: Path | Non
     models, into = Path(models), Path(into or STACKS)
     if not (models / "model.json").is_file() or not (models / "monitor.json").is_file():
         raise ModelError(f"{models}: not a trained base stack with its monitor (model.json, monitor.json)")
-    into.mkdir(parents=True, exist_ok=True)
-    tmp = into / f".{name}.tmp"
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    with atomic_folder(into / name) as tmp:
+        _package_into(tmp, models, name, plan, hidden, ds, seconds, log, progress)
+    return into / name
+
+
+def _package_into(tmp: Path, models: Path, name: str, plan, hidden, ds, seconds, log: Log, progress) -> None:
     _copy_halved(models, tmp)
     log(f"{name}: evaluating the fp16 stack on {', '.join(EVAL_SPLITS)}")
     scores = evaluate_stack(tmp, plan, ds, progress=progress)
@@ -241,11 +243,6 @@ def package(models: Path, name: str, ds, seconds: float | None, into: Path | Non
          "map50": scores, "fp32_test_map50_all": {mode: per["all"] for mode, per in fp32.items()},
          "files": {rel: file_sha256(tmp / rel) for rel in _listed(tmp)}}
     (tmp / MANIFEST).write_text(json.dumps(m, indent=1, sort_keys=True) + "\n")
-    dest = into / name
-    if dest.exists():
-        shutil.rmtree(dest)
-    tmp.rename(dest)
-    return dest
 
 
 def train(name: str, work: Path, device: str = "auto", log: Log | None = None, progress=None,
