@@ -111,17 +111,17 @@ class BankSync:
 
     def sync(self, store: Store, force: bool = False) -> bool:
         """Load what changed since the last call; True if anything did. Cheap when nothing did."""
-        version = store.bank_version()
+        version = store.bank.version()
         if version == self.state.version and not force:
             return False
-        entries = [e for e in store.active_sets(SET_KIND) if e.name not in self.base_sets]
+        entries = [e for e in store.bank.active(SET_KIND) if e.name not in self.base_sets]
         wanted = {e.name: e for e in entries}
         for name in [n for n in self.state.sets if n not in wanted]:
             self.model.remove_set(name)
             del self.state.sets[name]
         for name, e in wanted.items():
             if self.state.sets.get(name) != e.ref:
-                add_set_file(self.model, Store.verify(e), name=name, replace=name in self.model.sets)
+                add_set_file(self.model, store.bank.verify(e), name=name, replace=name in self.model.sets)
                 self.state.sets[name] = e.ref
         self._sync_classifier(store, entries)
         self.state.version = version

@@ -86,7 +86,7 @@ def shipped() -> list[str]:
     """Names of the stacks in this installation."""
     if not STACKS.is_dir():
         return []
-    return sorted(p.name for p in STACKS.iterdir() if (p / MANIFEST).is_file())
+    return sorted(p.name for p in STACKS.iterdir() if not p.name.startswith(".") and (p / MANIFEST).is_file())
 
 
 def stack_dir(name: str) -> Path:

@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
-import tempfile
 import time as _time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from memory.blobs import write_atomic
+from scenarios.files import atomic_folder
 from memory.errors import StoreError
 from memory.frames import Frame, dumps
 
@@ -57,8 +56,8 @@ def export_candidate(store: "Store", cand_id: int, out: str | Path,
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise StoreError(f"{out}: output exists and is not an empty directory")
-    cand = store.candidate(cand_id)
-    items = store.candidate_frames(cand_id, with_features=False)
+    cand = store.candidates.get(cand_id)
+    items = store.candidates.frames(cand_id, with_features=False)
     if not items:
         raise StoreError(f"candidate {cand_id}: holds no frames to export")
     frames = store.frames([it.frame_id for it in items])
@@ -67,9 +66,7 @@ def export_candidate(store: "Store", cand_id: int, out: str | Path,
             raise StoreError(f"candidate {cand_id}: frame {f.id} was logged without images")
     names = _class_names(store, frames, class_names)
     scene = cand.info.get("scene") or f"candidate-{cand_id}"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
+    with atomic_folder(out) as tmp:  # out is absent or empty (checked above)
         (tmp / "rgb").mkdir()
         (tmp / "x").mkdir()
         images, anns = [], []
@@ -92,12 +89,6 @@ def export_candidate(store: "Store", cand_id: int, out: str | Path,
                 "images": images, "annotations": anns,
                 "categories": [{"id": k + 1, "name": n} for k, n in enumerate(names)]}
         write_atomic(tmp / ANNOTATIONS, json.dumps(coco, indent=1).encode(), fsync=False)
-        if out.exists():
-            out.rmdir()
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 
@@ -118,7 +109,7 @@ def parse_labels(store: "Store", cand_id: int, path: Path) -> dict[int, dict]:
     if not isinstance(coco, dict) or not isinstance(coco.get("images"), list):
         raise _bad(path, "not a COCO file (no images list)")
     frames = {f.id: f for f in store.frames(
-        [it.frame_id for it in store.candidate_frames(cand_id, with_features=False)])}
+        [it.frame_id for it in store.candidates.frames(cand_id, with_features=False)])}
     known = store.meta_get("class_names")
     cats = {}
     for c in coco.get("categories") or []:

@@ -38,7 +38,7 @@ def _log_stream(store: Store, pairs, feats, rng, size: int, images: bool,
     """Log one frame per pair as the drive loop would; per-frame seconds seen by the caller
     (with ``background``, the cost of ``submit`` only; the writer thread does the rest)."""
     per = np.zeros(len(pairs))
-    cand = store.candidate_open(0.0)
+    cand = store.candidates.open(0.0)
     logger = store.background_logger() if background else None
     for i, (rgb, x) in enumerate(pairs):
         flagged = i % 4 == 3
@@ -56,9 +56,9 @@ def _log_stream(store: Store, pairs, feats, rng, size: int, images: bool,
         else:
             fid = store.log_frame(*args, **kw)
             if flagged:
-                store.candidate_add(cand, fid, i / 10.0, feats[i])
+                store.candidates.add(cand, fid, i / 10.0, feats[i])
             else:
-                store.reservoir_offer("day", fid, feats[i])
+                store.reservoir.offer("day", fid, feats[i])
         per[i] = time.perf_counter() - t0
         if pace_s:
             time.sleep(max(0.0, pace_s - per[i]))  # stands in for the frame's inference

@@ -147,3 +147,51 @@ def items(conn: sqlite3.Connection, cand_id: int, with_features: bool = True
                         "WHERE candidate_id = ? ORDER BY time, frame_id", [int(cand_id)]).fetchall()
     return [CandidateItem(r[0], r[1], decode_npy(r[2], f"candidate {cand_id} frame {r[0]}")
                           if (with_features and r[2] is not None) else None) for r in rows]
+
+
+class CandidateBuffers:
+    """``store.candidates``: the buffers of frames of no known scene, and their labelling round trip."""
+
+    def __init__(self, store):
+        self._store = store
+
+    def open(self, time: float, capacity: int | None = None, info: dict | None = None) -> int:
+        """Open a new-scene candidate at stream time ``time``; returns its id."""
+        with self._store._write("open candidate") as c:
+            return open_(c, time, capacity or self._store.config.candidate_capacity, info)
+
+    def add(self, cand_id: int, frame_id: int, time: float, features: np.ndarray | None = None) -> bool:
+        """Buffer a flagged frame; at capacity, the frame in the densest time spot is dropped.
+        False if the frame was already in the candidate."""
+        with self._store._write("candidate add") as c:
+            return add(c, cand_id, frame_id, time, features)
+
+    def close(self, cand_id: int, status: str = "closed", info: dict | None = None) -> None:
+        """Stop buffering (status: closed, queued, adapted or discarded; ``info`` replaces it)."""
+        with self._store._write("close candidate") as c:
+            set_status(c, cand_id, status, info)
+
+    def reopen(self, cand_id: int, info: dict | None = None) -> Candidate:
+        """Buffer into an adapted candidate again; ``info`` is merged into its own."""
+        with self._store._write("reopen candidate") as c:
+            return reopen(c, cand_id, info or {})
+
+    def get(self, cand_id: int) -> Candidate:
+        return self._store._read(lambda c: get(c, cand_id))
+
+    def list(self, status: str | None = None) -> list[Candidate]:
+        return self._store._read(lambda c: all_(c, status))
+
+    def frames(self, cand_id: int, with_features: bool = True) -> list[CandidateItem]:
+        """The candidate's kept frames in time order (frame_id, time, features)."""
+        return self._store._read(lambda c: items(c, cand_id, with_features))
+
+    def export(self, cand_id: int, out, class_names: list[str] | None = None):
+        """Write the candidate's frames as a paired-COCO folder for labelling (see annotations)."""
+        from memory.annotations import export_candidate
+        return export_candidate(self._store, cand_id, out, class_names)
+
+    def import_labels(self, cand_id: int, coco_json) -> int:
+        """Attach a labelled COCO json (from ``export``) to the frames; images updated."""
+        from memory.annotations import import_labels
+        return import_labels(self._store, cand_id, coco_json)

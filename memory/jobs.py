@@ -183,3 +183,60 @@ def counts(conn: sqlite3.Connection) -> dict[str, int]:
     for s, n in conn.execute("SELECT status, COUNT(*) FROM jobs GROUP BY status"):
         out[s] = n
     return out
+
+
+class JobQueue:
+    """``store.jobs``: the adaptation job queue of a store (leases, attempts, per-job log)."""
+
+    def __init__(self, store):
+        self._store = store
+
+    def enqueue(self, kind: str, candidate_id: int | None = None, params: dict | None = None,
+                max_attempts: int | None = None) -> int:
+        with self._store._write("enqueue") as c:
+            return enqueue(c, kind, candidate_id, params or {}, max_attempts or self._store.config.max_attempts)
+
+    def claim(self, owner: str, kinds: list[str] | None = None, lease_s: float | None = None) -> Job | None:
+        """Atomically take the oldest pending job (after requeueing expired leases), or None."""
+        with self._store._write("claim") as c:
+            return claim(c, owner, lease_s or self._store.config.lease_s, _time.time(), kinds)
+
+    def heartbeat(self, job_id: int, owner: str, lease_s: float | None = None) -> None:
+        """Extend the lease; StoreError if ``owner`` no longer holds the job (stop working)."""
+        with self._store._write("heartbeat") as c:
+            heartbeat(c, job_id, owner, lease_s or self._store.config.lease_s, _time.time())
+
+    def finish(self, job_id: int, status: str, metrics: dict | None = None, owner: str | None = None,
+               error: str | None = None) -> None:
+        """End a running job as done, rejected or failed (checked against ``owner`` if given)."""
+        with self._store._write("finish job") as c:
+            finish(c, job_id, status, metrics, owner, _time.time(), error)
+
+    def fail(self, job_id: int, error: str, owner: str | None = None, requeue: bool = False) -> str:
+        """Mark failed (or back to pending if ``requeue`` and attempts remain); new status."""
+        with self._store._write("fail job") as c:
+            return fail(c, job_id, error, owner, _time.time(), requeue)
+
+    def requeue_expired(self, now: float | None = None) -> list[tuple[int, str]]:
+        """Expired leases -> pending (or failed when out of attempts); [(job_id, status)]."""
+        with self._store._write("requeue") as c:
+            return requeue_expired(c, _time.time() if now is None else now)
+
+    def retry(self, job_id: int) -> None:
+        """Put a failed or rejected job back to pending with a fresh attempt count."""
+        with self._store._write("retry job") as c:
+            retry(c, job_id, _time.time())
+
+    def log(self, job_id: int, line: str) -> None:
+        with self._store._write("job log") as c:
+            get(c, job_id)
+            log(c, job_id, line)
+
+    def get(self, job_id: int) -> Job:
+        return self._store._read(lambda c: get(c, job_id))
+
+    def list(self, status: str | None = None) -> list[Job]:
+        return self._store._read(lambda c: all_(c, status))
+
+    def logs(self, job_id: int) -> list[tuple[float, str]]:
+        return self._store._read(lambda c: (get(c, job_id), logs(c, job_id))[1])

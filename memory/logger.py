@@ -40,7 +40,7 @@ class BackgroundLogger:
                candidate: tuple[int, float, np.ndarray | None] | None = None,
                **kwargs: Any) -> Future:
         """Queue ``store.log_frame(*args, **kwargs)``; then, with the new frame id,
-        ``reservoir_offer(scene, id, features)`` and ``candidate_add(cand_id, id, time,
+        ``store.reservoir.offer(scene, id, features)`` and ``store.candidates.add(cand_id, id, time,
         features)`` when given. Returns a Future of the frame id."""
         self._raise()
         fut: Future = Future()
@@ -63,9 +63,9 @@ class BackgroundLogger:
                     raise StoreError(f"background logger stopped after an error: {self._error}")
                 fid = self.store.log_frame(*args, **kwargs)
                 if reservoir is not None:
-                    self.store.reservoir_offer(reservoir[0], fid, reservoir[1])
+                    self.store.reservoir.offer(reservoir[0], fid, reservoir[1])
                 if candidate is not None:
-                    self.store.candidate_add(candidate[0], fid, candidate[1], candidate[2])
+                    self.store.candidates.add(candidate[0], fid, candidate[1], candidate[2])
                 fut.set_result(fid)
             except BaseException as e:  # noqa: BLE001 - handed to the caller via _raise
                 if self._error is None:

@@ -14,9 +14,12 @@ import sqlite3
 import time as _time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
-from memory.blobs import sha256_file
+from memory.blobs import normalize_ext, sha256_bytes, sha256_file, write_atomic
 from memory.errors import StoreError
+
+BANK_DIR = "bank"  # inside the store's folder: the set files the registry names
 
 STATUSES = ("active", "retired", "rejected")
 
@@ -201,3 +204,76 @@ def counts(conn: sqlite3.Connection) -> dict[str, int]:
     for s, n in conn.execute("SELECT status, COUNT(*) FROM bank GROUP BY status"):
         out[s] = n
     return out
+
+
+class BankRegistry:
+    """``store.bank``: the module bank's registry (versioned, hashed set files; atomic entries)."""
+
+    def __init__(self, store):
+        self._store = store
+
+    @property
+    def dir(self) -> Path:
+        """Where the agent should write set files (paths inside the store are kept relative)."""
+        return self._store.root / BANK_DIR
+
+    def save_file(self, data: bytes, name: str, ext: str = ".safetensors") -> Path:
+        """Write a set file into ``dir`` atomically, named by name and content hash, so a re-run
+        never overwrites a file an entry already points to. Register it afterwards."""
+        path = self.dir / f"{name}-{sha256_bytes(data)[:16]}{normalize_ext(ext)}"
+        write_atomic(path, data, fsync=True)
+        return path
+
+    def register(self, name: str, file: str | Path, version: int | None = None, parent: str | None = None,
+                 metrics: dict | None = None, status: str = "active", kind: str = "fusion",
+                 scene: str | None = None, sha256: str | None = None, job_id: int | None = None,
+                 owner: str | None = None,
+                 precondition: Callable[[list[BankEntry]], None] | None = None) -> BankEntry:
+        """Register a whole set file (hashed now; ``sha256`` if given must match).
+
+        ``version`` defaults to the next for ``name``; an ``active`` entry retires the previous
+        active version of the same name. With ``job_id`` (and ``owner``, checked against the
+        job's lease) a job registers at most one entry per ``kind``: a re-run after a crash gets
+        the existing entry back instead of a duplicate. ``precondition`` is called with the
+        active entries of ``kind`` inside the same transaction and may raise to refuse (optimistic
+        concurrency: "nobody registered what I did not build on"). Bumps ``version()``.
+        """
+        from memory.jobs import _check_owner
+
+        s, file = self._store, Path(file)
+        sha, size = hash_file(file, sha256)
+        with s._write("register set") as c:
+            if owner is not None and job_id is not None:
+                _check_owner(c, job_id, owner, "register a set")
+            if precondition is not None:
+                precondition(entries(c, s.root, status="active", kind=kind))
+            return register(c, s.root, name, file, sha, size, kind, scene, version, parent, metrics, status, job_id)
+
+    def active(self, kind: str | None = None) -> list[BankEntry]:
+        return self._store._read(lambda c: entries(c, self._store.root, status="active", kind=kind))
+
+    def list(self, name: str | None = None, status: str | None = None, kind: str | None = None) -> list[BankEntry]:
+        return self._store._read(lambda c: entries(c, self._store.root, name, status, kind))
+
+    def entry(self, name: str, version: int | None = None) -> BankEntry:
+        """One entry: ``version``, else the active one, else the newest."""
+        return self._store._read(lambda c: get(c, self._store.root, name, version))
+
+    def set_status(self, name: str, version: int | None, status: str) -> list[BankEntry]:
+        """Retire / reject / re-activate a version (all active ones when ``version`` is None)."""
+        with self._store._write("set status") as c:
+            return set_status(c, self._store.root, name, version, status)
+
+    def rename(self, old: str, new: str) -> int:
+        """Rename every version of a set (and its scene when it was the name); entries changed."""
+        with self._store._write("rename set") as c:
+            return rename(c, old, new)
+
+    def version(self) -> int:
+        """A counter bumped by every bank change: poll it between frames for hot reload."""
+        return self._store._read(bank_version)
+
+    @staticmethod
+    def verify(entry: BankEntry) -> Path:
+        """Re-hash an entry's file before loading it; returns its path (StoreError on mismatch)."""
+        return verify(entry)

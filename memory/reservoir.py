@@ -81,3 +81,37 @@ def counts(conn: sqlite3.Connection) -> dict[str, dict[str, int]]:
         "SELECT s.scene, s.capacity, s.seen, COUNT(r.slot) FROM reservoir_scenes s "
         "LEFT JOIN reservoir r ON r.scene = s.scene GROUP BY s.scene ORDER BY s.scene").fetchall()
     return {r[0]: {"items": r[3], "capacity": r[1], "seen": r[2]} for r in rows}
+
+
+class Reservoirs:
+    """``store.reservoir``: one fixed-size sample of known-scene frames per scene (replay)."""
+
+    def __init__(self, store):
+        self._store = store
+
+    def offer(self, scene: str, frame_id: int, features: np.ndarray) -> bool:
+        """Offer a known-scene frame to its scene's reservoir (Algorithm R); True if kept.
+
+        ``features``: the pooled classifier features (kept inline, in their own dtype)."""
+        s = self._store
+        with s._write("reservoir offer") as c:
+            return offer(c, s.policy, scene, frame_id, np.asarray(features), s.config.reservoir_capacity)
+
+    def will_keep(self, scene: str) -> bool:
+        """Whether the next offer of ``scene`` will be kept (the draw is deterministic), so the
+        agent can store images only for frames that the reservoir (or a candidate) keeps."""
+        s = self._store
+
+        def q(c):
+            r = c.execute("SELECT seen, capacity FROM reservoir_scenes WHERE scene = ?", [scene]).fetchone()
+            seen, cap = r if r else (0, s.config.reservoir_capacity)
+            return s.policy.slot_for(scene, seen + 1, cap) is not None
+        return s._read(q)
+
+    def items(self, scene: str | None = None) -> list[ReservoirItem]:
+        """Items (scene, slot, frame_id, features, offered_n) of one scene or all."""
+        return self._store._read(lambda c: items(c, scene))
+
+    def counts(self) -> dict[str, dict[str, int]]:
+        """``{scene: {"items", "capacity", "seen"}}``."""
+        return self._store._read(counts)

@@ -1,7 +1,10 @@
 """The replay store of one agent: ``DIR/store.db`` (SQLite, WAL) + ``DIR/blobs/`` + ``DIR/bank/``.
 
-One facade, ``Store``, so the agent sees one object with plain methods; the tables' logic lives
-in the small modules beside it (frames, reservoir, candidates, jobs, registry, annotations).
+One object, ``Store``, for the frames log, blobs and health; the tables with a life of their
+own are objects on it with their own methods, as sqlite-utils' ``db["t"]``: ``store.jobs``
+(queue and leases), ``store.candidates`` (buffers of unknown frames), ``store.bank`` (the module
+registry) and ``store.reservoir`` (replay per known scene). Their logic lives in the small modules
+beside it (frames, reservoir, candidates, jobs, registry, annotations).
 
 Crash safety, in one paragraph: blobs are whole files at their hash name before any row names
 them; every multi-row change is one ``BEGIN IMMEDIATE`` transaction; WAL with
@@ -17,8 +20,8 @@ Typical use (the agent)::
                           flagged=False, chosen_set="day", rgb=rgb, x=x,
                           features={"pooled": vec}, detections={"boxes": b, "scores": s,
                           "classes": c})
-    store.reservoir_offer("day", fid, vec)
-    if store.bank_version() != seen_version: ...            # cheap poll for hot reload
+    store.reservoir.offer("day", fid, vec)
+    if store.bank.version() != seen_version: ...            # cheap poll for hot reload
 """
 from __future__ import annotations
 
@@ -30,7 +33,7 @@ import time as _time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Iterator
 from urllib.parse import quote
 
 import numpy as np
@@ -43,18 +46,17 @@ from memory import registry as _reg
 from memory import prune as _prune
 from memory import reservoir as _res
 from memory.blobs import (BlobFiles, decode_npy, decode_png, encode_npy, encode_png,
-                          normalize_ext, sha256_bytes, write_atomic)
-from memory.candidates import Candidate, CandidateItem
+                          normalize_ext, sha256_bytes)
+from memory.candidates import Candidate, CandidateBuffers, CandidateItem
 from memory.errors import StoreError
 from memory.frames import Frame
-from memory.jobs import Job
-from memory.registry import BankEntry
-from memory.reservoir import ReservoirItem, ReservoirPolicy
+from memory.jobs import Job, JobQueue
+from memory.registry import BANK_DIR, BankEntry, BankRegistry
+from memory.reservoir import ReservoirItem, ReservoirPolicy, Reservoirs
 from memory.schema import SCHEMA_VERSION, migrate, read_version
 
 DB_NAME = "store.db"
 BLOB_DIR = "blobs"
-BANK_DIR = "bank"
 SQLITE_MAGIC = b"SQLite format 3\x00"
 
 __all__ = ["Store", "StoreConfig", "StoreError", "Frame", "Job", "BankEntry", "Candidate",
@@ -128,6 +130,9 @@ class Store:
         self.config = config
         self.blobs = BlobFiles(root / BLOB_DIR, fsync=config.fsync)
         self.policy = ReservoirPolicy(config.seed)
+        # the tables with a life of their own, each an object with its methods (sqlite-utils' db["t"])
+        self.jobs, self.candidates = JobQueue(self), CandidateBuffers(self)
+        self.bank, self.reservoir = BankRegistry(self), Reservoirs(self)
         self._lock = threading.RLock()
         self._scratch = False  # a scratch_copy: its database is in memory, its blobs must not be written
 
@@ -293,19 +298,6 @@ class Store:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-    @property
-    def bank_dir(self) -> Path:
-        """Where the agent should write set files (paths inside the store are kept relative)."""
-        return self.root / BANK_DIR
-
-    def save_set_file(self, data: bytes, name: str, ext: str = ".safetensors") -> Path:
-        """Write a set file into ``bank_dir`` atomically, named by name and content hash, so a
-        re-run never overwrites a file an entry already points to. Register it afterwards."""
-        ext = normalize_ext(ext)
-        path = self.bank_dir / f"{name}-{sha256_bytes(data)[:16]}{ext}"
-        write_atomic(path, data, fsync=True)
-        return path
 
     def background_logger(self, max_pending: int = 64):
         """A ``BackgroundLogger`` on this store: ``submit`` frames from the drive loop and let
@@ -538,195 +530,6 @@ class Store:
 
     def frame_count(self) -> int:
         return self._read(lambda c: c.execute("SELECT COUNT(*) FROM frames").fetchone()[0])
-
-    # ------------------------------------------------------------------ reservoir
-
-    def reservoir_offer(self, scene: str, frame_id: int, features: np.ndarray) -> bool:
-        """Offer a known-scene frame to its scene's reservoir (Algorithm R); True if kept.
-
-        ``features``: the pooled classifier features (kept inline, in their own dtype)."""
-        with self._write("reservoir offer") as c:
-            return _res.offer(c, self.policy, scene, frame_id, np.asarray(features),
-                              self.config.reservoir_capacity)
-
-    def reservoir_will_keep(self, scene: str) -> bool:
-        """Whether the next offer of ``scene`` will be kept (the draw is deterministic), so the
-        agent can store images only for frames that the reservoir (or a candidate) keeps."""
-        def q(c):
-            r = c.execute("SELECT seen, capacity FROM reservoir_scenes WHERE scene = ?",
-                          [scene]).fetchone()
-            seen, cap = r if r else (0, self.config.reservoir_capacity)
-            return self.policy.slot_for(scene, seen + 1, cap) is not None
-        return self._read(q)
-
-    def reservoir_items(self, scene: str | None = None) -> list[ReservoirItem]:
-        """Items (scene, slot, frame_id, features, offered_n) of one scene or all."""
-        return self._read(lambda c: _res.items(c, scene))
-
-    def reservoir_counts(self) -> dict[str, dict[str, int]]:
-        """``{scene: {"items", "capacity", "seen"}}``."""
-        return self._read(_res.counts)
-
-    # ------------------------------------------------------------------ candidates
-
-    def candidate_open(self, time: float, capacity: int | None = None,
-                       info: dict | None = None) -> int:
-        """Open a new-scene candidate at stream time ``time``; returns its id."""
-        with self._write("open candidate") as c:
-            return _cand.open_(c, time, capacity or self.config.candidate_capacity, info)
-
-    def candidate_add(self, cand_id: int, frame_id: int, time: float,
-                      features: np.ndarray | None = None) -> bool:
-        """Buffer a flagged frame; at capacity, the frame in the densest time spot is dropped.
-        False if the frame was already in the candidate."""
-        with self._write("candidate add") as c:
-            return _cand.add(c, cand_id, frame_id, time, features)
-
-    def candidate_close(self, cand_id: int, status: str = "closed",
-                        info: dict | None = None) -> None:
-        """Stop buffering (status: closed, queued, adapted or discarded; ``info`` replaces it)."""
-        with self._write("close candidate") as c:
-            _cand.set_status(c, cand_id, status, info)
-
-    def candidate_reopen(self, cand_id: int, info: dict | None = None) -> Candidate:
-        """Buffer into an adapted candidate again; ``info`` is merged into its own."""
-        with self._write("reopen candidate") as c:
-            return _cand.reopen(c, cand_id, info or {})
-
-    def candidate(self, cand_id: int) -> Candidate:
-        return self._read(lambda c: _cand.get(c, cand_id))
-
-    def candidates(self, status: str | None = None) -> list[Candidate]:
-        return self._read(lambda c: _cand.all_(c, status))
-
-    def candidate_frames(self, cand_id: int, with_features: bool = True) -> list[CandidateItem]:
-        """The candidate's kept frames in time order (frame_id, time, features)."""
-        return self._read(lambda c: _cand.items(c, cand_id, with_features))
-
-    # ------------------------------------------------------------------ jobs
-
-    def enqueue(self, kind: str, candidate_id: int | None = None, params: dict | None = None,
-                max_attempts: int | None = None) -> int:
-        with self._write("enqueue") as c:
-            return _jobs.enqueue(c, kind, candidate_id, params or {},
-                                 max_attempts or self.config.max_attempts)
-
-    def claim(self, owner: str, kinds: list[str] | None = None,
-              lease_s: float | None = None) -> Job | None:
-        """Atomically take the oldest pending job (after requeueing expired leases), or None."""
-        with self._write("claim") as c:
-            return _jobs.claim(c, owner, lease_s or self.config.lease_s, _time.time(), kinds)
-
-    def heartbeat(self, job_id: int, owner: str, lease_s: float | None = None) -> None:
-        """Extend the lease; StoreError if ``owner`` no longer holds the job (stop working)."""
-        with self._write("heartbeat") as c:
-            _jobs.heartbeat(c, job_id, owner, lease_s or self.config.lease_s, _time.time())
-
-    def finish(self, job_id: int, status: str, metrics: dict | None = None,
-               owner: str | None = None, error: str | None = None) -> None:
-        """End a running job as done, rejected or failed (checked against ``owner`` if given)."""
-        with self._write("finish job") as c:
-            _jobs.finish(c, job_id, status, metrics, owner, _time.time(), error)
-
-    def fail(self, job_id: int, error: str, owner: str | None = None,
-             requeue: bool = False) -> str:
-        """Mark failed (or back to pending if ``requeue`` and attempts remain); new status."""
-        with self._write("fail job") as c:
-            return _jobs.fail(c, job_id, error, owner, _time.time(), requeue)
-
-    def requeue_expired(self, now: float | None = None) -> list[tuple[int, str]]:
-        """Expired leases -> pending (or failed when out of attempts); [(job_id, status)]."""
-        with self._write("requeue") as c:
-            return _jobs.requeue_expired(c, _time.time() if now is None else now)
-
-    def retry(self, job_id: int) -> None:
-        """Put a failed or rejected job back to pending with a fresh attempt count."""
-        with self._write("retry job") as c:
-            _jobs.retry(c, job_id, _time.time())
-
-    def log(self, job_id: int, line: str) -> None:
-        with self._write("job log") as c:
-            _jobs.get(c, job_id)
-            _jobs.log(c, job_id, line)
-
-    def job(self, job_id: int) -> Job:
-        return self._read(lambda c: _jobs.get(c, job_id))
-
-    def jobs(self, status: str | None = None) -> list[Job]:
-        return self._read(lambda c: _jobs.all_(c, status))
-
-    def job_logs(self, job_id: int) -> list[tuple[float, str]]:
-        return self._read(lambda c: (_jobs.get(c, job_id), _jobs.logs(c, job_id))[1])
-
-    # ------------------------------------------------------------------ bank registry
-
-    def register_set(self, name: str, file: str | Path, version: int | None = None,
-                     parent: str | None = None, metrics: dict | None = None,
-                     status: str = "active", kind: str = "fusion", scene: str | None = None,
-                     sha256: str | None = None, job_id: int | None = None,
-                     owner: str | None = None,
-                     precondition: Callable[[list[BankEntry]], None] | None = None) -> BankEntry:
-        """Register a whole set file (hashed now; ``sha256`` if given must match).
-
-        ``version`` defaults to the next for ``name``; an ``active`` entry retires the previous
-        active version of the same name. With ``job_id`` (and ``owner``, checked against the
-        job's lease) a job registers at most one entry per ``kind``: a re-run after a crash gets
-        the existing entry back instead of a duplicate. ``precondition`` is called with the
-        active entries of ``kind`` inside the same transaction and may raise to refuse (optimistic
-        concurrency: "nobody registered what I did not build on"). Bumps ``bank_version``.
-        """
-        file = Path(file)
-        sha, size = _reg.hash_file(file, sha256)
-        with self._write("register set") as c:
-            if owner is not None and job_id is not None:
-                _jobs._check_owner(c, job_id, owner, "register a set")
-            if precondition is not None:
-                precondition(_reg.entries(c, self.root, status="active", kind=kind))
-            return _reg.register(c, self.root, name, file, sha, size, kind, scene, version,
-                                 parent, metrics, status, job_id)
-
-    def active_sets(self, kind: str | None = None) -> list[BankEntry]:
-        return self._read(lambda c: _reg.entries(c, self.root, status="active", kind=kind))
-
-    def bank(self, name: str | None = None, status: str | None = None,
-             kind: str | None = None) -> list[BankEntry]:
-        return self._read(lambda c: _reg.entries(c, self.root, name, status, kind))
-
-    def bank_entry(self, name: str, version: int | None = None) -> BankEntry:
-        """One entry: ``version``, else the active one, else the newest."""
-        return self._read(lambda c: _reg.get(c, self.root, name, version))
-
-    def set_status(self, name: str, version: int | None, status: str) -> list[BankEntry]:
-        """Retire / reject / re-activate a version (all active ones when ``version`` is None)."""
-        with self._write("set status") as c:
-            return _reg.set_status(c, self.root, name, version, status)
-
-    def rename(self, old: str, new: str) -> int:
-        """Rename every version of a set (and its scene when it was the name); entries changed."""
-        with self._write("rename set") as c:
-            return _reg.rename(c, old, new)
-
-    def bank_version(self) -> int:
-        """A counter bumped by every bank change: poll it between frames for hot reload."""
-        return self._read(_reg.bank_version)
-
-    @staticmethod
-    def verify(entry: BankEntry) -> Path:
-        """Re-hash an entry's file before loading it; returns its path (StoreError on mismatch)."""
-        return _reg.verify(entry)
-
-    # ------------------------------------------------------------------ annotations
-
-    def export_candidate(self, cand_id: int, out: str | Path,
-                         class_names: list[str] | None = None) -> Path:
-        """Write the candidate's frames as a paired-COCO folder for labelling (see annotations)."""
-        from memory.annotations import export_candidate
-        return export_candidate(self, cand_id, out, class_names)
-
-    def import_labels(self, cand_id: int, coco_json: str | Path) -> int:
-        """Attach a labelled COCO json (from ``export_candidate``) to the frames; images updated."""
-        from memory.annotations import import_labels
-        return import_labels(self, cand_id, coco_json)
 
     # ------------------------------------------------------------------ health and stats
 

@@ -2,13 +2,13 @@
 can see at a glance what a rendered (or real) dataset looks like."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import cv2
 import numpy as np
 
+from scenarios.files import atomic_write
 from scenarios.sample import Sample
 
 # BGR colours per class index (cycled)
@@ -81,8 +81,8 @@ def contact_sheet(samples: Iterable[Sample] | dict[str, list[Sample]], path: str
         xpos += 10 + 9 * len(name)
     sheet = np.vstack([legend] + rows)
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.png")
-    if not cv2.imwrite(str(tmp), sheet):
-        raise OSError(f"{path}: could not write contact sheet")
-    os.replace(tmp, path)
-    return path
+
+    ok, png = cv2.imencode(".png", sheet)
+    if not ok:
+        raise OSError(f"{path}: could not encode contact sheet")
+    return atomic_write(path, lambda tmp: tmp.write_bytes(png.tobytes()))

@@ -9,10 +9,7 @@ from __future__ import annotations
 import collections
 import json
 import math
-import os
 import reprlib
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
@@ -21,6 +18,7 @@ import numpy as np
 
 from scenarios.dataset import ItemInfo, PairDataset
 from scenarios.errors import DataError
+from scenarios.files import atomic_folder
 from scenarios.imageio import inside
 from scenarios.sample import Sample
 
@@ -83,13 +81,6 @@ def check_out_dir(out: str | Path, force: bool = False) -> Path:
     return out
 
 
-def _umask_mode() -> int:
-    """The mode a plain mkdir would give (mkdtemp gives 0700 whatever the umask)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o777 & ~mask
-
-
 def write_paired(out: str | Path, samples: Iterable[Sample], class_names: Sequence[str],
                  info: dict | None = None, splits: Iterable[str | None] | None = None,
                  total: int = 0, progress: Progress | None = None, force: bool = True) -> Path:
@@ -101,9 +92,7 @@ def write_paired(out: str | Path, samples: Iterable[Sample], class_names: Sequen
     ``force``, otherwise it must be empty or absent).
     """
     out = check_out_dir(out, force)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
+    with atomic_folder(out) as tmp:
         (tmp / "rgb").mkdir()
         (tmp / "x").mkdir()
         images, annotations, seen = [], [], set()
@@ -127,26 +116,7 @@ def write_paired(out: str | Path, samples: Iterable[Sample], class_names: Sequen
                 "categories": [{"id": k + 1, "name": n} for k, n in enumerate(class_names)]}
         with open(tmp / ANNOTATIONS, "w") as f:
             json.dump(coco, f)
-        os.chmod(tmp, _umask_mode())
-        _replace_dir(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
-
-
-def _replace_dir(new: Path, out: Path) -> None:
-    """Move ``new`` to ``out``; an old ``out`` is moved aside first and removed after."""
-    old = None
-    if out.exists():
-        old = out.parent / f".{out.name}.old-{os.getpid()}"
-        os.replace(out, old)
-    os.replace(new, out)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-
-
-# ----------------------------------------------------------------------------- reader
 
 
 def _read_image(path: Path, grey: bool) -> np.ndarray:

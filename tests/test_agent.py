@@ -38,16 +38,16 @@ def test_one_long_unknown_segment_opens_one_candidate_and_one_job(queued_agent):
     assert [j["status"] for j in summary["jobs"]] == ["pending"]
     assert summary["bank"] == ["agnostic", "x-adapter", "day", "night"]  # worker mode: nothing trained here
     with Store.open(queued_agent.dir, create=False) as st:
-        cand = st.candidates()[0]
-        job = st.jobs()[0]
+        cand = st.candidates.list()[0]
+        job = st.jobs.list()[0]
         assert job.kind == JOB_KIND and job.candidate_id == cand.id
         assert job.params["job"]["epochs"] == 1 and job.params["fallback"] == "agnostic"
         assert cand.count >= 30 and cand.span >= 1.0
-        frames = st.frames([it.frame_id for it in st.candidate_frames(cand.id, with_features=False)])
+        frames = st.frames([it.frame_id for it in st.candidates.frames(cand.id, with_features=False)])
         assert {f.true_scene for f in frames} == {"fog"}  # buffered from the onset, inside the fog
         assert all(f.rgb and f.x for f in frames)  # buffered frames keep their images
         assert st.frame_count() == len(res)
-        assert st.active_sets() == []
+        assert st.bank.active() == []
         assert st.meta_get("agent_config")["trigger_frames"] == 30  # saved for a restarted agent
 
 
@@ -68,7 +68,7 @@ def test_isolated_odd_frames_open_no_candidate(agent_world, drive_frames, tmp_pa
             assert r.state == "known" and r.event is None and r.candidate is None, (k, r)
             over.append(r.novelty > ag.monitor.threshold_)
         assert odd <= {k for k, o in enumerate(over) if o}  # each odd frame was over threshold on its own
-        assert ag.store.candidates() == [] and ag.store.jobs() == []
+        assert ag.store.candidates.list() == [] and ag.store.jobs.list() == []
         assert ag.store.frame_count() == 30
     finally:
         ag.close()
@@ -79,9 +79,9 @@ def test_adapt_off_buffers_but_queues_nothing(agent_world, drive_frames, tmp_pat
     try:
         for s in drive_frames[25:70]:
             ag.step(s)
-        (cand,) = ag.store.candidates()
+        (cand,) = ag.store.candidates.list()
         assert cand.status == "closed" and cand.info.get("awaiting") == "adapt off" and cand.count >= 30
-        assert ag.store.jobs() == []
+        assert ag.store.jobs.list() == []
     finally:
         ag.close()
 
@@ -91,9 +91,9 @@ def test_labels_none_closes_the_candidate_awaiting_labels(agent_world, drive_fra
     try:
         for s in drive_frames[25:70]:
             ag.step(s)
-        (cand,) = ag.store.candidates()
+        (cand,) = ag.store.candidates.list()
         assert cand.status == "closed" and cand.info == {"awaiting": "labels"}
-        assert ag.store.jobs() == [] and ag.store.active_sets() == []
+        assert ag.store.jobs.list() == [] and ag.store.bank.active() == []
         assert list(ag.model.sets) == ["agnostic", "x-adapter", "day", "night"]
     finally:
         ag.close()
@@ -105,17 +105,17 @@ def test_inline_crash_leaves_the_running_model_and_bank_alone(agent_world, agent
             raise RuntimeError("injected before register")
 
     with Agent(agent_world.models, agent_copy, None, adapt="inline", device="cpu", before_step=boom) as ag:
-        (job,) = ag.store.jobs()
+        (job,) = ag.store.jobs.list()
         ag.run_job_inline(job.id)
-        job = ag.store.job(job.id)
+        job = ag.store.jobs.get(job.id)
         assert job.status == "failed" and "injected before register" in job.error
-        assert ag.store.active_sets() == [] and ag.store.bank_version() == 0
+        assert ag.store.bank.active() == [] and ag.store.bank.version() == 0
         assert list(ag.model.sets) == ["agnostic", "x-adapter", "day", "night"]
         assert list(ag.model.scenes) == ["day", "night"]  # the job grew a copy, not the driving model
         r = ag.step(drive_frames[0])  # and the agent drives on
         assert r.set_name in ag.model.sets
     with pytest.raises(Exception, match="closed"):  # closed on leaving the block
-        ag.store.jobs()
+        ag.store.jobs.list()
 
 
 # Another process registers a bank entry the way a job's last step does: the files are copied
@@ -130,12 +130,12 @@ from memory.store import Store
 def register(agent, src, name):
     sha = lambda p: hashlib.sha256(p.read_bytes()).hexdigest()
     with Store.open(agent, create=False) as st:
-        dest = st.bank_dir / f"{name}-ext"
+        dest = st.bank.dir / f"{name}-ext"
         dest.mkdir(parents=True)
         for f in Path(src).iterdir():
             shutil.copyfile(f, dest / f.name)
         rel = lambda p: str(p.relative_to(st.root))
-        st.register_set(name, dest / "set.safetensors", kind="fusion", scene=name, parent="day", metrics={
+        st.bank.register(name, dest / "set.safetensors", kind="fusion", scene=name, parent="day", metrics={
             "classifier_file": rel(dest / "classifier.safetensors"), "classifier_sha256": sha(dest / "classifier.safetensors"),
             "monitor_file": rel(dest / "monitor.json"), "monitor_sha256": sha(dest / "monitor.json")})
         return dest
@@ -187,10 +187,10 @@ def test_hot_reload_of_a_set_registered_by_another_process(agent_world, drive_fr
         assert "fog" in ag.model.sets and ag.model.scenes == ["day", "night", "fog"]
         assert ag.monitor is not before and ag.monitor.info["scenes"] == ["day", "night", "fog"]
         assert sorted(ag.store.frame(r.frame_id).probs) == ["day", "fog", "night"]  # the grown classifier ran
-        (entry,) = ag.store.active_sets(SET_KIND)
+        (entry,) = ag.store.bank.active(SET_KIND)
         assert ag.bank.state.sets == {"fog": entry.ref} and ag.bank.state.classifier_ref == entry.ref
         # a retire in the store is picked up the same way: the set leaves the running model
-        ag.store.set_status("fog", None, "retired")
+        ag.store.bank.set_status("fog", None, "retired")
         ag.step(drive_frames[2])
         assert "fog" not in ag.model.sets and ag.model.scenes == ["day", "night"]
         assert ag.monitor is before
@@ -206,7 +206,7 @@ def test_inline_job_adapts_and_reloads(agent_world, drive_frames, tmp_path):
             r = ag.step(s)
             jobs += r.jobs
         (jid,) = jobs
-        job = ag.store.job(jid)
+        job = ag.store.jobs.get(jid)
         assert job.status == "done", job.error
         assert job.metrics["bank_entry"] == "new-1@1" and job.metrics["gate"]["accepted"]
         assert set(job.metrics["seconds"]) == set(adapt.job.run.STEPS)
@@ -233,16 +233,16 @@ def test_a_buffer_of_two_new_conditions_is_split_into_two_jobs(agent_world, tmp_
     ag = Agent(agent_world.models, tmp_path / "agent", cfg, adapt="worker", device="cpu")
     try:
         summary = ag.run(spec_source(spec))
-        parent, *children = ag.store.candidates()
+        parent, *children = ag.store.candidates.list()
         assert parent.status == "closed" and parent.info["split"] == 2, parent
         assert [c.status for c in children] == ["queued", "queued"]
         assert [c.info["parent"] for c in children] == [parent.id, parent.id]
         assert sum(c.count for c in children) == parent.count
-        jobs = ag.store.jobs()
+        jobs = ag.store.jobs.list()
         assert sorted(j.candidate_id for j in jobs) == [c.id for c in children]
         assert [j["status"] for j in summary["jobs"]] == ["pending", "pending"]
         for c, scene in zip(children, ("fog", "snow")):  # numbered by first appearance
-            frames = ag.store.frames([it.frame_id for it in ag.store.candidate_frames(c.id, with_features=False)])
+            frames = ag.store.frames([it.frame_id for it in ag.store.candidates.frames(c.id, with_features=False)])
             assert sum(f.true_scene == scene for f in frames) >= 0.9 * len(frames), (scene, [f.true_scene for f in frames])
     finally:
         ag.close()
@@ -256,9 +256,9 @@ def test_a_stream_that_ends_while_unknown_judges_its_candidate(agent_world, driv
     ag = Agent(agent_world.models, tmp_path / "agent", agent_config(), adapt="worker", device="cpu")
     try:
         ag.run(Source("d", len(frames), iter(frames), agent_world.class_names))
-        (cand,) = ag.store.candidates()
+        (cand,) = ag.store.candidates.list()
         assert cand.status == status
-        assert len(ag.store.jobs()) == (status == "queued")
+        assert len(ag.store.jobs.list()) == (status == "queued")
         assert ag.candidate is None
     finally:
         ag.close()
@@ -277,7 +277,7 @@ def test_a_corrupt_bank_entry_does_not_stop_the_drive(agent_world, drive_frames,
         assert [ln for ln in lines if "not loaded" in ln and "classifier" in ln and "sha256" in ln] == lines[:1]
         assert len(lines) == 1  # tried once per bank version, not once per frame
         assert ag.model.scenes == ["day", "night"] and ag.store.frame_count() == 3
-        ag.store.set_status("fog", None, "retired")  # a new bank version: tried again
+        ag.store.bank.set_status("fog", None, "retired")  # a new bank version: tried again
         register_here(tmp_path / "agent", _entry_files(agent_world, ag, tmp_path / "good", "snow"), "snow")
         ag.step(drive_frames[3])
         assert "snow" in ag.model.sets and ag.model.scenes == ["day", "night", "snow"]
@@ -291,13 +291,13 @@ def test_a_reload_mid_candidate_queues_it_instead_of_orphaning_it(agent_world, d
     try:
         for s in drive_frames[25:52]:  # into the fog: a candidate opens, short of the trigger
             ag.step(s)
-        (cand,) = ag.store.candidates()
+        (cand,) = ag.store.candidates.list()
         assert cand.status == "open" and 10 <= cand.count < 30
         register_here(tmp_path / "agent", _entry_files(agent_world, ag, tmp_path / "entry", "snow"), "snow")
         ag.step(drive_frames[52])  # reload: the monitor changed under the open candidate
-        assert ag.store.candidate(cand.id).status == "queued" and len(ag.store.jobs()) == 1
+        assert ag.store.candidates.get(cand.id).status == "queued" and len(ag.store.jobs.list()) == 1
         assert ag.candidate is None
-        assert [c.status for c in ag.store.candidates()] == ["queued"]
+        assert [c.status for c in ag.store.candidates.list()] == ["queued"]
     finally:
         ag.close()
 
@@ -324,7 +324,7 @@ def test_a_renamed_set_is_still_routed_to(agent_world, agent_copy, drive_frames)
 
     assert work(agent_copy, once=True, device="cpu") == [{"id": 1, "status": "done"}]
     with Store.open(agent_copy, create=False) as st:
-        st.rename("new-1", "fog")
+        st.bank.rename("new-1", "fog")
     cfg = agent_config()
     cfg.min_confidence = 0.0  # route every known frame to the classifier's pick
     ag = Agent(agent_world.models, agent_copy, cfg, adapt="worker", device="cpu")
@@ -366,7 +366,7 @@ def _adapted_in_fog_then_flagged(ag: Agent, drive_frames, monkeypatch):
     for s in fog:
         if ag.step(s).jobs:
             break
-    assert [j.status for j in ag.store.jobs()] == ["done"] and "new-1" in ag.model.scenes
+    assert [j.status for j in ag.store.jobs.list()] == ["done"] and "new-1" in ag.model.scenes
     real = NoveltyMonitor.score
     monkeypatch.setattr(NoveltyMonitor, "score", lambda self, **kw: real(self, **kw) + 1e9)
     return fog
@@ -383,11 +383,11 @@ def test_unknown_frames_of_an_adapted_scene_refine_it_instead_of_opening_a_candi
         fog = _adapted_in_fog_then_flagged(ag, drive_frames, monkeypatch)
         rest = [ag.step(s) for s in fog]
         assert sum(r.scene == "new-1" for r in rest[:4]) >= 3, [r.scene for r in rest]
-        (cand,) = ag.store.candidates()  # reopened, not a second one
-        jobs = ag.store.jobs()
+        (cand,) = ag.store.candidates.list()  # reopened, not a second one
+        jobs = ag.store.jobs.list()
         assert [j.status for j in jobs] == ["done", "done"], [j.error for j in jobs]
         assert jobs[1].params["refine"] == "new-1" and jobs[1].candidate_id == cand.id
-        assert [e.ref for e in ag.store.active_sets()] == ["new-1@2"]
+        assert [e.ref for e in ag.store.bank.active()] == ["new-1@2"]
         assert list(ag.model.scenes) == ["day", "night", "new-1"] and cand.status == "adapted"
     finally:
         ag.close()
@@ -406,22 +406,22 @@ def test_a_reopened_stretch_too_short_to_refine_goes_back_to_backing_its_scene(a
     ag = Agent(agent_world.models, tmp_path / "agent", cfg, adapt="inline", device="cpu", log=lines.append)
     try:
         fog = _adapted_in_fog_then_flagged(ag, drive_frames, monkeypatch)
-        (cand,) = ag.store.candidates()
-        sets_before = [e.ref for e in ag.store.active_sets()]
+        (cand,) = ag.store.candidates.list()
+        sets_before = [e.ref for e in ag.store.bank.active()]
         for s in fog:
             ag.step(s)
-            if ag.store.candidate(cand.id).info.get("refine"):
+            if ag.store.candidates.get(cand.id).info.get("refine"):
                 break
         else:
             pytest.fail("the flagged stretch never reopened new-1's candidate")
-        reopened = ag.store.candidate(cand.id)
+        reopened = ag.store.candidates.get(cand.id)
         assert reopened.seen - cand.seen < cfg.min_frames, "the stretch is already long enough to refine"
         assert ag.end_stream() == []
-        back = ag.store.candidate(cand.id)
+        back = ag.store.candidates.get(cand.id)
         assert back.status == "adapted" and not set(REOPEN_KEYS) & set(back.info), back.info
         assert back.seen == reopened.seen > cand.seen  # the new frames stay in the buffer
-        assert [j.status for j in ag.store.jobs()] == ["done"]  # no refinement job
-        assert [e.ref for e in ag.store.active_sets()] == sets_before
+        assert [j.status for j in ag.store.jobs.list()] == ["done"]  # no refinement job
+        assert [e.ref for e in ag.store.bank.active()] == sets_before
         assert any(f"candidate {cand.id} back to adapted" in line for line in lines), lines
     finally:
         ag.close()

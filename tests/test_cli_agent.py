@@ -58,7 +58,7 @@ def test_drive_worker_mode_only_enqueues_then_worker_runs(agent_world, tmp_path,
     assert {"id", "status", "scene"} <= set(job) and job["status"] == "pending"
     assert summary["bank"] == ["agnostic", "x-adapter", "day", "night"]
     with Store.open(agent, create=False) as st:
-        assert st.active_sets() == [] and st.job(job["id"]).params["job"]["labels"] == "gt"
+        assert st.bank.active() == [] and st.jobs.get(job["id"]).params["job"]["labels"] == "gt"
 
     code, out, err = run_cli(capsys, "worker", agent, "--once", "--device", "cpu", "--json")
     assert code == 0, err
@@ -165,7 +165,7 @@ def test_adapt_queues_and_runs_a_job_for_a_labelled_candidate(agent_world, drive
     finally:
         ag.close()
     with Store.open(tmp_path / "agent", create=False) as st:
-        (cand,) = st.candidates()
+        (cand,) = st.candidates.list()
     code, _, err = run_cli(capsys, "adapt", tmp_path / "agent", 99)
     assert code == 2 and err.strip().startswith("rgbx: error:") and len(err.strip().splitlines()) == 1
     code, out, err = run_cli(capsys, "adapt", tmp_path / "agent", cand.id, "--labels", "gt", "--run",
@@ -174,6 +174,6 @@ def test_adapt_queues_and_runs_a_job_for_a_labelled_candidate(agent_world, drive
     res = json.loads(out)
     assert res["candidate"] == cand.id and res["status"] == "done"
     with Store.open(tmp_path / "agent", create=False) as st:
-        job = st.job(res["job"])
+        job = st.jobs.get(res["job"])
         assert job.params["job"]["labels"] == "gt" and job.candidate_id == cand.id
-        assert [e.name for e in st.active_sets()] == [f"new-{job.id}"]
+        assert [e.name for e in st.bank.active()] == [f"new-{job.id}"]

@@ -13,6 +13,7 @@ from adapt.agent.runtime import JOB_KIND
 from adapt.config import JobConfig
 from adapt.job.run import STEPS
 from adapt.agent.worker import work
+from memory.registry import BankRegistry
 from memory.store import Store
 
 # what each step leaves in the job's folder (register leaves the bank entry instead)
@@ -23,10 +24,10 @@ ARTEFACTS = {"labels": "labels.json", "cache": "cache/cache.json", "train": "tra
 def requeue_with(agent_dir: Path, **job) -> int:
     """Replace the agent's pending job by one on the same candidate with other JobConfig fields."""
     with Store.open(agent_dir, create=False) as st:
-        old = st.claim("test", kinds=[JOB_KIND])
-        st.fail(old.id, "replaced by a test", owner="test")
+        old = st.jobs.claim("test", kinds=[JOB_KIND])
+        st.jobs.fail(old.id, "replaced by a test", owner="test")
         cfg = JobConfig(**{**old.params["job"], **job})
-        return st.enqueue(JOB_KIND, old.candidate_id, {**old.params, "job": asdict(cfg)})
+        return st.jobs.enqueue(JOB_KIND, old.candidate_id, {**old.params, "job": asdict(cfg)})
 
 
 def fixed_scores(monkeypatch, held: dict, spread: dict | None = None) -> None:
@@ -46,7 +47,7 @@ def crash_at(step: str):
 
 
 def bank_files(st: Store) -> list[Path]:
-    return sorted(p for p in st.bank_dir.rglob("*") if p.is_file()) if st.bank_dir.exists() else []
+    return sorted(p for p in st.bank.dir.rglob("*") if p.is_file()) if st.bank.dir.exists() else []
 
 
 def test_crash_in_each_step_leaves_the_bank_and_resumes(agent_copy):
@@ -58,12 +59,12 @@ def test_crash_in_each_step_leaves_the_bank_and_resumes(agent_copy):
     for k, step in enumerate(STEPS):
         assert work(agent_copy, once=True, device="cpu", before_step=crash_at(step)) == [{"id": jid, "status": "failed"}]
         with Store.open(agent_copy, create=False) as st:
-            job = st.job(jid)
+            job = st.jobs.get(jid)
             assert job.status == "failed" and f"injected before {step}" in job.error
-            assert st.bank() == [] and st.bank_version() == 0 and bank_files(st) == []
-            assert any(f"injected before {step}" in line for _, line in st.job_logs(jid))
-            st.retry(jid)
-            assert st.job(jid).status == "pending"
+            assert st.bank.list() == [] and st.bank.version() == 0 and bank_files(st) == []
+            assert any(f"injected before {step}" in line for _, line in st.jobs.logs(jid))
+            st.jobs.retry(jid)
+            assert st.jobs.get(jid).status == "pending"
         for done in STEPS[:k]:  # finished before this crash: saved once, never rewritten
             if done in ARTEFACTS:
                 m = (folder / ARTEFACTS[done]).stat().st_mtime_ns
@@ -72,15 +73,15 @@ def test_crash_in_each_step_leaves_the_bank_and_resumes(agent_copy):
             assert todo not in ARTEFACTS or not (folder / ARTEFACTS[todo]).exists()
     assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "done"}]
     with Store.open(agent_copy, create=False) as st:
-        job = st.job(jid)
+        job = st.jobs.get(jid)
         assert job.status == "done" and job.metrics["bank_entry"] == "new-1@1"
-        (entry,) = st.active_sets()
+        (entry,) = st.bank.active()
         assert (entry.name, entry.version, entry.job_id, entry.scene) == ("new-1", 1, jid, "new-1")
-        assert st.bank_version() == 1 and len(st.bank()) == 1
-        assert st.candidate(job.candidate_id).status == "adapted"  # the buffer became this entry
+        assert st.bank.version() == 1 and len(st.bank.list()) == 1
+        assert st.candidates.get(job.candidate_id).status == "adapted"  # the buffer became this entry
         for name in ("classifier_file", "monitor_file"):
             assert (st.root / entry.metrics[name]).is_file()
-        assert Store.verify(entry).is_file()
+        assert BankRegistry.verify(entry).is_file()
     for step, m in mtimes.items():
         assert (folder / ARTEFACTS[step]).stat().st_mtime_ns == m
 
@@ -90,7 +91,7 @@ def test_gate_rejects_and_logs_its_figures(agent_copy):
     jid = requeue_with(agent_copy, gate_margin=1.0, gate_max_cls_drop=-1.0)
     assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "rejected"}]
     with Store.open(agent_copy, create=False) as st:
-        job = st.job(jid)
+        job = st.jobs.get(jid)
         assert job.status == "rejected" and job.error is None
         g = job.metrics["gate"]
         # the new set must beat both ways the agent detected this scene without it
@@ -103,9 +104,9 @@ def test_gate_rejects_and_logs_its_figures(agent_copy):
         assert g["unknown_set"] == "x-adapter" and 0.0 <= g["map50_unknown_set"] <= 1.0
         assert set(job.metrics["seconds"]) == set(STEPS[:STEPS.index("gate") + 1])  # ended at the gate
         assert job.metrics["frames_labelled"] > 0 and "old_scene_cls_acc" in job.metrics  # the steps it did run
-        assert any(line.startswith("gate: new") and "rejected" in line for _, line in st.job_logs(jid))
-        assert st.bank() == [] and st.bank_version() == 0 and bank_files(st) == []
-        assert st.candidate(job.candidate_id).status == "queued"
+        assert any(line.startswith("gate: new") and "rejected" in line for _, line in st.jobs.logs(jid))
+        assert st.bank.list() == [] and st.bank.version() == 0 and bank_files(st) == []
+        assert st.candidates.get(job.candidate_id).status == "queued"
 
 
 def test_gate_keeps_a_copy_of_the_unknown_set_when_it_wins(agent_copy, queued_agent, monkeypatch):
@@ -130,22 +131,22 @@ def test_gate_keeps_a_copy_of_the_unknown_set_when_it_wins(agent_copy, queued_ag
     assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "failed"}]
     folder = agent_copy / "jobs" / str(jid)
     with Store.open(agent_copy, create=False) as st:
-        assert "injected during the copy" in st.job(jid).error
+        assert "injected during the copy" in st.jobs.get(jid).error
     g = json.loads((folder / "gate.json").read_text())
     assert g["accepted"] and g["adopted"] == "x-adapter" and g["map50_adopted"] == 0.50 and g["reasons"] == []
     with Store.open(agent_copy, create=False) as st:
-        assert st.bank() == []
-        st.retry(jid)
+        assert st.bank.list() == []
+        st.jobs.retry(jid)
     assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "done"}]
     with Store.open(agent_copy, create=False) as st:
-        (entry,) = st.active_sets()
+        (entry,) = st.bank.active()
         assert entry.parent == "x-adapter" and entry.metrics["adopted"] == "x-adapter"
         assert entry.metrics["map50_held"] == 0.50
-        fs, info = load_set(Store.verify(entry))
+        fs, info = load_set(BankRegistry.verify(entry))
     assert fs.zero_rgb and info["meta"]["copied_from"] == "x-adapter" and info["name"] == f"new-{jid}"
     trained, _ = load_set(folder / "set.safetensors")  # kept: a regrown classifier re-gates both sets
     assert not trained.zero_rgb
-    ours = load_file(str(Store.verify(entry)))
+    ours = load_file(str(BankRegistry.verify(entry)))
     control = load_file(str(queued_agent.models / "sets" / "x-adapter.safetensors"))
     assert ours.keys() == control.keys() and all((ours[k] == control[k]).all() for k in ours)
 
@@ -204,28 +205,28 @@ def test_a_win_inside_its_interval_is_a_tie_and_keeps_what_the_agent_has(agent_c
 def refine_job(agent_dir: Path, **job) -> tuple[int, int]:
     """After job 1 made new-1: its candidate reopened and queued again as a refinement of new-1."""
     with Store.open(agent_dir, create=False) as st:
-        old = st.job(1)
+        old = st.jobs.get(1)
         cand = old.candidate_id
-        st.candidate_reopen(cand, {"refine": "new-1"})
-        st.candidate_close(cand, "queued")
+        st.candidates.reopen(cand, {"refine": "new-1"})
+        st.candidates.close(cand, "queued")
         cfg = JobConfig(**{**old.params["job"], **job})
-        return st.enqueue(JOB_KIND, cand, {**old.params, "job": asdict(cfg), "refine": "new-1"}), cand
+        return st.jobs.enqueue(JOB_KIND, cand, {**old.params, "job": asdict(cfg), "refine": "new-1"}), cand
 
 
 def test_a_refinement_gives_the_scene_its_next_version(agent_copy):
     assert work(agent_copy, once=True, device="cpu") == [{"id": 1, "status": "done"}]
     with Store.open(agent_copy, create=False) as st:
-        scenes = st.active_sets()[0].metrics["classifier_scenes"]
+        scenes = st.bank.active()[0].metrics["classifier_scenes"]
     jid, cand = refine_job(agent_copy)
     assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "done"}]
     with Store.open(agent_copy, create=False) as st:
-        (entry,) = st.active_sets()  # version 1 retired
+        (entry,) = st.bank.active()  # version 1 retired
         assert (entry.name, entry.version, entry.job_id, entry.parent) == ("new-1", 2, jid, "new-1")
         assert entry.metrics["classifier_scenes"] == scenes  # the classifier did not grow
-        g = st.job(jid).metrics["gate"]
+        g = st.jobs.get(jid).metrics["gate"]
         assert 0.0 <= g["map50_current"] <= 1.0  # the current version was a rival
-        assert st.candidate(cand).status == "adapted"
-        assert st.candidate(cand).info == {"job": jid, "set": "new-1"}  # the reopening marks are gone
+        assert st.candidates.get(cand).status == "adapted"
+        assert st.candidates.get(cand).info == {"job": jid, "set": "new-1"}  # the reopening marks are gone
     train = json.loads((agent_copy / "jobs" / str(jid) / "train.json").read_text())
     assert train["init_from"] == "new-1"
 
@@ -235,12 +236,12 @@ def test_a_rejected_refinement_keeps_the_current_version(agent_copy):
     jid, cand = refine_job(agent_copy, gate_margin=1.0)
     assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "rejected"}]
     with Store.open(agent_copy, create=False) as st:
-        assert [e.ref for e in st.active_sets()] == ["new-1@1"]
-        reasons = st.job(jid).metrics["gate"]["reasons"]
+        assert [e.ref for e in st.bank.active()] == ["new-1@1"]
+        reasons = st.jobs.get(jid).metrics["gate"]["reasons"]
         assert any("does not beat the current new-1" in r for r in reasons), reasons
-        assert st.candidate(cand).status == "adapted"  # it still backs new-1@1 and may reopen
+        assert st.candidates.get(cand).status == "adapted"  # it still backs new-1@1 and may reopen
         # the same shape as after a done job (it may reopen again), plus which refinement lost
-        assert st.candidate(cand).info == {"job": 1, "set": "new-1", "refine_rejected": jid}
+        assert st.candidates.get(cand).info == {"job": 1, "set": "new-1", "refine_rejected": jid}
 
 
 @pytest.mark.parametrize("bad", [{"epochs": 0}, {"labels": "maybe"}, {"holdout_fraction": 1.0},
@@ -256,14 +257,14 @@ def test_a_job_without_enough_labels_fails_cleanly(agent_copy):
     jid = requeue_with(agent_copy, labels="import")  # nothing was imported
     assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "failed"}]
     with Store.open(agent_copy, create=False) as st:
-        assert "import labels" in st.job(jid).error and st.bank() == []
+        assert "import labels" in st.jobs.get(jid).error and st.bank.list() == []
 
 
 def test_unknown_label_source_fails_the_job(agent_copy):
     jid = requeue_with(agent_copy, labels="none")
     assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "failed"}]
     with Store.open(agent_copy, create=False) as st:
-        assert "cannot train a set" in st.job(jid).error
+        assert "cannot train a set" in st.jobs.get(jid).error
 
 
 def test_init_from_the_fallback_or_a_named_set(agent_copy):
@@ -271,12 +272,12 @@ def test_init_from_the_fallback_or_a_named_set(agent_copy):
     assert work(agent_copy, once=True, device="cpu")[0]["id"] == jid
     assert json.loads((agent_copy / "jobs" / str(jid) / "train.json").read_text())["init_from"] == "agnostic"
     with Store.open(agent_copy, create=False) as st:
-        old = st.job(jid)
+        old = st.jobs.get(jid)
         cfg = JobConfig(**{**old.params["job"], "init_from": "mars"})
-        jid2 = st.enqueue(JOB_KIND, old.candidate_id, {**old.params, "job": asdict(cfg)})
+        jid2 = st.jobs.enqueue(JOB_KIND, old.candidate_id, {**old.params, "job": asdict(cfg)})
     assert work(agent_copy, once=True, device="cpu") == [{"id": jid2, "status": "failed"}]
     with Store.open(agent_copy, create=False) as st:
-        assert "init_from 'mars' is not a set" in st.job(jid2).error
+        assert "init_from 'mars' is not a set" in st.jobs.get(jid2).error
 
 
 @pytest.mark.parametrize("gap", [2, 50])
@@ -304,7 +305,7 @@ def test_early_stopping_has_its_own_block_apart_from_the_gate_frames(agent_copy,
     k, v = round(n * 0.25), round(n * 0.2)
     assert seen["held"] == order[n - k:] and t["held_frames"] == k
     with Store.open(agent_copy, create=False) as st:
-        log = "\n".join(line for _, line in st.job_logs(jid))
+        log = "\n".join(line for _, line in st.jobs.logs(jid))
     if gap == 2:
         assert n >= 20 and seen["val"] == order[n - k - gap - v:n - k - gap]
         assert seen["train"] == order[:n - k - 2 * gap - v] and t["train_frames"] == n - k - 2 * gap - v
@@ -335,9 +336,9 @@ def test_a_failure_after_the_registry_write_ends_the_job_done(agent_copy, monkey
     monkeypatch.setattr(adapt.job.run.AdaptationJob, "log", log)
     assert work(agent_copy, once=True, device="cpu") == [{"id": 1, "status": "done"}]
     with Store.open(agent_copy, create=False) as st:
-        job = st.job(1)
+        job = st.jobs.get(1)
         assert job.metrics["bank_entry"] == "new-1@1" and "injected after register" in job.metrics["error_after_register"]
-        assert [e.ref for e in st.active_sets()] == ["new-1@1"]
+        assert [e.ref for e in st.bank.active()] == ["new-1@1"]
 
 
 def test_a_classifier_registered_meanwhile_makes_the_job_regrow(agent_copy):
@@ -360,7 +361,7 @@ def test_a_classifier_registered_meanwhile_makes_the_job_regrow(agent_copy):
             return
         landed.append(step)  # once
         with Store.open(agent_copy, create=False) as st:
-            dest = st.bank_dir / "other"
+            dest = st.bank.dir / "other"
             dest.mkdir(parents=True)
             mine = json.loads((folder / "classifier.json").read_text())
             for name in ("set.safetensors", "set.json", "monitor.json"):
@@ -373,7 +374,7 @@ def test_a_classifier_registered_meanwhile_makes_the_job_regrow(agent_copy):
             clf.scenes = mine["parent_scenes"] + ["new-99"]
             save_classifier(clf, dest / "classifier.safetensors")
             rel = lambda p: str(p.relative_to(st.root))  # noqa: E731
-            st.register_set("new-99", dest / "set.safetensors", kind="fusion", metrics={
+            st.bank.register("new-99", dest / "set.safetensors", kind="fusion", metrics={
                 "trained_as": "new-99", "classifier_file": rel(dest / "classifier.safetensors"),
                 "classifier_sha256": file_sha256(dest / "classifier.safetensors"),
                 "monitor_file": rel(dest / "monitor.json"), "monitor_sha256": file_sha256(dest / "monitor.json")})
@@ -381,11 +382,11 @@ def test_a_classifier_registered_meanwhile_makes_the_job_regrow(agent_copy):
     assert work(agent_copy, once=True, max_jobs=1, device="cpu", before_step=other_job_lands) == [
         {"id": 1, "status": "pending"}]
     with Store.open(agent_copy, create=False) as st:
-        assert [e.name for e in st.active_sets()] == ["new-99"]  # ours did not land
-        assert "classifier changed" in st.job(1).error
+        assert [e.name for e in st.bank.active()] == ["new-99"]  # ours did not land
+        assert "classifier changed" in st.jobs.get(1).error
         assert not (folder / "classifier.json").exists() and (folder / "train.json").exists()
     assert work(agent_copy, once=True, device="cpu") == [{"id": 1, "status": "done"}]
     with Store.open(agent_copy, create=False) as st:
-        entry = st.bank_entry("new-1")
+        entry = st.bank.entry("new-1")
         assert entry.metrics["classifier_scenes"][-2:] == ["new-99", "new-1"]
-        assert sorted(e.name for e in st.active_sets()) == ["new-1", "new-99"]
+        assert sorted(e.name for e in st.bank.active()) == ["new-1", "new-99"]

@@ -85,15 +85,15 @@ def test_ground_truth_and_annotations():
 
 def test_export_label_import_then_a_job_trains_on_the_imported_boxes(agent_copy, tmp_path):
     with Store.open(agent_copy, create=False) as st:
-        (cand,) = st.candidates()
-        out = st.export_candidate(cand.id, tmp_path / "export")
+        (cand,) = st.candidates.list()
+        out = st.candidates.export(cand.id, tmp_path / "export")
         coco = json.loads((out / "annotations.json").read_text())
         assert len(coco["images"]) == cand.count
         # the "labeller": one person box per frame, nothing like the stream's ground truth
         coco["annotations"] = [{"id": k + 1, "image_id": img["id"], "category_id": 1, "bbox": [5, 6, 20, 30],
                                 "area": 600, "iscrowd": 0} for k, img in enumerate(coco["images"])]
         (out / "annotations.json").write_text(json.dumps(coco))
-        assert st.import_labels(cand.id, out / "annotations.json") == cand.count
+        assert st.candidates.import_labels(cand.id, out / "annotations.json") == cand.count
     jid = requeue_with(agent_copy, labels="import")
     assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "done"}]
     labels = json.loads((agent_copy / "jobs" / str(jid) / "labels.json").read_text())
@@ -101,9 +101,9 @@ def test_export_label_import_then_a_job_trains_on_the_imported_boxes(agent_copy,
     for r in labels["rows"]:
         assert r["boxes"] == [[5.0, 6.0, 25.0, 36.0]] and r["labels"] == [0]
     with Store.open(agent_copy, create=False) as st:
-        job = st.job(jid)
+        job = st.jobs.get(jid)
         assert job.metrics["labels"] == "import" and job.metrics["boxes"] == cand.count
-        assert [e.name for e in st.active_sets()] == [f"new-{jid}"]
+        assert [e.name for e in st.bank.active()] == [f"new-{jid}"]
 
 
 def test_pseudo_labels_from_an_untrained_detector_fail_the_job(agent_copy):
@@ -111,5 +111,5 @@ def test_pseudo_labels_from_an_untrained_detector_fail_the_job(agent_copy):
     jid = requeue_with(agent_copy, labels="pseudo", pseudo_threshold=0.99)
     assert work(agent_copy, once=True, device="cpu") == [{"id": jid, "status": "failed"}]
     with Store.open(agent_copy, create=False) as st:
-        assert "no pseudo boxes" in st.job(jid).error and st.bank() == []
+        assert "no pseudo boxes" in st.jobs.get(jid).error and st.bank.list() == []
     assert not (agent_copy / "jobs" / str(jid) / "labels.json").exists()

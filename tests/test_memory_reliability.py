@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from memory import Store, StoreConfig, StoreError
+from memory.registry import BankRegistry
 
 PY = sys.executable
 REPO = Path(__file__).resolve().parents[1]
@@ -33,7 +34,7 @@ while True:
     fid = s.log_frame("d", i, i / 10, "day", {"day": 1.0}, 0.0, False, "day", rgb=rgb, x=x,
                       features={"pooled": rng.normal(size=64)})
     print(fid, flush=True)  # printed only after log_frame returned
-    s.reservoir_offer("day", fid, rng.normal(size=8))
+    s.reservoir.offer("day", fid, rng.normal(size=8))
     i += 1
 """
 
@@ -79,9 +80,9 @@ def test_kill9_mid_write_loses_no_returned_frame(tmp_path, fsync):
         assert s.integrity_check() == "ok"
         assert s.db.execute("PRAGMA foreign_key_check").fetchall() == []
         assert s.verify_blobs() == []  # no row names a missing or partial blob
-        seen = s.reservoir_counts()["day"]["seen"]
+        seen = s.reservoir.counts()["day"]["seen"]
         assert len(returned) - 3 <= seen <= len(present)
-        assert all(it.frame_id in present for it in s.reservoir_items())
+        assert all(it.frame_id in present for it in s.reservoir.items())
         last = s.frames()[-1]
         assert s.get_image(last.rgb).shape == (48, 64, 3)  # readable after the crash
         s.log_frame("d", 999, 99.9, "day", None, 0.0, False, "day")  # and writable
@@ -91,9 +92,9 @@ WORKER = """
 import sys, time
 from memory import Store
 s = Store.open(sys.argv[1], create=False)
-job = s.claim("worker-A")
-path = s.save_set_file(b"set bytes from worker A", "new")
-e = s.register_set("new-1", path, job_id=job.id, owner="worker-A", parent="agnostic@1",
+job = s.jobs.claim("worker-A")
+path = s.bank.save_file(b"set bytes from worker A", "new")
+e = s.bank.register("new-1", path, job_id=job.id, owner="worker-A", parent="agnostic@1",
                    metrics={"map50": 0.4})
 print(job.id, e.id, job.lease_until, flush=True)
 time.sleep(60)  # dies here holding the lease, before finish()
@@ -103,7 +104,7 @@ time.sleep(60)  # dies here holding the lease, before finish()
 def test_kill9_worker_lease_expires_job_runs_once(tmp_path):
     root = tmp_path / "agent"
     with Store.open(root, config=StoreConfig(lease_s=1.0)) as s:
-        job_id = s.enqueue("adapt", None, {"steps": 10})
+        job_id = s.jobs.enqueue("adapt", None, {"steps": 10})
     p = child(WORKER, root)
     line = p.stdout.readline()
     assert line, p.stderr.read()
@@ -112,27 +113,27 @@ def test_kill9_worker_lease_expires_job_runs_once(tmp_path):
     kill9(p)
     with Store.open(root) as s:
         if time.time() < float(lease_until) - 0.1:
-            assert s.claim("worker-B") is None  # lease still held by the dead worker
+            assert s.jobs.claim("worker-B") is None  # lease still held by the dead worker
         deadline = time.time() + 15
         job = None
         while job is None and time.time() < deadline:
-            job = s.claim("worker-B")
+            job = s.jobs.claim("worker-B")
             time.sleep(0.05)
         assert job is not None and job.id == job_id and job.attempts == 2
         assert time.time() >= float(lease_until)
         # the re-run registers again: it gets the entry back, no duplicate
-        path = s.save_set_file(b"set bytes from worker B", "new")
-        e = s.register_set("new-1", path, job_id=job.id, owner="worker-B")
+        path = s.bank.save_file(b"set bytes from worker B", "new")
+        e = s.bank.register("new-1", path, job_id=job.id, owner="worker-B")
         assert e.id == int(entry_id)
-        s.finish(job.id, "done", {"map50": 0.41}, owner="worker-B")
-        assert len(s.bank()) == 1 and [x.ref for x in s.active_sets()] == ["new-1@1"]
-        assert Store.verify(s.active_sets()[0])
-        assert s.job(job_id).status == "done" and s.claim("worker-C") is None
+        s.jobs.finish(job.id, "done", {"map50": 0.41}, owner="worker-B")
+        assert len(s.bank.list()) == 1 and [x.ref for x in s.bank.active()] == ["new-1@1"]
+        assert BankRegistry.verify(s.bank.active()[0])
+        assert s.jobs.get(job_id).status == "done" and s.jobs.claim("worker-C") is None
         with pytest.raises(StoreError, match="not running"):
-            s.finish(job_id, "done", owner="worker-A")  # the dead owner cannot finish twice
+            s.jobs.finish(job_id, "done", owner="worker-A")  # the dead owner cannot finish twice
         with pytest.raises(StoreError):
-            s.heartbeat(job_id, "worker-A")
-        lines = [line for _, line in s.job_logs(job_id)]
+            s.jobs.heartbeat(job_id, "worker-A")
+        lines = [line for _, line in s.jobs.logs(job_id)]
         assert any("lease of worker-A expired" in ln for ln in lines)
 
 
@@ -146,7 +147,7 @@ while time.time() - t0 < float(sys.argv[2]):
     fid = s.log_frame("d", len(ids), len(ids) / 10, "day", None, 0.0, len(ids) % 5 == 0, "day",
                       rgb=rng.integers(0, 255, (32, 32, 3), dtype=np.uint8),
                       x=rng.integers(0, 255, (32, 32), dtype=np.uint8))
-    s.reservoir_offer("day", fid, rng.normal(size=4))
+    s.reservoir.offer("day", fid, rng.normal(size=4))
     ids.append(fid)
 print(" ".join(map(str, ids)))
 """
@@ -157,11 +158,11 @@ from memory import Store
 s = Store.open(sys.argv[1], create=False)
 n, t0 = 0, time.time()
 while time.time() - t0 < float(sys.argv[2]):
-    s.enqueue("adapt", None, {"n": n})
-    j = s.claim("w")
-    s.heartbeat(j.id, "w")
-    s.log(j.id, "step")
-    s.finish(j.id, "done", {"n": n}, owner="w")
+    s.jobs.enqueue("adapt", None, {"n": n})
+    j = s.jobs.claim("w")
+    s.jobs.heartbeat(j.id, "w")
+    s.jobs.log(j.id, "step")
+    s.jobs.finish(j.id, "done", {"n": n}, owner="w")
     n += 1
 print(n)
 """
@@ -179,7 +180,7 @@ while time.time() - t0 < float(sys.argv[2]):
     stats = json.loads(buf.getvalue().splitlines()[0])
     with Store.open(sys.argv[1], readonly=True) as r:
         frames = r.frames(since_id=max(0, stats["frames"] - 20))
-        r.bank_version()
+        r.bank.version()
     counts.append(stats["frames"])
 assert counts == sorted(counts), counts
 print(len(counts), counts[-1])
@@ -203,7 +204,7 @@ def test_concurrent_writers_and_cli_readers(tmp_path):
     with Store.open(root, readonly=True) as s:
         assert [f.id for f in s.frames()] == ids  # no lost (or extra) row
         assert s.stats()["jobs"]["done"] == n_jobs
-        assert s.reservoir_counts()["day"]["seen"] == len(ids)
+        assert s.reservoir.counts()["day"]["seen"] == len(ids)
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -236,13 +237,13 @@ def small_store(tmp_path):
     root = tmp_path / "agent"
     rng = np.random.default_rng(0)
     with Store.open(root) as s:
-        cid = s.candidate_open(0.0)
+        cid = s.candidates.open(0.0)
         for i in range(2):
             fid = s.log_frame("d", i, float(i), "fog", None, 0.9, True, "agnostic",
                               rgb=rng.integers(0, 255, (16, 16, 3), dtype=np.uint8),
                               x=rng.integers(0, 255, (16, 16), dtype=np.uint8))
-            s.candidate_add(cid, fid, float(i))
-        s.register_set("new-1", s.save_set_file(b"weights", "new-1"))
+            s.candidates.add(cid, fid, float(i))
+        s.bank.register("new-1", s.bank.save_file(b"weights", "new-1"))
         frame = s.frame(1)
         paths = s.blob_path(frame.rgb), s.blob_path(frame.x)
     return root, cid, paths
@@ -312,7 +313,7 @@ def test_not_sqlite_or_not_a_store(tmp_path):
 def test_mismatched_labels_change_nothing(small_store, tmp_path):
     root, cid, _ = small_store
     with Store.open(root, readonly=True) as s:
-        out = s.export_candidate(cid, tmp_path / "exp")
+        out = s.candidates.export(cid, tmp_path / "exp")
     coco = json.loads((out / "annotations.json").read_text())
     coco["annotations"] = [{"id": 1, "image_id": coco["images"][0]["id"], "category_id": 1,
                             "bbox": [1, 1, 4, 4]}]
@@ -333,13 +334,13 @@ def test_mismatched_labels_change_nothing(small_store, tmp_path):
 def test_processes_creating_one_store_at_once(tmp_path):
     root = tmp_path / "agent"
     script = ("import sys\nfrom memory import Store\ns = Store.open(sys.argv[1])\n"
-              "print(s.enqueue('adapt'))\n")
+              "print(s.jobs.enqueue('adapt'))\n")
     procs = [child(script, root) for _ in range(3)]
     results = [p.communicate(timeout=60) for p in procs]
     assert all(p.returncode == 0 for p in procs), [r[1] for r in results]
     assert sorted(int(r[0]) for r in results) == [1, 2, 3]
     with Store.open(root, readonly=True) as s:
-        assert s.integrity_check() == "ok" and len(s.jobs()) == 3
+        assert s.integrity_check() == "ok" and len(s.jobs.list()) == 3
 
 
 CLAIMER = """
@@ -351,11 +352,11 @@ while not os.path.exists(sys.argv[3]):  # start together, so the claims really r
     time.sleep(0.005)
 got = []
 while True:
-    j = s.claim(sys.argv[2])
+    j = s.jobs.claim(sys.argv[2])
     if j is None:
         break
     time.sleep(0.003)  # a little work while holding the job
-    s.finish(j.id, "done", owner=sys.argv[2])
+    s.jobs.finish(j.id, "done", owner=sys.argv[2])
     got.append(j.id)
 print(" ".join(map(str, got)))
 """
@@ -366,7 +367,7 @@ def test_two_workers_never_claim_the_same_job(tmp_path):
     n = 150
     with Store.open(root) as s:
         for k in range(n):
-            s.enqueue("adapt", None, {"k": k})
+            s.jobs.enqueue("adapt", None, {"k": k})
     go = tmp_path / "go"
     procs = [child(CLAIMER, root, f"w{k}", go) for k in range(3)]
     for p in procs:
@@ -379,4 +380,4 @@ def test_two_workers_never_claim_the_same_job(tmp_path):
     assert sorted(flat) == list(range(1, n + 1))  # each job exactly once
     assert sum(1 for c in claimed if c) >= 2  # the workers did compete
     with Store.open(root, readonly=True) as s:
-        assert all(j.attempts == 1 and j.status == "done" for j in s.jobs())
+        assert all(j.attempts == 1 and j.status == "done" for j in s.jobs.list())

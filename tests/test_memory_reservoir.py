@@ -64,15 +64,15 @@ def test_store_keeps_what_the_policy_decides_across_reopen(tmp_path):
         for k in range(start, stop + 1):
             fid = s.log_frame("d", k, float(k), "day", None, 0.0, False, "day")
             pos_of_frame[fid] = k
-            will = s.reservoir_will_keep("day")
-            assert s.reservoir_offer("day", fid, np.array([k, -k], np.float32)) == will
+            will = s.reservoir.will_keep("day")
+            assert s.reservoir.offer("day", fid, np.array([k, -k], np.float32)) == will
 
     with Store.open(root, config=cfg) as s:
         stream(s, 1, 40)
     with Store.open(root) as s:  # a restart in mid-stream does not change the draws
         stream(s, 41, 90)
-        items = s.reservoir_items("day")
-        assert s.reservoir_counts() == {"day": {"items": 5, "capacity": 5, "seen": 90}}
+        items = s.reservoir.items("day")
+        assert s.reservoir.counts() == {"day": {"items": 5, "capacity": 5, "seen": 90}}
     kept = [pos_of_frame[it.frame_id] for it in items]
     assert kept == simulate(ReservoirPolicy(7), 90, 5)
     assert [it.offered_n for it in items] == kept

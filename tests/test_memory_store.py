@@ -96,97 +96,97 @@ def test_candidate_eviction_keeps_time_spread():
 
 
 def test_candidate_buffer_capacity_and_span(store):
-    cid = store.candidate_open(0.0, info={"scene": "fog?"})
+    cid = store.candidates.open(0.0, info={"scene": "fog?"})
     ids = [log(store, i, flagged=True, images=False) for i in range(40)]
     for i, fid in enumerate(ids):
-        store.candidate_add(cid, fid, float(i), np.full(4, i, np.float32))
-    assert not store.candidate_add(cid, ids[-1], 39.0)  # already there
-    c = store.candidate(cid)
+        store.candidates.add(cid, fid, float(i), np.full(4, i, np.float32))
+    assert not store.candidates.add(cid, ids[-1], 39.0)  # already there
+    c = store.candidates.get(cid)
     assert (c.count, c.seen, c.capacity, c.t_first, c.t_last) == (5, 40, 5, 0.0, 39.0)
-    kept = [it.time for it in store.candidate_frames(cid)]
+    kept = [it.time for it in store.candidates.frames(cid)]
     assert kept[0] == 0.0 and kept[-1] == 39.0  # span kept
     assert max(np.diff(kept)) <= 2 * 39 / 4  # thinned evenly, not the last five frames
-    assert store.candidate_frames(cid)[1].features[0] == kept[1]
-    store.candidate_close(cid)
+    assert store.candidates.frames(cid)[1].features[0] == kept[1]
+    store.candidates.close(cid)
     with pytest.raises(StoreError, match="not open"):
-        store.candidate_add(cid, ids[0], 0.0)
-    assert store.candidates("closed")[0].info == {"scene": "fog?"}
+        store.candidates.add(cid, ids[0], 0.0)
+    assert store.candidates.list("closed")[0].info == {"scene": "fog?"}
 
 
 def test_only_an_adapted_candidate_reopens_and_it_remembers_what_it_had_seen(store):
-    cid = store.candidate_open(0.0, info={"job": 1})
+    cid = store.candidates.open(0.0, info={"job": 1})
     fids = [log(store, i, flagged=True, images=False) for i in range(3)]
-    store.candidate_add(cid, fids[0], 0.0)
-    store.candidate_add(cid, fids[1], 1.0)
+    store.candidates.add(cid, fids[0], 0.0)
+    store.candidates.add(cid, fids[1], 1.0)
     with pytest.raises(StoreError, match="only an adapted one reopens"):
-        store.candidate_reopen(cid)  # still open
-    store.candidate_close(cid, "adapted", {"job": 1, "set": "new-1"})
-    c = store.candidate_reopen(cid, {"refine": "new-1"})
+        store.candidates.reopen(cid)  # still open
+    store.candidates.close(cid, "adapted", {"job": 1, "set": "new-1"})
+    c = store.candidates.reopen(cid, {"refine": "new-1"})
     assert c.status == "open" and c.closed is None
     assert c.info == {"job": 1, "set": "new-1", "refine": "new-1", "seen_at_reopen": 2}
-    assert store.candidate_add(cid, fids[2], 2.0) and store.candidate(cid).seen == 3
-    store.candidate_close(cid, "discarded")
+    assert store.candidates.add(cid, fids[2], 2.0) and store.candidates.get(cid).seen == 3
+    store.candidates.close(cid, "discarded")
     with pytest.raises(StoreError, match="is discarded"):
-        store.candidate_reopen(cid)
+        store.candidates.reopen(cid)
 
 
 def test_job_state_machine(store):
-    a = store.enqueue("adapt", None, {"lr": 0.01})
-    b = store.enqueue("adapt", None, {})
-    ja = store.claim("w1")
-    jb = store.claim("w2")
-    assert (ja.id, jb.id, store.claim("w3")) == (a, b, None)
+    a = store.jobs.enqueue("adapt", None, {"lr": 0.01})
+    b = store.jobs.enqueue("adapt", None, {})
+    ja = store.jobs.claim("w1")
+    jb = store.jobs.claim("w2")
+    assert (ja.id, jb.id, store.jobs.claim("w3")) == (a, b, None)
     with pytest.raises(StoreError, match="held by w1"):
-        store.finish(a, "done", owner="w2")
-    store.heartbeat(a, "w1")
-    store.finish(a, "rejected", {"map50": 0.1}, owner="w1")
+        store.jobs.finish(a, "done", owner="w2")
+    store.jobs.heartbeat(a, "w1")
+    store.jobs.finish(a, "rejected", {"map50": 0.1}, owner="w1")
     with pytest.raises(StoreError, match="not running"):
-        store.finish(a, "done", owner="w1")
-    assert store.fail(b, "boom", owner="w2", requeue=True) == "pending"
-    assert store.claim("w2").attempts == 2
-    store.fail(b, "boom again", owner="w2")
-    assert store.job(b).status == "failed" and store.job(b).error == "boom again"
-    store.retry(b)
-    assert (store.job(b).status, store.job(b).attempts) == ("pending", 0)
+        store.jobs.finish(a, "done", owner="w1")
+    assert store.jobs.fail(b, "boom", owner="w2", requeue=True) == "pending"
+    assert store.jobs.claim("w2").attempts == 2
+    store.jobs.fail(b, "boom again", owner="w2")
+    assert store.jobs.get(b).status == "failed" and store.jobs.get(b).error == "boom again"
+    store.jobs.retry(b)
+    assert (store.jobs.get(b).status, store.jobs.get(b).attempts) == ("pending", 0)
     with pytest.raises(StoreError, match="only failed or rejected"):
-        store.retry(b)
-    store.log(a, "gate: map50 0.1 < 0.3")
-    assert "gate: map50 0.1 < 0.3" in [line for _, line in store.job_logs(a)]
-    assert store.job(a).metrics == {"map50": 0.1}
+        store.jobs.retry(b)
+    store.jobs.log(a, "gate: map50 0.1 < 0.3")
+    assert "gate: map50 0.1 < 0.3" in [line for _, line in store.jobs.logs(a)]
+    assert store.jobs.get(a).metrics == {"map50": 0.1}
     # an expired lease is requeued, and failed after max_attempts claims
-    c = store.enqueue("adapt", None, {}, max_attempts=1)
-    store.claim("w9", lease_s=0.01)  # takes b (oldest pending)
-    store.claim("w9", lease_s=0.01)  # takes c
-    assert dict(store.requeue_expired(now=store.job(c).lease_until + 1)) == {b: "pending",
+    c = store.jobs.enqueue("adapt", None, {}, max_attempts=1)
+    store.jobs.claim("w9", lease_s=0.01)  # takes b (oldest pending)
+    store.jobs.claim("w9", lease_s=0.01)  # takes c
+    assert dict(store.jobs.requeue_expired(now=store.jobs.get(c).lease_until + 1)) == {b: "pending",
                                                                              c: "failed"}
 
 
 def test_bank_registry(store, tmp_path):
-    f1 = store.save_set_file(b"weights-1", "fog")
-    e1 = store.register_set("fog", f1, metrics={"map50": 0.5}, parent="agnostic@1")
-    v0 = store.bank_version()
-    f2 = store.save_set_file(b"weights-2", "fog")
-    e2 = store.register_set("fog", f2)
-    assert (e1.version, e2.version, store.bank_version()) == (1, 2, v0 + 1)
-    assert [e.ref for e in store.active_sets()] == ["fog@2"]  # one active version per name
-    assert store.bank_entry("fog", 1).status == "retired"
-    assert store.bank_entry("fog").path == f2 and store.verify(e2) == f2
-    assert not str(store.bank()[0].path).startswith("bank")  # absolute when read back
+    f1 = store.bank.save_file(b"weights-1", "fog")
+    e1 = store.bank.register("fog", f1, metrics={"map50": 0.5}, parent="agnostic@1")
+    v0 = store.bank.version()
+    f2 = store.bank.save_file(b"weights-2", "fog")
+    e2 = store.bank.register("fog", f2)
+    assert (e1.version, e2.version, store.bank.version()) == (1, 2, v0 + 1)
+    assert [e.ref for e in store.bank.active()] == ["fog@2"]  # one active version per name
+    assert store.bank.entry("fog", 1).status == "retired"
+    assert store.bank.entry("fog").path == f2 and store.bank.verify(e2) == f2
+    assert not str(store.bank.list()[0].path).startswith("bank")  # absolute when read back
     with pytest.raises(StoreError, match="does not match expected"):
-        store.register_set("fog", f1, sha256="0" * 64)
+        store.bank.register("fog", f1, sha256="0" * 64)
     with pytest.raises(StoreError, match="already registered"):
-        store.register_set("fog", f1, version=2)
+        store.bank.register("fog", f1, version=2)
     with pytest.raises(StoreError, match="missing"):
-        store.register_set("x", tmp_path / "nope.safetensors")
-    assert len(store.bank()) == 2  # refusals added nothing
+        store.bank.register("x", tmp_path / "nope.safetensors")
+    assert len(store.bank.list()) == 2  # refusals added nothing
     f2.write_bytes(b"weights-X")
     with pytest.raises(StoreError, match="changed since registration"):
-        store.verify(store.bank_entry("fog"))
-    store.register_set("new-1", f1, parent="fog@2")
-    assert store.rename("fog", "fog2") == 2
-    assert store.bank_entry("new-1").parent == "fog2@2"
-    store.set_status("fog2", None, "retired")
-    assert [e.name for e in store.active_sets()] == ["new-1"]
+        store.bank.verify(store.bank.entry("fog"))
+    store.bank.register("new-1", f1, parent="fog@2")
+    assert store.bank.rename("fog", "fog2") == 2
+    assert store.bank.entry("new-1").parent == "fog2@2"
+    store.bank.set_status("fog2", None, "retired")
+    assert [e.name for e in store.bank.active()] == ["new-1"]
 
 
 def test_rename_touches_only_the_exact_parent_name(store, tmp_path):
@@ -194,20 +194,20 @@ def test_rename_touches_only_the_exact_parent_name(store, tmp_path):
     f.write_bytes(b"weights")
     for name, parent in (("a_b", None), ("axb", None), ("Fog", None), ("fog", None), ("c1", "axb@1"),
                          ("c2", "fog@1"), ("c3", "a_b@1")):
-        store.register_set(name, f, parent=parent)
-    store.rename("a_b", "ab")  # '_' is a LIKE wildcard: 'axb@1' matched it
-    store.rename("Fog", "Haze")  # LIKE ignores case: 'fog@1' matched it
-    assert {n: store.bank_entry(n).parent for n in ("c1", "c2", "c3")} == {"c1": "axb@1", "c2": "fog@1", "c3": "ab@1"}
+        store.bank.register(name, f, parent=parent)
+    store.bank.rename("a_b", "ab")  # '_' is a LIKE wildcard: 'axb@1' matched it
+    store.bank.rename("Fog", "Haze")  # LIKE ignores case: 'fog@1' matched it
+    assert {n: store.bank.entry(n).parent for n in ("c1", "c2", "c3")} == {"c1": "axb@1", "c2": "fog@1", "c3": "ab@1"}
 
 
 def test_annotation_round_trip(store, tmp_path):
     store.meta_set("class_names", ["person", "car"])
-    cid = store.candidate_open(0.0)
+    cid = store.candidates.open(0.0)
     ids = [log(store, i, flagged=True, labels={"boxes": [[1, 1, 5, 6]], "labels": [1]})
            for i in range(3)]
     for i, fid in enumerate(ids):
-        store.candidate_add(cid, fid, float(i))
-    out = store.export_candidate(cid, tmp_path / "exp")
+        store.candidates.add(cid, fid, float(i))
+    out = store.candidates.export(cid, tmp_path / "exp")
     coco = json.loads((out / "annotations.json").read_text())
     assert [im["id"] for im in coco["images"]] == ids
     assert coco["categories"] == [{"id": 1, "name": "person"}, {"id": 2, "name": "car"}]
@@ -215,7 +215,7 @@ def test_annotation_round_trip(store, tmp_path):
     name = coco["images"][0]["file_name"]
     assert (out / "rgb" / name).read_bytes() == store.get_blob(store.frame(ids[0]).rgb)
     with pytest.raises(StoreError, match="not an empty directory"):
-        store.export_candidate(cid, out)
+        store.candidates.export(cid, out)
     # a labeller moves a box and adds one
     coco["annotations"][0]["bbox"] = [2, 2, 4, 4]
     coco["annotations"].append({"id": 9, "image_id": ids[2], "category_id": 1,
@@ -227,16 +227,16 @@ def test_annotation_round_trip(store, tmp_path):
     bad_path = tmp_path / "bad.json"
     bad_path.write_text(json.dumps(bad))
     with pytest.raises(StoreError, match="not a frame of candidate"):
-        store.import_labels(cid, bad_path)
+        store.candidates.import_labels(cid, bad_path)
     outside = json.loads(json.dumps(coco))
     w = outside["images"][0]["width"]
     outside["annotations"][0]["bbox"] = [w - 2, 1, 5, 5]  # a box past the frame's right edge
     outside_path = tmp_path / "outside.json"
     outside_path.write_text(json.dumps(outside))
     with pytest.raises(StoreError, match="outside its"):
-        store.import_labels(cid, outside_path)
+        store.candidates.import_labels(cid, outside_path)
     assert store.stats()["annotated"] == 0  # a mismatched file changed nothing
-    assert store.import_labels(cid, good) == 3
+    assert store.candidates.import_labels(cid, good) == 3
     f0, f2 = store.frame(ids[0]), store.frame(ids[2])
     assert f0.annotations == {"boxes": [[2.0, 2.0, 6.0, 6.0]], "labels": [1]}
     assert f2.boxes_labels("annotations")[1].tolist() == [1, 0]
@@ -265,7 +265,7 @@ def test_config_saved_and_readonly(tmp_path):
         assert (s.config.reservoir_capacity, s.config.seed) == (7, 3)  # saved config wins
     with Store.open(root, readonly=True) as r:
         with pytest.raises(StoreError, match="read-only"):
-            r.enqueue("adapt")
+            r.jobs.enqueue("adapt")
     with pytest.raises(StoreError, match="not a store"):
         Store.open(tmp_path / "nothing", create=False)
     assert not (tmp_path / "nothing").exists()
@@ -278,11 +278,11 @@ def test_config_saved_and_readonly(tmp_path):
 def test_cli_tables_and_json(store):
     runner = CliRunner()
     fid = log(store, 1)
-    store.reservoir_offer("day", fid, np.ones(4))
-    j = store.enqueue("adapt", None, {})
-    store.claim("w")
-    store.fail(j, "oom", owner="w")
-    store.register_set("fog", store.save_set_file(b"w", "fog"), metrics={"map50": 0.4})
+    store.reservoir.offer("day", fid, np.ones(4))
+    j = store.jobs.enqueue("adapt", None, {})
+    store.jobs.claim("w")
+    store.jobs.fail(j, "oom", owner="w")
+    store.bank.register("fog", store.bank.save_file(b"w", "fog"), metrics={"map50": 0.4})
     root = str(store.root)
     r = runner.invoke(app, ["memory", "stats", root, "--json"])
     st = json.loads(r.stdout)
@@ -299,14 +299,14 @@ def test_cli_tables_and_json(store):
     assert json.loads(r.stdout)["error"] == "oom"
     assert "oom" in runner.invoke(app, ["jobs", "list", root]).stdout
     assert runner.invoke(app, ["jobs", "retry", root, str(j)]).exit_code == 0
-    assert store.job(j).status == "pending"
+    assert store.jobs.get(j).status == "pending"
     assert runner.invoke(app, ["bank", "rename", root, "fog", "fog-a"]).exit_code == 0
     assert runner.invoke(app, ["bank", "retire", root, "fog-a"]).exit_code == 0
-    assert store.active_sets() == []
+    assert store.bank.active() == []
 
 
 def test_background_logger_commits_in_order_and_reports_errors(store):
-    cid = store.candidate_open(0.0)
+    cid = store.candidates.open(0.0)
     with store.background_logger(max_pending=4) as lg:
         futs = []
         for i in range(6):
@@ -320,7 +320,7 @@ def test_background_logger_commits_in_order_and_reports_errors(store):
         ids = [f.result() for f in futs]
     assert [store.frame(i).frame_index for i in ids] == list(range(6))
     assert np.array_equal(store.get_image(store.frame(ids[5]).rgb), pair(seed=5)[0])
-    assert store.reservoir_counts()["day"]["seen"] == 3 and store.candidate(cid).count == 3
+    assert store.reservoir.counts()["day"]["seen"] == 3 and store.candidates.get(cid).count == 3
     lg = store.background_logger()
     bad = lg.submit("d0", 9, 9.0, "day", None, 0.0, False, "day", rgb=pair(8, 8)[0],
                     x=pair(9, 8)[1])
@@ -336,14 +336,14 @@ def test_background_logger_commits_in_order_and_reports_errors(store):
 def test_bank_version_seen_by_another_connection(store):
     other = Store.open(store.root, readonly=True)
     try:
-        v = other.bank_version()
-        store.register_set("fog", store.save_set_file(b"w", "fog"))
-        assert other.bank_version() == v + 1  # the agent's poll sees the worker's commit
-        assert [e.name for e in other.active_sets()] == ["fog"]
+        v = other.bank.version()
+        store.bank.register("fog", store.bank.save_file(b"w", "fog"))
+        assert other.bank.version() == v + 1  # the agent's poll sees the worker's commit
+        assert [e.name for e in other.bank.active()] == ["fog"]
     finally:
         other.close()
     with pytest.raises(StoreError, match="expected one of"):
-        store.jobs("bogus")
+        store.jobs.list("bogus")
 
 
 def test_bench_command_reports_its_figures():
@@ -363,10 +363,10 @@ def test_prune_keeps_what_replay_and_candidates_need_and_frees_the_rest(store):
     ids = [log(store, i) for i in range(30)]
     dup = store.log_frame("d0", 99, 9.9, "day", None, 0.0, False, "day", rgb=pair(seed=3)[0])  # shares frame 3's rgb
     for fid in ids[:10]:
-        store.reservoir_offer("day", fid, np.zeros(4, np.float32))
-    kept_res = {it.frame_id for it in store.reservoir_items()}
-    cid = store.candidate_open(0.0)
-    store.candidate_add(cid, ids[12], 1.2, np.zeros(4, np.float32))
+        store.reservoir.offer("day", fid, np.zeros(4, np.float32))
+    kept_res = {it.frame_id for it in store.reservoir.items()}
+    cid = store.candidates.open(0.0)
+    store.candidates.add(cid, ids[12], 1.2, np.zeros(4, np.float32))
     orphan_old = store.blobs.root / "ab" / ("ab" * 32 + ".png")
     orphan_old.parent.mkdir(parents=True, exist_ok=True)
     orphan_old.write_bytes(b"left by a crash")

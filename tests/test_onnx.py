@@ -157,8 +157,8 @@ def test_a_job_exports_its_entrys_graphs_and_the_agent_runs_them(agent_world, dr
                runtime="onnx", log=lines.append) as ag:
         jobs = [j for s in drive_frames[25:75] for j in ag.step(s).jobs]
         (jid,) = jobs
-        assert ag.store.job(jid).status == "done", ag.store.job(jid).error
-        (entry,) = ag.store.active_sets(SET_KIND)
+        assert ag.store.jobs.get(jid).status == "done", ag.store.jobs.get(jid).error
+        (entry,) = ag.store.bank.active(SET_KIND)
         graphs = entry.metrics["onnx"]
         assert {"set", "classifier"} <= set(graphs)
         assert all(file_sha256(ag.store.root / g["file"]) == g["sha256"] for g in graphs.values())

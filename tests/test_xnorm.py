@@ -24,9 +24,9 @@ SIZE = 64
 def requeue_with(agent_dir: Path, **job) -> int:
     """The agent's pending job replaced by one on the same candidate with other JobConfig fields."""
     with Store.open(agent_dir, create=False) as st:
-        old = st.claim("test", kinds=[JOB_KIND])
-        st.fail(old.id, "replaced by a test", owner="test")
-        return st.enqueue(JOB_KIND, old.candidate_id, {**old.params, "job": asdict(JobConfig(**{**old.params["job"], **job}))})
+        old = st.jobs.claim("test", kinds=[JOB_KIND])
+        st.jobs.fail(old.id, "replaced by a test", owner="test")
+        return st.jobs.enqueue(JOB_KIND, old.candidate_id, {**old.params, "job": asdict(JobConfig(**{**old.params["job"], **job}))})
 
 
 @pytest.fixture(scope="module")
@@ -118,7 +118,7 @@ def test_a_job_can_train_an_x_normalisation(agent_copy):
     assert 0.0 <= gate["map50_new"] <= 1.0
     with Store.open(agent_copy, create=False) as st:
         if status["status"] == "done":
-            (entry,) = st.active_sets()
+            (entry,) = st.bank.active()
             assert load_set(st.root / entry.path)[0].has_xnorm
 
 
@@ -138,7 +138,7 @@ def test_an_accepted_module_is_refit_on_every_buffered_frame_and_that_is_banked(
     assert info["meta"]["refit"] and again.has_xnorm
     assert any(not torch.equal(w0, w1) for (w0, _), (w1, _) in zip(gated.xnorm(), again.xnorm()))
     with Store.open(agent_copy, create=False) as st:
-        (entry,) = [e for e in st.active_sets() if e.job_id == jid]
+        (entry,) = [e for e in st.bank.active() if e.job_id == jid]
         assert entry.metrics["refit"] is True
         banked, _ = load_set(st.root / entry.path)
     assert all(torch.equal(w0, w1) and torch.equal(b0, b1) for (w0, b0), (w1, b1) in zip(banked.xnorm(), again.xnorm()))

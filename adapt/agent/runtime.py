@@ -134,7 +134,7 @@ class Agent:
         (nothing changed) when a changed set or classifier has none."""
         sets, cls_ref = self.bank.state.sets, self.bank.state.classifier_ref
         loaded, loaded_cls = self._onnx_state
-        entries = {e.ref: e for e in self.store.active_sets(SET_KIND)}
+        entries = {e.ref: e for e in self.store.bank.active(SET_KIND)}
         changed = [ref for name, ref in sets.items() if loaded.get(name) != ref]
         if cls_ref != loaded_cls and cls_ref not in changed:
             return False  # the classifier went back to an older entry's or the base's
@@ -172,7 +172,7 @@ class Agent:
         """Pick up bank changes (another process's job, a retire); resets the novelty tracker
         when the monitor changed, since its threshold and known scenes did."""
         before = self.bank.state.classifier_ref
-        version = self.store.bank_version()
+        version = self.store.bank.version()
         if version == self._bad_bank_version:
             return False
         try:
@@ -235,7 +235,7 @@ class Agent:
             detections={"boxes": det.boxes, "scores": det.scores, "classes": det.classes},
             labels=labels, true_scene=s.scene)
         if not unknown and not st.over and scene is not None and conf >= self.config.min_confidence:
-            self.store.reservoir_offer(scene, fid, pooled)
+            self.store.reservoir.offer(scene, fid, pooled)
         self.recent.append((st.index, fid, t, pooled, keep_images, scene))
         jobs = self._buffer(st, fid, t, pooled)
         return FrameResult(fid, s.frame_index, t, scene, conf, st.raw, st.smoothed, st.state, st.event, set_name,
@@ -251,19 +251,19 @@ class Agent:
             target = self._refine_target([r[5] for r in self.recent]) if self.config.refine else None
             if target is not None:
                 self.candidate, scene = target
-                self.store.candidate_reopen(self.candidate, {"refine": scene})
+                self.store.candidates.reopen(self.candidate, {"refine": scene})
                 self.log(f"frame {st.index}: unknown frames the classifier calls {scene}; candidate "
                          f"{self.candidate}, which made it, reopened to refine it")
             else:
-                self.candidate = self.store.candidate_open(first[0][2] if first else t)
+                self.candidate = self.store.candidates.open(first[0][2] if first else t)
                 self.log(f"frame {st.index}: entered an unknown scene; candidate {self.candidate} opened")
             self.candidate_queued = False
             for _, f, tt, p, _, _ in first:
-                self.store.candidate_add(self.candidate, f, tt, p)
+                self.store.candidates.add(self.candidate, f, tt, p)
         elif st.state == "unknown" and self.candidate is not None and not self.candidate_queued:
-            self.store.candidate_add(self.candidate, fid, t, pooled)
+            self.store.candidates.add(self.candidate, fid, t, pooled)
         if self.candidate is not None and not self.candidate_queued:
-            c = self.store.candidate(self.candidate)
+            c = self.store.candidates.get(self.candidate)
             fresh = _fresh(c)
             full = fresh >= self.config.trigger_frames and c.span >= self.config.min_span_s
             ended = st.event == "exit"
@@ -283,7 +283,7 @@ class Agent:
         queued, self.candidate_queued = self.candidate_queued, False
         if cand is None or queued:
             return []
-        c = self.store.candidate(cand)
+        c = self.store.candidates.get(cand)
         if _fresh(c) >= self.config.min_frames and c.span >= self.config.min_span_s:
             return self._enqueue(cand)
         self._too_few(c, "stream ended")
@@ -298,7 +298,7 @@ class Agent:
             back_to_adapted(self.store, c.id)
             self.log(f"{when}; candidate {c.id} back to adapted ({_fresh(c)} new frames, too few to refine)")
         else:
-            self.store.candidate_close(c.id, "discarded", {"reason": f"only {c.count} frames"})
+            self.store.candidates.close(c.id, "discarded", {"reason": f"only {c.count} frames"})
             self.log(f"{when}; candidate {c.id} discarded ({c.count} frames)")
 
     def _refine_target(self, predicted: list[str | None]) -> tuple[int, str] | None:
@@ -308,16 +308,16 @@ class Agent:
         if not votes or 2 * votes[0][1] <= len(predicted):
             return None
         scene = votes[0][0]
-        for e in self.store.active_sets(SET_KIND):
+        for e in self.store.bank.active(SET_KIND):
             cand = e.metrics.get("candidate")
-            if e.name == scene and cand is not None and self.store.candidate(cand).status == "adapted":
+            if e.name == scene and cand is not None and self.store.candidates.get(cand).status == "adapted":
                 return int(cand), scene
         return None
 
     def _enqueue(self, cand_id: int) -> list[int]:
         """Close the candidate and enqueue one job per condition it holds (GMM split)."""
-        items = self.store.candidate_frames(cand_id)
-        refine = self.store.candidate(cand_id).info.get("refine")
+        items = self.store.candidates.frames(cand_id)
+        refine = self.store.candidates.get(cand_id).info.get("refine")
         params = JobParams.of(self.config, refine=refine)
         split = None
         if not refine:  # a refinement is one scene by construction: its next version trains on the whole buffer
@@ -328,28 +328,28 @@ class Agent:
         groups = [cand_id]
         if split is not None and split.n_conditions > 1:
             # the store has no "split" status: the parent is closed and names its children
-            self.store.candidate_close(cand_id, "closed", {"split": split.n_conditions, "reason": split.reason})
+            self.store.candidates.close(cand_id, "closed", {"split": split.n_conditions, "reason": split.reason})
             groups = []
             for k in range(split.n_conditions):
                 mine = [it for it, lab in zip(items, split.labels) if lab == k]
-                cid = self.store.candidate_open(mine[0].time, info={"parent": cand_id, "condition": k})
+                cid = self.store.candidates.open(mine[0].time, info={"parent": cand_id, "condition": k})
                 for it in mine:
-                    self.store.candidate_add(cid, it.frame_id, it.time, it.features)
+                    self.store.candidates.add(cid, it.frame_id, it.time, it.features)
                 groups.append(cid)
         jobs = []
         for cid in groups:
             if self.config.job.labels == "none":  # buffer only: export, label, import, then `rgbx jobs`
-                self.store.candidate_close(cid, "closed", {"awaiting": "labels"})
-                self.log(f"candidate {cid}: {self.store.candidate(cid).count} frames buffered for labelling")
+                self.store.candidates.close(cid, "closed", {"awaiting": "labels"})
+                self.log(f"candidate {cid}: {self.store.candidates.get(cid).count} frames buffered for labelling")
                 continue
             if self.adapt == "off":  # monitor only: keep the buffer, never queue training
-                self.store.candidate_close(cid, "closed", {"awaiting": "adapt off"})
-                self.log(f"candidate {cid}: {self.store.candidate(cid).count} frames buffered (adaptation off)")
+                self.store.candidates.close(cid, "closed", {"awaiting": "adapt off"})
+                self.log(f"candidate {cid}: {self.store.candidates.get(cid).count} frames buffered (adaptation off)")
                 continue
-            self.store.candidate_close(cid, "queued")
+            self.store.candidates.close(cid, "queued")
             jid = enqueue(self.store, cid, params)
             jobs.append(jid)
-            self.log(f"candidate {cid}: {self.store.candidate(cid).count} frames buffered; adaptation job {jid} queued"
+            self.log(f"candidate {cid}: {self.store.candidates.get(cid).count} frames buffered; adaptation job {jid} queued"
                      + (f" (refines {refine})" if refine else ""))
         if self.adapt == "inline":
             for jid in jobs:
@@ -359,7 +359,7 @@ class Agent:
     def run_job_inline(self, job_id: int) -> None:
         from adapt.job.run import run_claimed
 
-        job = self.store.claim(owner_name(), kinds=[JOB_KIND])
+        job = self.store.jobs.claim(owner_name(), kinds=[JOB_KIND])
         if job is None:
             return
         run_claimed(self.store, job, owner_name(), copy.deepcopy(self.model), self.models_dir, log=self.log,
@@ -387,11 +387,11 @@ class Agent:
 
     def summary(self, frames: int, flagged: int, seconds: float) -> dict:
         jobs = [{"id": j.id, "status": j.status, "candidate": j.candidate_id,
-                 "scene": (j.metrics or {}).get("scene"), "error": j.error} for j in self.store.jobs()]
+                 "scene": (j.metrics or {}).get("scene"), "error": j.error} for j in self.store.jobs.list()]
         return {"frames": frames, "flagged": flagged, "seconds": round(seconds, 3),
                 "fps": round(frames / seconds, 2) if seconds > 0 else None,
                 "candidates": [{"id": c.id, "status": c.status, "count": c.count, "span": round(c.span, 3)}
-                               for c in self.store.candidates()],
+                               for c in self.store.candidates.list()],
                 "jobs": jobs, "bank": list(self.model.sets), "scenes": list(self.model.scenes)}
 
     def close(self) -> None:

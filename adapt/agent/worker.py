@@ -34,9 +34,9 @@ def work(agent_dir: str | Path, models_dir: str | Path | None = None, device: st
         owner = owner_name()
         ran: list[dict] = []
         while max_jobs is None or len(ran) < max_jobs:
-            for jid, status in store.requeue_expired():
+            for jid, status in store.jobs.requeue_expired():
                 log(f"job {jid}: lease expired -> {status}")
-            job = store.claim(owner, kinds=[JOB_KIND])
+            job = store.jobs.claim(owner, kinds=[JOB_KIND])
             if job is None:
                 if once:
                     break

@@ -102,7 +102,7 @@ def drive(
 
             def on_frame(r) -> None:
                 if r.candidate is not None:
-                    buffered["n"] = ag.store.candidate(r.candidate).count
+                    buffered["n"] = ag.store.candidates.get(r.candidate).count
                 n = bar.tasks[0].completed + 1
                 fps = n / max(time.perf_counter() - t0, 1e-9)
                 bar.update(task, advance=1, info=f"{fps:5.1f} fps  scene {r.scene} ({r.confidence:.2f})  "
@@ -316,10 +316,10 @@ def adapt_candidate(
 
     _choice(labels, ("import", "gt", "pseudo"), "--labels")
     with Store.open(agent, create=False) as store:
-        cand = store.candidate(candidate)
-        busy = [j.id for j in store.jobs() if j.candidate_id == candidate and j.status in ("pending", "running")]
+        cand = store.candidates.get(candidate)
+        busy = [j.id for j in store.jobs.list() if j.candidate_id == candidate and j.status in ("pending", "running")]
         if busy:
-            raise typer.BadParameter(f"candidate {candidate} already has job {busy[0]} {store.job(busy[0]).status}")
+            raise typer.BadParameter(f"candidate {candidate} already has job {busy[0]} {store.jobs.get(busy[0]).status}")
         cfg = AgentConfig.saved_in(store) or AgentConfig()
         jid = enqueue(store, cand.id, JobParams.of(cfg, labels=labels))
     res = {"job": jid, "candidate": candidate, "labels": labels, "status": "pending"}

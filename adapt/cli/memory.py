@@ -19,6 +19,7 @@ from rich.table import Table
 from memory.bench import DEFAULT_FRAME_MS, run_bench
 from memory.errors import StoreError
 from memory.prune import check_policy
+from memory.registry import BankRegistry
 from memory.store import Store
 
 bank_app = typer.Typer(help="The module bank registry of an agent store.", no_args_is_help=True)
@@ -96,8 +97,8 @@ def bank_list(agent: Path = AGENT, all_: bool = typer.Option(False, "--all",
               help="Include retired and rejected versions."), as_json: bool = JSON) -> None:
     """List the bank's sets (active ones unless --all)."""
     with _open(agent) as s:
-        entries = s.bank() if all_ else s.active_sets()
-        version = s.bank_version()
+        entries = s.bank.list() if all_ else s.bank.active()
+        version = s.bank.version()
     if as_json:
         _print_json({"bank_version": version, "sets": [_plain(e) for e in entries]})
         return
@@ -115,9 +116,9 @@ def bank_show(agent: Path = AGENT, name: str = typer.Argument(..., help="Set nam
               as_json: bool = JSON) -> None:
     """Show one set: file, hash, lineage, metrics (optionally re-hash its file)."""
     with _open(agent) as s:
-        e = s.bank_entry(name, version)
+        e = s.bank.entry(name, version)
     if verify:
-        Store.verify(e)
+        BankRegistry.verify(e)
     d = _plain(e)
     if verify:
         d["verified"] = True
@@ -132,7 +133,7 @@ def bank_retire(agent: Path = AGENT, name: str = typer.Argument(..., help="Set n
                 version: Optional[int] = typer.Option(None, help="Version (default: active)."),
                 as_json: bool = JSON) -> None:
     """Retire a set (the agent stops using it at its next bank check)."""
-    changed, bv = _write(agent, lambda s: (s.set_status(name, version, "retired"), s.bank_version()))
+    changed, bv = _write(agent, lambda s: (s.bank.set_status(name, version, "retired"), s.bank.version()))
     if as_json:
         _print_json({"retired": [e.ref for e in changed], "bank_version": bv})
     else:
@@ -143,7 +144,7 @@ def bank_retire(agent: Path = AGENT, name: str = typer.Argument(..., help="Set n
 def bank_rename(agent: Path = AGENT, old: str = typer.Argument(..., help="Current name."),
                 new: str = typer.Argument(..., help="New name."), as_json: bool = JSON) -> None:
     """Rename a set (all its versions), e.g. new-1 -> fog."""
-    n, bv = _write(agent, lambda s: (s.rename(old, new), s.bank_version()))
+    n, bv = _write(agent, lambda s: (s.bank.rename(old, new), s.bank.version()))
     if as_json:
         _print_json({"renamed": n, "old": old, "new": new, "bank_version": bv})
     else:
@@ -158,7 +159,7 @@ def jobs_list(agent: Path = AGENT, status: Optional[str] = typer.Option(None,
               help="Only this status."), as_json: bool = JSON) -> None:
     """List adaptation jobs."""
     with _open(agent) as s:
-        jobs = s.jobs(status)
+        jobs = s.jobs.list(status)
     if as_json:
         _print_json({"jobs": [_plain(j) for j in jobs]})
         return
@@ -175,8 +176,8 @@ def jobs_show(agent: Path = AGENT, job_id: int = typer.Argument(..., help="Job i
               as_json: bool = JSON) -> None:
     """Show one job with its parameters, metrics and log lines."""
     with _open(agent) as s:
-        j = s.job(job_id)
-        logs = s.job_logs(job_id)
+        j = s.jobs.get(job_id)
+        logs = s.jobs.logs(job_id)
     d = _plain(j)
     d["log"] = [{"time": t, "line": line} for t, line in logs]
     if as_json:
@@ -192,7 +193,7 @@ def jobs_show(agent: Path = AGENT, job_id: int = typer.Argument(..., help="Job i
 def jobs_retry(agent: Path = AGENT, job_id: int = typer.Argument(..., help="Job id."),
                as_json: bool = JSON) -> None:
     """Put a failed or rejected job back in the queue."""
-    j = _write(agent, lambda s: (s.retry(job_id), s.job(job_id))[1])
+    j = _write(agent, lambda s: (s.jobs.retry(job_id), s.jobs.get(job_id))[1])
     if as_json:
         _print_json({"id": j.id, "status": j.status})
     else:
@@ -249,7 +250,7 @@ def memory_export(agent: Path = AGENT, cand: int = typer.Argument(..., help="Can
                   as_json: bool = JSON) -> None:
     """Write a candidate's frames as a paired-COCO folder for labelling."""
     with _open(agent) as s:
-        path = s.export_candidate(cand, out_dir)
+        path = s.candidates.export(cand, out_dir)
     n = len(json.loads((path / "annotations.json").read_text())["images"])
     if as_json:
         _print_json({"out": str(path), "images": n, "candidate": cand})
@@ -264,7 +265,7 @@ def memory_import(agent: Path = AGENT, cand: int = typer.Argument(..., help="Can
     """Attach a labelled COCO json (from export-candidate) to the candidate's frames."""
     if not file.is_file():  # before the store is opened for writing
         raise StoreError(f"{file}: no such file" if not file.exists() else f"{file}: not a file")
-    n = _write(agent, lambda s: s.import_labels(cand, file))
+    n = _write(agent, lambda s: s.candidates.import_labels(cand, file))
     if as_json:
         _print_json({"imported": n, "candidate": cand})
     else:

@@ -43,4 +43,4 @@ class JobParams:
 
 def enqueue(store, candidate_id: int, params: JobParams) -> int:
     """Queue an adaptation job for ``candidate_id`` in ``store``; its id."""
-    return store.enqueue(JOB_KIND, candidate_id, params.to_dict())
+    return store.jobs.enqueue(JOB_KIND, candidate_id, params.to_dict())

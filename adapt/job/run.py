@@ -48,7 +48,7 @@ REFIT_FILE = "refit_set.safetensors"  # the accepted recipe trained again on eve
 StepHook = Callable[[str], None]  # called with a step's name before it runs (tests inject crashes)
 
 
-# what a reopened candidate carries while it buffers for a refinement (Agent.step, Store.candidate_reopen)
+# what a reopened candidate carries while it buffers for a refinement (Agent.step, store.candidates.reopen)
 REOPEN_KEYS = ("refine", "seen_at_reopen")
 
 
@@ -56,8 +56,8 @@ def back_to_adapted(store: Store, cand_id: int, **info) -> None:
     """The candidate's buffer backs a bank entry again. Every way back (a job done, a refinement
     rejected, a stretch too short to refine) leaves the same info: the reopening marks dropped,
     ``info`` merged into the rest."""
-    kept = {k: v for k, v in store.candidate(cand_id).info.items() if k not in REOPEN_KEYS}
-    store.candidate_close(cand_id, "adapted", kept | info)
+    kept = {k: v for k, v in store.candidates.get(cand_id).info.items() if k not in REOPEN_KEYS}
+    store.candidates.close(cand_id, "adapted", kept | info)
 
 
 class ClassifierConflict(Exception):
@@ -102,13 +102,13 @@ class AdaptationJob:
 
     # ---- plumbing ---------------------------------------------------------------------------
     def log(self, line: str) -> None:
-        self.store.log(self.job.id, line)
+        self.store.jobs.log(self.job.id, line)
         self._log(f"job {self.job.id}: {line}")
 
     def heartbeat(self, *_args) -> None:
         now = _time.monotonic()
         if now - self._beat > min(5.0, self.store.config.lease_s / 3):
-            self.store.heartbeat(self.job.id, self.owner)
+            self.store.jobs.heartbeat(self.job.id, self.owner)
             self._beat = now
 
     def run(self) -> dict:
@@ -129,7 +129,7 @@ class AdaptationJob:
 
     # ---- 1. labels ----------------------------------------------------------------------------
     def frames(self):
-        items = self.store.candidate_frames(self.job.candidate_id, with_features=False)
+        items = self.store.candidates.frames(self.job.candidate_id, with_features=False)
         frames = self.store.frames([it.frame_id for it in items])
         return sorted(frames, key=lambda f: (f.time if f.time is not None else 0.0, f.id))
 
@@ -352,15 +352,15 @@ class AdaptationJob:
         tp, ts = [base.train_pooled], [base.scenes[i] for i in base.train_scene]
         vp, vs = [base.val_pooled], [base.scenes[i] for i in base.val_scene]
         known = set(self.model.scenes) - {self.name}
-        res = [it for it in self.store.reservoir_items() if it.scene in known]
+        res = [it for it in self.store.reservoir.items() if it.scene in known]
         if res:
             tp.append(np.stack([it.features for it in res]).astype(np.float32))
             ts += [it.scene for it in res]
         covered = set(ts)
-        for e in self.store.active_sets(SET_KIND):
+        for e in self.store.bank.active(SET_KIND):
             cand = e.metrics.get("candidate")
             if e.name in known and e.name not in covered and cand is not None:
-                feats = [it.features for it in self.store.candidate_frames(cand) if it.features is not None]
+                feats = [it.features for it in self.store.candidates.frames(cand) if it.features is not None]
                 if feats:
                     f = np.stack(feats).astype(np.float32)
                     cut = max(1, int(len(f) * 0.75))
@@ -522,7 +522,7 @@ class AdaptationJob:
 
     # ---- 8. register --------------------------------------------------------------------------
     def step_register(self) -> dict:
-        dest = self.store.bank_dir / f"{self.name}-job{self.job.id}"
+        dest = self.store.bank.dir / f"{self.name}-job{self.job.id}"
         dest.mkdir(parents=True, exist_ok=True)
         mon = _load(self.dir / "monitor.json")
         g = _load(self.dir / "gate.json")
@@ -548,7 +548,7 @@ class AdaptationJob:
                     f"the bank's classifier changed while this job ran (now {now}, grown from "
                     f"{cls['parent_scenes']}): registering would drop a scene; regrow from the new one")
 
-        entry = self.store.register_set(
+        entry = self.store.bank.register(
             self.name, dest / SET_FILE, parent=train["init_from"] if adopted == "trained" else adopted,
             kind=SET_KIND, scene=self.name, job_id=self.job.id, owner=self.owner, precondition=grown_from_current,
             metrics={"trained_as": self.name, "classifier_scenes": cls["scenes"], "adopted": adopted,
@@ -589,27 +589,27 @@ def run_claimed(store: Store, job: Job, owner: str, model: RGBXDetector, models_
         for stale in ("classifier.json", "classifier.safetensors", "gate.json", "monitor*"):
             for p in runner.dir.glob(stale):
                 p.unlink()
-        status = store.fail(job.id, str(e), owner=owner, requeue=True)
+        status = store.jobs.fail(job.id, str(e), owner=owner, requeue=True)
         runner.log(f"classifier conflict -> {status}: {e}")
         return status
     except JobRejected as r:
         metrics = {**runner.metrics, "scene": runner.name, "seconds": runner.seconds, **r.args[0]}
-        store.finish(job.id, "rejected", metrics, owner=owner)
+        store.jobs.finish(job.id, "rejected", metrics, owner=owner)
         if runner.refine and job.candidate_id is not None:  # the buffer still backs the current version
             back_to_adapted(store, job.candidate_id, refine_rejected=job.id)
         runner.log("rejected" + (f": {runner.refine} keeps its current version" if runner.refine else ""))
         return "rejected"
     except Exception as e:  # noqa: BLE001 - any failure must end the job, visibly, and leave the bank alone
         msg = f"{type(e).__name__}: {e}"
-        entry = next((b for b in store.bank(kind=SET_KIND) if b.job_id == job.id and b.status == "active"), None)
+        entry = next((b for b in store.bank.list(kind=SET_KIND) if b.job_id == job.id and b.status == "active"), None)
         if entry is not None:  # it failed after its one registry write: the bank already holds the result
-            store.finish(job.id, "done", {"scene": runner.name, "seconds": runner.seconds, "bank_entry": entry.ref,
+            store.jobs.finish(job.id, "done", {"scene": runner.name, "seconds": runner.seconds, "bank_entry": entry.ref,
                                           "error_after_register": msg}, owner=owner)
             return "done"
-        store.fail(job.id, msg, owner=owner)
+        store.jobs.fail(job.id, msg, owner=owner)
         runner.log(f"failed: {msg}")
         return "failed"
-    store.finish(job.id, "done", metrics, owner=owner)
+    store.jobs.finish(job.id, "done", metrics, owner=owner)
     if job.candidate_id is not None:  # the buffer has become a bank entry: say so in `memory stats`
         back_to_adapted(store, job.candidate_id, job=job.id, set=runner.name)
     return "done"

@@ -78,21 +78,21 @@ def bench_job(models: Path, scene: str, frames: int = 200, seed: int = 0, device
                           job=JobConfig(labels=labels, gate_margin=-1.0, module=module, refit=refit,
                                         max_batches=max_batches))
         agent = Agent(models, tmp / "agent", cfg, adapt="off", device=device, log=log)
-        cand = agent.store.candidate_open(0.0, capacity=frames)
+        cand = agent.store.candidates.open(0.0, capacity=frames)
         for s in _frames(scene, frames, agent.model.image_size, seed):
             _probs, pooled, _st, set_name, det = agent._infer(s)
             fid = agent.store.log_frame(s.drive, s.frame_index, s.time, None, None, 0.0, True, set_name,
                                         rgb=s.rgb, x=s.x, features={"pooled": pooled},
                                         detections={"boxes": det.boxes, "scores": det.scores, "classes": det.classes},
                                         labels={"boxes": s.boxes, "labels": s.labels})
-            agent.store.candidate_add(cand, fid, s.time, pooled)
-        agent.store.candidate_close(cand, "queued")
+            agent.store.candidates.add(cand, fid, s.time, pooled)
+        agent.store.candidates.close(cand, "queued")
         agent.adapt = "inline"
         jid = enqueue(agent.store, cand, JobParams.of(cfg))  # the agent's own params: both rivals at the gate
         t0 = _time.perf_counter()
         agent.run_job_inline(jid)
         wall = _time.perf_counter() - t0
-        job = agent.store.job(jid)
+        job = agent.store.jobs.get(jid)
         agent.close()
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

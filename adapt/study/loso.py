@@ -159,7 +159,7 @@ def drive_arm(plan: LosoPlan, hidden: str, models: Path, agent_dir: Path, labels
     try:
         summary = agent.run(spec_source(plan.drive(hidden)), on_frame=on_frame)
         jobs = [{"id": j.id, "status": j.status, "candidate": j.candidate_id, "metrics": j.metrics, "error": j.error}
-                for j in agent.store.jobs()]
+                for j in agent.store.jobs.list()]
     finally:
         agent.close()
     return {"summary": summary, "trace": trace, "jobs": jobs, "config": cfg.to_dict()}

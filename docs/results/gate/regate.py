@@ -30,8 +30,8 @@ for need in (models_dir / "model.json", agent / "store.db"):
     if not need.exists():
         sys.exit(f"{need}: missing (MODELS: a models directory; AGENT: an agent folder)")
 with Store.open(agent, create=False, readonly=True) as store, tempfile.TemporaryDirectory() as tmp:
-    job = store.job(job_id)
-    if any(e.job_id is not None and e.job_id < job_id for e in store.bank()):
+    job = store.jobs.get(job_id)
+    if any(e.job_id is not None and e.job_id < job_id for e in store.bank.list()):
         sys.exit(f"job {job_id}: earlier jobs changed the bank; this script re-gates first jobs only")
     model = load_models(models_dir, "cpu")  # the gate only reads it; the first step_train adds the set
     for level in levels:
