@@ -570,9 +570,9 @@ class AdaptationJob:
         from detector.onnx_runtime import export_entry
 
         t0 = _time.perf_counter()
-        model = copy.deepcopy(self.model)  # the job's model stays as the job left it
+        model = copy.deepcopy(self.model).cpu()  # the job's model stays as it was; ONNX Runtime runs on the CPU
         add_set_file(model, dest / SET_FILE, name=self.name, replace=self.name in model.sets)
-        model.classifier = load_classifier(dest / "classifier.safetensors", model.pooled_dim).to(model.device)
+        model.classifier = load_classifier(dest / "classifier.safetensors", model.pooled_dim)
         with atomic_folder(dest / "onnx") as tmp:
             files = export_entry(model, self.name, tmp)
         self.log(f"register: {len(files)} ONNX graphs exported in {_time.perf_counter() - t0:.1f} s")
