@@ -54,11 +54,9 @@ def _log_stream(store: Store, pairs, feats, rng, size: int, images: bool,
             logger.submit(*args, **kw, reservoir=None if flagged else ("day", feats[i]),
                           candidate=(cand, i / 10.0, feats[i]) if flagged else None)
         else:
-            fid = store.log_frame(*args, **kw)
+            fid = store.log_frame(*args, **kw, reservoir=None if flagged else ("day", feats[i]))
             if flagged:
                 store.candidates.add(cand, fid, i / 10.0, feats[i])
-            else:
-                store.reservoir.offer("day", fid, feats[i])
         per[i] = time.perf_counter() - t0
         if pace_s:
             time.sleep(max(0.0, pace_s - per[i]))  # stands in for the frame's inference

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import orjson
 
 from memory.errors import StoreError
 
@@ -32,8 +33,32 @@ def to_jsonable(obj: Any, decimals: int = 3) -> Any:
     return obj
 
 
+def _rounded(obj: Any, decimals: int = 3) -> Any:
+    """As ``to_jsonable`` but float arrays stay arrays (rounded), for orjson's numpy encoder."""
+    if isinstance(obj, np.ndarray):
+        if np.issubdtype(obj.dtype, np.floating):
+            return np.round(obj.astype(np.float64), decimals)
+        return np.ascontiguousarray(obj) if obj.dtype.kind in "iub" else obj.tolist()
+    if isinstance(obj, dict):
+        return {str(k): _rounded(v, decimals) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_rounded(v, decimals) for v in obj]
+    return to_jsonable(obj, decimals)
+
+
 def dumps(obj: Any) -> str | None:
-    return None if obj is None else json.dumps(to_jsonable(obj), separators=(",", ":"))
+    """Compact JSON, floats rounded to 1e-3: the same text as ``json.dumps(to_jsonable(obj),
+    separators=(",", ":"))``, written by orjson because the agent logs 100 boxes a frame and the
+    standard encoder took a quarter of a millisecond of each ONNX frame's ten."""
+    if obj is None:
+        return None
+    try:
+        out = orjson.dumps(_rounded(obj), option=orjson.OPT_SERIALIZE_NUMPY)
+    except TypeError:  # a type orjson does not take
+        out = b"null"
+    if b"null" in out:  # orjson writes NaN and inf as null; json.dumps keeps them
+        return json.dumps(to_jsonable(obj), separators=(",", ":"))
+    return out.decode()
 
 
 @dataclass

@@ -61,9 +61,7 @@ class BackgroundLogger:
             try:
                 if self._error is not None:
                     raise StoreError(f"background logger stopped after an error: {self._error}")
-                fid = self.store.log_frame(*args, **kwargs)
-                if reservoir is not None:
-                    self.store.reservoir.offer(reservoir[0], fid, reservoir[1])
+                fid = self.store.log_frame(*args, **kwargs, reservoir=reservoir)
                 if candidate is not None:
                     self.store.candidates.add(candidate[0], fid, candidate[1], candidate[2])
                 fut.set_result(fid)

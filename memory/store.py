@@ -426,13 +426,16 @@ class Store:
                   flagged: bool, chosen_set: str | None, rgb: np.ndarray | None = None,
                   x: np.ndarray | None = None, features: dict[str, np.ndarray] | None = None,
                   detections: dict | None = None, labels: dict | None = None,
-                  true_scene: str | None = None) -> int:
+                  true_scene: str | None = None,
+                  reservoir: tuple[str, np.ndarray] | None = None) -> int:
         """Log one frame; returns its id only after the row is committed (blobs written first).
 
         ``rgb`` HxWx3 RGB uint8 and ``x`` HxW uint8 (same HxW) are stored as PNG blobs;
         ``features`` as ``.npy`` blobs (float16 by config). ``detections`` / ``labels``: dicts
         of arrays or lists (e.g. ``{"boxes": (N,4) xyxy, "scores": (N,), "classes": (N,)}`` and
         ``{"boxes": ..., "labels": ...}``), stored as compact JSON (floats rounded to 1e-3).
+        ``reservoir``: ``(scene, pooled features)`` offered to that scene's reservoir in the same
+        transaction as the row (``store.reservoir.offer`` would commit a second one per frame).
         """
         if rgb is not None and x is not None and np.asarray(rgb).shape[:2] != np.asarray(x).shape[:2]:
             raise StoreError(f"frame {drive}/{index}: rgb {np.shape(rgb)} and x {np.shape(x)} "
@@ -467,6 +470,9 @@ class Store:
             for b, name, shape, dtype in feats:
                 c.execute("INSERT INTO features(frame_id, name, sha, shape, dtype) "
                           "VALUES (?, ?, ?, ?, ?)", [fid, name, b[0], shape, dtype])
+            if reservoir is not None:
+                _res.offer(c, self.policy, reservoir[0], fid, np.asarray(reservoir[1]),
+                                 self.config.reservoir_capacity)
         return fid
 
     def _npy_blob(self, name: str, arr: np.ndarray, half: bool

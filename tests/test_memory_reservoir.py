@@ -78,3 +78,20 @@ def test_store_keeps_what_the_policy_decides_across_reopen(tmp_path):
     assert [it.offered_n for it in items] == kept
     assert all(it.features.tolist() == [p, -p] for it, p in zip(items, kept))
     assert items[0].features.dtype == np.float32  # pooled features kept exactly
+
+
+def test_an_offer_made_with_the_frame_row_keeps_the_same_draws(tmp_path):
+    """log_frame(reservoir=...) offers in the row's own transaction: the same items as a separate offer."""
+    cfg = StoreConfig(reservoir_capacity=5, seed=7)
+    kept = {}
+    for joint in (False, True):
+        with Store.open(tmp_path / str(joint), config=cfg) as s:
+            for k in range(1, 61):
+                vec = np.array([k, -k], np.float32)
+                if joint:
+                    s.log_frame("d", k, float(k), "day", None, 0.0, False, "day", reservoir=("day", vec))
+                else:
+                    s.reservoir.offer("day", s.log_frame("d", k, float(k), "day", None, 0.0, False, "day"), vec)
+            kept[joint] = [(it.frame_id, it.offered_n, it.features.tolist()) for it in s.reservoir.items("day")]
+            assert s.reservoir.counts()["day"]["seen"] == 60
+    assert kept[True] == kept[False] and len(kept[True]) == 5

@@ -460,3 +460,20 @@ def test_a_store_on_read_only_media_reads(tmp_path):
             main(argv)  # returns: no error
     finally:
         subprocess.run(["umount", "-l", str(mnt)], capture_output=True)  # lazy: never left mounted under tmp
+
+
+def test_the_frames_log_json_is_the_standard_encoders_text():
+    """frames.dumps (orjson) writes what json.dumps(to_jsonable(...)) wrote, NaN and inf included."""
+    import json
+
+    from memory.frames import dumps, to_jsonable
+
+    rng = np.random.default_rng(0)
+    cases = [{"boxes": rng.uniform(0, 300, (100, 4)).astype(np.float32), "scores": rng.uniform(size=100),
+              "classes": rng.integers(0, 3, 100)},
+             {"day": 0.12345, "night": np.float32(0.5)}, {"boxes": np.zeros((0, 4)), "labels": np.zeros(0, np.int64)},
+             {"t": np.arange(6).reshape(2, 3).T, "b": np.array([True, False]), "s": np.array(["a"])},
+             {1: [np.int64(3), np.float16(0.5), None]}, {"nan": float("nan"), "inf": np.array([np.inf])}]
+    for c in cases:
+        assert dumps(c) == json.dumps(to_jsonable(c), separators=(",", ":"))
+    assert dumps(None) is None

@@ -233,9 +233,9 @@ class Agent:
             rgb=s.rgb if keep_images else None, x=s.x if keep_images else None,
             features={"pooled": pooled} if keep_images else None,
             detections={"boxes": det.boxes, "scores": det.scores, "classes": det.classes},
-            labels=labels, true_scene=s.scene)
-        if not unknown and not st.over and scene is not None and conf >= self.config.min_confidence:
-            self.store.reservoir.offer(scene, fid, pooled)
+            labels=labels, true_scene=s.scene,
+            reservoir=(scene, pooled) if not unknown and not st.over and scene is not None
+            and conf >= self.config.min_confidence else None)
         self.recent.append((st.index, fid, t, pooled, keep_images, scene))
         jobs = self._buffer(st, fid, t, pooled)
         return FrameResult(fid, s.frame_index, t, scene, conf, st.raw, st.smoothed, st.state, st.event, set_name,

@@ -9,6 +9,8 @@ The threshold is compared with the SMOOTHED score (smoothing="none" compares the
 """
 from __future__ import annotations
 
+import math
+import statistics
 from collections import deque
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Callable, Iterable
@@ -34,7 +36,7 @@ def _smoother_mean(prev: float | None, raw: float, history: deque, cfg: "Hystere
 
 
 def _smoother_median(prev: float | None, raw: float, history: deque, cfg: "HysteresisConfig") -> float:
-    return float(np.median(history))
+    return float(statistics.median(history))  # np.median's value, at a tenth of its cost on a few floats
 
 
 # name -> f(previous smoothed or None, raw, last `window` raw scores incl. this one, config).
@@ -119,7 +121,7 @@ class Hysteresis:
 
     def step(self, score: float) -> FrameStatus:
         raw = float(score)
-        if not np.isfinite(raw):
+        if not math.isfinite(raw):
             raise ValueError(f"novelty score of frame {self.index} is not finite: {score}")
         self.history.append(raw)
         self.smoothed = float(self._smooth(self.smoothed, raw, self.history, self.config))

@@ -246,6 +246,15 @@ class MahalanobisScore(_FeatureScore):
         self.means_ = means
         self.precision_ = lw.precision_
         self.shrinkage_ = float(lw.shrinkage_)
+        return self._cache()
+
+    def set_state(self, scalars, arrays) -> "MahalanobisScore":
+        return super().set_state(scalars, arrays)._cache()
+
+    def _cache(self) -> "MahalanobisScore":
+        # the class-mean terms do not depend on the frame: computed once, not per frame
+        self._mu_t = np.ascontiguousarray(self.means_.T)
+        self._quad_mu = np.einsum("cd,cd->c", self.means_ @ self.precision_, self.means_)
         return self
 
     def score(self, logits=None, features=None) -> np.ndarray:
@@ -255,8 +264,7 @@ class MahalanobisScore(_FeatureScore):
         # d_c(x) = x'Px - 2 mu_c'Px + mu_c'P mu_c, all classes at once without an (N, C, D) temp
         px = x @ self.precision_
         quad_x = np.einsum("nd,nd->n", px, x)
-        quad_mu = np.einsum("cd,cd->c", self.means_ @ self.precision_, self.means_)
-        d = quad_x[:, None] - 2.0 * px @ self.means_.T + quad_mu[None, :]
+        d = quad_x[:, None] - 2.0 * px @ self._mu_t + self._quad_mu[None, :]
         return np.maximum(d.min(axis=1), 0.0)
 
 
