@@ -291,7 +291,7 @@ class AdaptationJob:
         r = _load(result)
         return {"init_from": r["init_from"], "train_frames": r["train_frames"], "held_frames": r["held_frames"],
                 "epochs": r["epochs"], "module": r.get("module", "set"),
-                **({"module_values": r["module_values"]} if "module_values" in r else {})}
+                **{k: r[k] for k in ("module_values", "module_kept") if k in r}}
 
     def _train_xnorm(self, init: str, held: int, stop: str) -> tuple[str, dict, dict]:
         """The X normalisation trained on the train block, then a set trained from ``init`` on

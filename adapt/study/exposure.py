@@ -30,6 +30,9 @@ Variants (each on a fresh copy of the stack; parameters counted against the stac
   x-bn+set      the same after x-bn
   bn            x-bn, and the RGB branch's BatchNorm affine trained the same way with the RGB loss
   bn+set        a set trained after bn
+  job           not a module: the product's adaptation job on the buffer (the plan's JobConfig, gt
+                labels) and the adapted bank it leaves, routed by its classifier, scored on every
+                scene's stills (adapt/study/exposure_job.py)
 Every X-side variant is then scored in the modes x-adapter and agnostic over its new X features;
 the mode (and alpha) with the better validation mAP@0.5 is the one reported.
 
@@ -96,12 +99,14 @@ class Adapted(nn.Module):
         return [m + a(m) for m, a in zip(self.fpn(feats), self.adapters)]
 
 
-def exposure_data(plan, scene: str, n: int, buffer: int, model):
-    """(train, val) PreparedSets of exposure n: drives of the hidden scene, time-spread buffer."""
+def buffered_samples(plan, scene: str, n: int, buffer: int):
+    """(samples, drives) of exposure n: drives of the hidden scene one after another, thinned to a
+    time-spread buffer of at most ``buffer`` frames, as ``((k, i, cut), sample)``: drive k, index i
+    in it, and cut, the first index of its validation block. A sample's ``time`` runs on across
+    drives (drive k starts where drive k - 1 ended), as one car's or a fleet's merged stream."""
     drives = math.ceil(n / DRIVE_FRAMES)
     keep_every = max(1, math.ceil(n / buffer))  # ceil: the buffer holds at most ``buffer`` frames
-    train, val = [], []
-    seen = 0
+    out, seen = [], 0
     for k in range(drives):
         frames = min(DRIVE_FRAMES, n - seen)
         seen += frames
@@ -109,12 +114,16 @@ def exposure_data(plan, scene: str, n: int, buffer: int, model):
                                    size=plan.size, modality=plan.modality, fps=plan.drive_fps)
         cut = int(frames * (1 - VAL_FRACTION))
         for i, s in enumerate(iter_drive(spec)):
-            if (k * DRIVE_FRAMES + i) % keep_every:
-                continue
-            if i < cut - GAP:
-                train.append(s)
-            elif i >= cut:
-                val.append(s)
+            if (k * DRIVE_FRAMES + i) % keep_every == 0:
+                out.append(((k, i, cut), dataclasses.replace(s, time=k * DRIVE_FRAMES / plan.drive_fps + (s.time or 0.0))))
+    return out, drives
+
+
+def exposure_data(plan, scene: str, n: int, buffer: int, model):
+    """(train, val) PreparedSets of exposure n: each drive's last VAL_FRACTION (after GAP frames) validates."""
+    samples, drives = buffered_samples(plan, scene, n, buffer)
+    train = [s for (_, i, cut), s in samples if i < cut - GAP]
+    val = [s for (_, i, cut), s in samples if i >= cut]
     prep = lambda ss: prepare_samples(iter(ss), len(ss), model.image_size, model.class_names)  # noqa: E731
     return prep(train), prep(val), drives
 
@@ -251,12 +260,13 @@ def check_variants(names: list[str]) -> list[str]:
 def learning_curve(base, world, plan, scene: str, exposures: list[int], variants: list[str], buffer: int = 600,
                    split: str = "test", epochs: int | None = None, log: Callable[[str], None] = print,
                    done: list[dict] | None = None, on_row: Callable[[dict], None] | None = None,
-                   labels: tuple[str, ...] = ("gt",)) -> dict:
+                   labels: tuple[str, ...] = ("gt",), models_dir: Path | None = None) -> dict:
     """Rows of (exposure, variant): the variant fitted on that exposure's buffer, scored on the
     hidden scene's ``split`` stills with paired gains over the stack's fallback and x-adapter.
     ``done``: rows of an interrupted run (same stack, buffer and split), kept instead of refitted;
     ``on_row`` sees the result after every new row (to save it); ``labels``: the label arms, each
-    row carries its own (rows of files from before the arms read as "gt")."""
+    row carries its own (rows of files from before the arms read as "gt"); ``models_dir``: the folder
+    ``base`` was loaded from, for the "job" row (a fresh agent of it runs the product's job)."""
     if not labels or any(a not in LABELS for a in labels):
         raise DataError(f"label arms {labels!r}: each one of {', '.join(LABELS)}")
     base.eval()
@@ -284,6 +294,14 @@ def learning_curve(base, world, plan, scene: str, exposures: list[int], variants
         log(f"exposure {n}: {drives} drives, buffer train {len(gt_train)} + val {len(gt_val)} ({time.perf_counter() - t:.0f} s)")
         pseudo = None
         for name, arm in todo:
+            if name == "job":
+                if arm != "gt":  # the job's own pseudo-labels come from the fallback, a rival it is judged against
+                    log(f"exposure {n}: the job row takes ground truth only; no {arm} row")
+                    continue
+                rows.append(_job_row(base, models_dir, world, plan, scene, n, buffer, split, drives, stack_params, log))
+                if on_row is not None:
+                    on_row(result)
+                continue
             train_ps, val_ps, teacher = gt_train, gt_val, {}
             if arm == "pseudo":
                 if pseudo is None:
@@ -317,6 +335,26 @@ def learning_curve(base, world, plan, scene: str, exposures: list[int], variants
                 f"{format_gain(row['vs_x_adapter'])} | {row['x_alone']:.3f} | {info['params']} ({row['params_pct']:.2f} %) | "
                 f"{row['wall_s']:.0f} s |")
     return result
+
+
+def _job_row(base, models_dir, world, plan, scene: str, n: int, buffer: int, split: str, drives: int,
+             stack_params: int, log: Callable[[str], None]) -> dict:
+    from adapt.study.exposure_job import job_row
+
+    if models_dir is None:
+        raise DataError("the job row needs the stack's folder (learning_curve's models_dir)")
+    t = time.perf_counter()
+    samples, _ = buffered_samples(plan, scene, n, buffer)
+    row = {"exposure": n, "drives": drives, "train": len(samples), "val": 0, "variant": "job", "labels": "gt",
+           **job_row(base, models_dir, world, plan, scene, samples, split, log)}
+    row["params_pct"] = None if row["params"] is None else round(100 * row["params"] / stack_params, 3)
+    row["wall_s"] = round(time.perf_counter() - t, 1)
+    j, top = row["job"], row["old_scene_top1"]
+    known = ", ".join(f"{s} {format_gain(g)}" for s, g in row["known"].items())
+    log(f"| {n} | job | {j['status']} (kept {j['kept'] or j['adopted'] or '-'}) | {row['map50']:.3f} {row['ci95']} | "
+        f"{format_gain(row['vs_fallback'])} | {format_gain(row['vs_x_adapter'])} | known: {known} | old-scene top-1 "
+        f"{top['before']} -> {top['after']} | job {j['seconds']:.0f} s |")
+    return row
 
 
 def stack_for(plan, scene: str, log: Callable[[str], None] | None = None) -> str:
@@ -361,7 +399,7 @@ def run_exposure(plan, scene: str, out: Path, exposures: list[int], variants: li
         write_json(path, {"stack": name, "epochs": epochs, **result, "env": env}, indent=1)
 
     result = learning_curve(base, world, plan, scene, exposures, variants, buffer, split, epochs, log, done, save,
-                            labels)
+                            labels, models_dir=out / "stacks" / name)
     save(result)
     run = json.loads(path.read_text())
     figure([run], out / f"curve-{scene}.png")

@@ -65,8 +65,25 @@ def table(runs: list[dict]) -> str:
              f"minus {fallback}, paired | minus x-adapter, paired | x alone | parameters (% of stack) | fit seconds |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(_rows(runs), key=lambda r: (r["exposure"], _name(r))):
+        x = "-" if r["x_alone"] is None else f"{r['x_alone']:.3f}"
+        params = "-" if r["params"] is None else f"{r['params']} ({r['params_pct']:.2f} %)"
         lines.append(f"| {r['exposure']} | {r['drives']} | {r['train']} + {r['val']} | {_name(r)} | {r['mode']} | "
                      f"{r['map50']:.3f} [{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}] | {_gain(r['vs_fallback'])} | "
-                     f"{_gain(r['vs_x_adapter'])} | {r['x_alone']:.3f} | {r['params']} ({r['params_pct']:.2f} %) | "
-                     f"{r.get('seconds', '-')} |")
+                     f"{_gain(r['vs_x_adapter'])} | {x} | {params} | "
+                     f"{r.get('seconds', r.get('job', {}).get('seconds', '-'))} |")
+    jobs = [r for r in _rows(runs) if r["variant"] == "job"]
+    if jobs:
+        lines += ["", f"The job rows' adapted bank (mode adaptive, routed by its grown classifier) against the stack it "
+                  f"started from, on every scene's {split} stills:", "",
+                  "| frames seen | job | kept | minus the stack's adaptive on " + scene + " | known scenes: minus the "
+                  "stack's adaptive, paired | old-scene classifier top-1 before -> after | stills routed to |",
+                  "|---|---|---|---|---|---|---|"]
+        for r in jobs:
+            j, top = r["job"], r["old_scene_top1"]
+            known = "; ".join(f"{s} {_gain(g)}" for s, g in r["known"].items())
+            routed = ", ".join(f"{k} {v}" for k, v in (r.get("routing") or {}).items())
+            verdict = "" if j["accepted"] is None else ", accepted" if j["accepted"] else ", rejected"
+            kept = j["kept"] if j["adopted"] in (None, "trained") else f"copy of {j['adopted']}"
+            lines.append(f"| {r['exposure']} | {j['status']}{verdict} | {kept} | "
+                         f"{_gain(r['vs_before'])} | {known} | {top['before']} -> {top['after']} | {routed} |")
     return "\n".join(lines) + "\n"

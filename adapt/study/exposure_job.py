@@ -1,0 +1,92 @@
+"""The learning curve's `job` row: the product's adaptation job on the exposure's buffer, and the
+bank it leaves, scored on every scene.
+
+The other rows force a module on every hidden-scene still. What a car gets is a bank: the job
+(adapt.job.run with the plan's JobConfig, ground-truth labels) trains the module, keeps it or a
+copy on its early-stopping block, grows the classifier, refits the monitor and passes its gate or
+not; the bank then routes each still by its grown classifier. The buffer goes into the store drive
+after drive, so the job's held-out tail (the gate's frames) is the last drives' streets, not
+neighbours of the frames it trained on. Scored on the split's stills of every scene: the adapted
+bank in mode adaptive, paired with the stack it started from (adaptive on each scene; also the
+fallback and x-adapter on the hidden one), and the old scenes' classifier top-1 before and after.
+"""
+from __future__ import annotations
+
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable
+
+from adapt.agent.runtime import Agent
+from adapt.job.params import JobParams, enqueue
+from adapt.study.stages import agent_config
+from detector.data import prepare
+from detector.evaluate import evaluate, paired_gain
+from detector.fusion import count_parameters
+
+ROUTED = "adaptive"
+
+
+def _known_top1(ev: dict, known: list[str]) -> float | None:
+    """Classifier top-1 over the known scenes' stills (each scene weighted by its stills)."""
+    top, images = ev.get("classifier_top1") or {}, ev["images"]
+    have = [s for s in known if top.get(s) is not None]
+    n = sum(images[s] for s in have)
+    return round(sum(top[s] * images[s] for s in have) / n, 4) if n else None
+
+
+def job_row(base, models_dir: Path, world, plan, scene: str, samples: list, split: str,
+            log: Callable[[str], None] = print) -> dict:
+    """Run the job on ``samples`` (``buffered_samples``' pairs, ground truth) in a scratch store
+    beside a fresh agent of ``models_dir`` (the stack ``base`` was loaded from); the row's fields."""
+    fallback = base.config.fallback
+    all_ps = prepare(world, world.indices(split=split), base.image_size)
+    ref = evaluate(base, world, modes=[ROUTED, fallback, "x-adapter"], prepared=all_ps)
+    tmp = Path(tempfile.mkdtemp(prefix="rgbx-expo-job-"))
+    try:
+        cfg = agent_config(plan, "gt")
+        agent = Agent(models_dir, tmp / "agent", cfg, adapt="off", device="cpu", log=log)
+        store = agent.store
+        frames = [s for _, s in samples]
+        cand = store.candidates.open(frames[0].time, capacity=len(frames))
+        for s in frames:
+            _probs, pooled, _st, set_name, det = agent._infer(s)
+            fid = store.log_frame(s.drive, s.frame_index, s.time, None, None, 0.0, True, set_name, rgb=s.rgb, x=s.x,
+                                  features={"pooled": pooled},
+                                  detections={"boxes": det.boxes, "scores": det.scores, "classes": det.classes},
+                                  labels={"boxes": s.boxes, "labels": s.labels}, true_scene=s.scene)
+            store.candidates.add(cand, fid, s.time, pooled)
+        store.candidates.close(cand, "queued")
+        agent.adapt = "inline"
+        jid = enqueue(store, cand, JobParams.of(cfg))
+        t = time.perf_counter()
+        agent.run_job_inline(jid)
+        job_s = time.perf_counter() - t
+        job = store.jobs.get(jid)
+        after = evaluate(agent.model, world, modes=[ROUTED], prepared=all_ps)
+        bank = list(agent.model.sets)
+        name = (job.metrics or {}).get("scene")
+        fs = agent.model.bank[name] if name in agent.model.sets else None
+        params = None if fs is None else count_parameters(fs) + fs.xnorm_values()
+        agent.close()
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    known = [s for s in ref["scenes"] if s != scene]
+    metrics = job.metrics or {}
+    gate = metrics.get("gate") or {}
+    return {"mode": f"{ROUTED} (the adapted bank, routed by its classifier)",
+            "map50": round(after["map50"][ROUTED][scene], 4), "ci95": after["ci95_map50"][ROUTED][scene],
+            "vs_fallback": paired_gain(after, ROUTED, ref, fallback, scene),
+            "vs_x_adapter": paired_gain(after, ROUTED, ref, "x-adapter", scene),
+            "vs_before": paired_gain(after, ROUTED, ref, ROUTED, scene),
+            "known": {s: paired_gain(after, ROUTED, ref, ROUTED, s) for s in known},
+            "known_map50_before": {s: round(ref["map50"][ROUTED][s], 4) for s in known},
+            "old_scene_top1": {"before": _known_top1(ref, known), "after": _known_top1(after, known)},
+            "routing": after["routing"].get(ROUTED, {}).get(scene),
+            "job": {"status": job.status, "error": job.error, "seconds": round(job_s, 1), "bank": bank,
+                    "kept": metrics.get("module_kept"), "adopted": gate.get("adopted"),
+                    "accepted": gate.get("accepted"), "reasons": gate.get("reasons"),
+                    "old_scene_cls_acc": metrics.get("old_scene_cls_acc"), "train_frames": metrics.get("train_frames"),
+                    "held_frames": metrics.get("held_frames")},
+            "params": params, "x_alone": None, "rgb_alone": None}
