@@ -351,7 +351,8 @@ def _job_row(base, models_dir, world, plan, scene: str, n: int, buffer: int, spl
     row["wall_s"] = round(time.perf_counter() - t, 1)
     j, top = row["job"], row["old_scene_top1"]
     known = ", ".join(f"{s} {format_gain(g)}" for s, g in row["known"].items())
-    log(f"| {n} | job | {j['status']} (kept {j['kept'] or j['adopted'] or '-'}) | {row['map50']:.3f} {row['ci95']} | "
+    kept = "rejected" if not j["accepted"] else "kept " + (j["kept"] if j["adopted"] == "trained" else f"a copy of {j['adopted']}")
+    log(f"| {n} | job | {j['status']} ({kept}) | {row['map50']:.3f} {row['ci95']} | "
         f"{format_gain(row['vs_fallback'])} | {format_gain(row['vs_x_adapter'])} | known: {known} | old-scene top-1 "
         f"{top['before']} -> {top['after']} | job {j['seconds']:.0f} s |")
     return row

@@ -1,0 +1,61 @@
+"""The adapted bank after the product's job at the curve's largest exposure, one hidden scene a
+row, with the issue's checks: beats both rivals beyond the paired interval, the kept module is a
+trained one, recovery of the oracle gap, known scenes not below noise, old-scene top-1 drop.
+
+    python docs/results/exposure/bank/table.py > docs/results/exposure/bank/table.md
+
+Reads exposure-SCENE.json beside it (`rgbx loso ... --exposure 2400 --variants job --out W`, copied
+from W) and the oracle's figures on the same test stills from ../recovery.json (recovery.py).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+SCENES = ("night", "snow", "day", "fog", "overcast")
+
+
+def _g(g: dict | None) -> str:
+    if not g:
+        return "-"
+    lo, hi = g["ci95"]
+    s = f"{g['delta']:+.3f} [{lo:+.3f}, {hi:+.3f}]"
+    return f"**{s}**" if lo > 0 else s
+
+
+def main() -> None:
+    oracle = json.loads((HERE.parent / "recovery.json").read_text())["scenes"]
+    print("| hidden scene | job: gate, kept | adapted bank mAP@0.5 | minus agnostic | minus x-adapter | recovery "
+          "(oracle adaptive) | known scenes, worst paired change | old-scene top-1 before -> after | job seconds | "
+          "all five checks |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    met = 0
+    for scene in SCENES:
+        path = HERE / f"exposure-{scene}.json"
+        if not path.is_file():
+            print(f"| {scene} | not run | | | | | | | | |")
+            continue
+        run = json.loads(path.read_text())
+        r = next(r for r in run["rows"] if r["variant"] == "job")
+        j, o = r["job"], oracle[scene]
+        agn = run["base"]["agnostic"]
+        rec = (r["map50"] - agn) / (o["oracle_adaptive"] - agn) if o["oracle_leads"] else None
+        worst_scene, worst = min(r["known"].items(), key=lambda kv: kv[1]["ci95"][1])
+        drop = r["old_scene_top1"]["before"] - r["old_scene_top1"]["after"]
+        beats = r["vs_fallback"]["ci95"][0] > 0 and r["vs_x_adapter"]["ci95"][0] > 0
+        trained = j["accepted"] and j["adopted"] == "trained"
+        known_ok = all(g["ci95"][1] >= 0 for g in r["known"].values())
+        ok = beats and trained and rec is not None and rec >= 0.6 and known_ok and drop <= 0.02
+        met += ok
+        kept = "the trained module" if j["adopted"] == "trained" else f"a copy of {j['adopted']}"
+        gate = "accepted, kept " + kept if j["accepted"] else "rejected"
+        print(f"| {scene} | {gate} | {r['map50']:.3f} | {_g(r['vs_fallback'])} | {_g(r['vs_x_adapter'])} | "
+              f"{'-' if rec is None else f'{rec:.2f}'} ({o['oracle_adaptive']:.3f}; agnostic here {agn:.3f}, "
+              f"there {o['agnostic']:.3f}) | {worst_scene} {_g(worst)} | {r['old_scene_top1']['before']:.3f} -> "
+              f"{r['old_scene_top1']['after']:.3f} | {j['seconds']:.0f} | {'yes' if ok else 'no'} |")
+    print(f"\nScenes meeting all five: {met} of {len(SCENES)} (the issue asks 3).")
+
+
+if __name__ == "__main__":
+    main()
