@@ -64,33 +64,35 @@ def test_the_table_keeps_the_label_arms_apart():
 
 
 def test_the_job_row_runs_the_product_job_and_scores_the_bank_on_every_scene(agent_world):
-    """The job row: the buffer through a real job (gate open: margin -1), then the adapted bank on
-    every scene's test stills, paired with the stack it started from; the table carries it."""
+    """The job row: the buffer through the agent's own enqueue and a real job (gate open: margin
+    -1), then the adapted bank on every scene's test stills at the agent's routing confidence,
+    paired with the stack it started from; its log line and the table carry it."""
     import dataclasses
 
-    from adapt.study.exposure_job import job_row
     from detector.checkpoint import load_models
     from scenarios.loso import get_plan
     from scenarios.paired import PairedDataset
 
     plan = dataclasses.replace(get_plan("tiny"), size=agent_world.size, trigger_frames=30, min_frames=10,
                                min_span_s=1.0, job_epochs=1, job={"gate_margin": -1.0, "gate_level": None,
-                                                    "val_fraction": 0.0})
+                                                                  "val_fraction": 0.0})
     samples, drives = exposure.buffered_samples(plan, "fog", 60, 30)
     assert drives == 1 and len(samples) == 30  # every second frame of one 60-frame drive
     times = [s.time for _, s in samples]
     assert times == sorted(times) and len(set(times)) == len(times)
-    base = load_models(agent_world.models, "cpu")
-    row = job_row(base, agent_world.models, PairedDataset(agent_world.stills), plan, "fog", samples, "test",
-                  log=lambda line: None)
-    assert row["job"]["status"] == "done" and row["job"]["accepted"] is True
-    assert row["job"]["bank"][-1].startswith("new-") and row["params"] > 0
+    world = PairedDataset(agent_world.stills)
+    lines = []
+    row = exposure._job_row(load_models(agent_world.models, "cpu"), agent_world.models, world, plan, "fog", 60, 30,
+                            "test", drives, 1000, lines.append)
+    assert row["job"]["status"] == "done" and row["job"]["accepted"] is True and row["job"]["adopted"] == "trained"
+    assert row["job"]["bank"][-1].startswith("new-") and row["params"] > 0 and row["min_confidence"] == 0.8
+    assert row["buffer"] == 30 and 0 < row["train"] < 30  # the job's own train block, not the whole buffer
     assert set(row["known"]) == {"day", "night"}  # every known scene paired with the stack's adaptive
     assert all(g is not None and g["ci95"] is not None for g in row["known"].values())
     assert 0 <= row["old_scene_top1"]["before"] <= 1 and 0 <= row["old_scene_top1"]["after"] <= 1
-    assert sum(row["routing"].values()) == PairedDataset(agent_world.stills).indices(scenes={"fog"}, split="test").__len__()
+    assert sum(row["routing"].values()) == len(world.indices(scenes={"fog"}, split="test"))
+    assert "| 60 | job | done (kept the trained module) |" in lines[-1]
     run = {"scene": "fog", "split": "test", "base": {"x": 0.1, "rgb": 0.1, "agnostic": 0.1, "x-adapter": 0.1},
-           "rows": [{"exposure": 60, "drives": 1, "train": 30, "val": 0, "variant": "job", "labels": "gt",
-                     "params_pct": 1.0, **row}]}
+           "rows": [row]}
     text = table([run])
-    assert "| 60 | 1 | 30 + 0 | job |" in text and "adapted bank" in text and "| 60 | done, accepted |" in text
+    assert "| job |" in text and "adapted bank" in text and "| 60 | accepted | trained |" in text

@@ -43,7 +43,9 @@ def loso(
                                       "a rerun keeps finished rows; --labels gt|pseudo|both picks the label arms; "
                                       "--only and --retrain do not apply)"),
     variants: str = typer.Option("set,x-adabn+set,x-bn+set,bn+set", "--variants",
-                                 help="with --exposure: module variants, comma list, of " + ", ".join(VARIANTS)),
+                                 help="with --exposure: module variants, comma list, of " + ", ".join(VARIANTS)
+                                 + " ('job': the product's adaptation job on the buffer, then the adapted bank "
+                                 "scored on every scene's stills, known scenes and classifier too)"),
     buffer: int = typer.Option(600, "--buffer", min=10, max=100_000, help="with --exposure: buffered frames at most"),
     split: str = typer.Option("test", "--split", help="with --exposure: stills scored, test | val (val to choose)"),
 ) -> None:

@@ -345,13 +345,17 @@ def _job_row(base, models_dir, world, plan, scene: str, n: int, buffer: int, spl
         raise DataError("the job row needs the stack's folder (learning_curve's models_dir)")
     t = time.perf_counter()
     samples, _ = buffered_samples(plan, scene, n, buffer)
-    row = {"exposure": n, "drives": drives, "train": len(samples), "val": 0, "variant": "job", "labels": "gt",
-           **job_row(base, models_dir, world, plan, scene, samples, split, log)}
+    torch.manual_seed(0)  # as every row: a resumed row is the row an uninterrupted run makes
+    got = job_row(base, models_dir, world, plan, scene, samples, split, log)
+    j = got["job"]  # train / val: the job's own blocks of the buffer (the rest is its gate's tail and gaps)
+    row = {"exposure": n, "drives": drives, "train": j["train_frames"] or 0, "val": j["held_frames"] or 0,
+           "buffer": len(samples), "variant": "job", "labels": "gt", **got}
     row["params_pct"] = None if row["params"] is None else round(100 * row["params"] / stack_params, 3)
     row["wall_s"] = round(time.perf_counter() - t, 1)
-    j, top = row["job"], row["old_scene_top1"]
+    top = row["old_scene_top1"]
     known = ", ".join(f"{s} {format_gain(g)}" for s, g in row["known"].items())
-    kept = "rejected" if not j["accepted"] else "kept " + (j["kept"] if j["adopted"] == "trained" else f"a copy of {j['adopted']}")
+    kept = "rejected" if not j["accepted"] else "kept " + ("the trained module" if j["adopted"] == "trained"
+                                                           else f"a copy of {j['adopted']}")
     log(f"| {n} | job | {j['status']} ({kept}) | {row['map50']:.3f} {row['ci95']} | "
         f"{format_gain(row['vs_fallback'])} | {format_gain(row['vs_x_adapter'])} | known: {known} | old-scene top-1 "
         f"{top['before']} -> {top['after']} | job {j['seconds']:.0f} s |")

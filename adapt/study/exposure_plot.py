@@ -82,8 +82,8 @@ def table(runs: list[dict]) -> str:
             j, top = r["job"], r["old_scene_top1"]
             known = "; ".join(f"{s} {_gain(g)}" for s, g in r["known"].items())
             routed = ", ".join(f"{k} {v}" for k, v in (r.get("routing") or {}).items())
-            verdict = "" if j["accepted"] is None else ", accepted" if j["accepted"] else ", rejected"
-            kept = j["kept"] if j["adopted"] in (None, "trained") else f"copy of {j['adopted']}"
-            lines.append(f"| {r['exposure']} | {j['status']}{verdict} | {kept} | "
+            verdict = "accepted" if j["accepted"] else "rejected" if j["accepted"] is not None else j["status"]
+            kept = "-" if not j["accepted"] else "trained" if j["adopted"] == "trained" else f"copy of {j['adopted']}"
+            lines.append(f"| {r['exposure']} | {verdict} | {kept} | "
                          f"{_gain(r['vs_before'])} | {known} | {top['before']} -> {top['after']} | {routed} |")
     return "\n".join(lines) + "\n"

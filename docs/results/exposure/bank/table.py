@@ -44,7 +44,7 @@ def main() -> None:
         worst_scene, worst = min(r["known"].items(), key=lambda kv: kv[1]["ci95"][1])
         drop = r["old_scene_top1"]["before"] - r["old_scene_top1"]["after"]
         beats = r["vs_fallback"]["ci95"][0] > 0 and r["vs_x_adapter"]["ci95"][0] > 0
-        trained = j["accepted"] and j["adopted"] == "trained"
+        trained = j["accepted"] and j["adopted"] == "trained" and j["kept"] == "trained"
         known_ok = all(g["ci95"][1] >= 0 for g in r["known"].values())
         ok = beats and trained and rec is not None and rec >= 0.6 and known_ok and drop <= 0.02
         met += ok
