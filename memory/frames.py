@@ -34,29 +34,35 @@ def to_jsonable(obj: Any, decimals: int = 3) -> Any:
 
 
 def _rounded(obj: Any, decimals: int = 3) -> Any:
-    """As ``to_jsonable`` but float arrays stay arrays (rounded), for orjson's numpy encoder."""
+    """As ``to_jsonable`` but float arrays stay arrays (rounded), for orjson's numpy encoder;
+    TypeError for anything but plain JSON values and numpy, so ``dumps`` hands it to json."""
     if isinstance(obj, np.ndarray):
-        if np.issubdtype(obj.dtype, np.floating):
+        if obj.ndim == 0 or obj.dtype.kind not in "fiub":
+            return to_jsonable(obj, decimals)
+        if obj.dtype.kind == "f":
             return np.round(obj.astype(np.float64), decimals)
-        return np.ascontiguousarray(obj) if obj.dtype.kind in "iub" else obj.tolist()
+        return np.ascontiguousarray(obj)
     if isinstance(obj, dict):
         return {str(k): _rounded(v, decimals) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [_rounded(v, decimals) for v in obj]
-    return to_jsonable(obj, decimals)
+    if obj is None or type(obj) in (str, int, float, bool) or isinstance(obj, np.generic):
+        return to_jsonable(obj, decimals)
+    raise TypeError(f"not a plain JSON value: {type(obj).__name__}")
 
 
 def dumps(obj: Any) -> str | None:
     """Compact JSON, floats rounded to 1e-3: the same text as ``json.dumps(to_jsonable(obj),
-    separators=(",", ":"))``, written by orjson because the agent logs 100 boxes a frame and the
-    standard encoder took a quarter of a millisecond of each ONNX frame's ten."""
+    separators=(",", ":"))``, written by orjson (the agent logs up to 100 boxes a frame). What
+    orjson would write otherwise goes through json: NaN and inf (orjson writes null), text
+    outside printable ASCII (json escapes it), and types json refuses."""
     if obj is None:
         return None
     try:
         out = orjson.dumps(_rounded(obj), option=orjson.OPT_SERIALIZE_NUMPY)
-    except TypeError:  # a type orjson does not take
+    except TypeError:
         out = b"null"
-    if b"null" in out:  # orjson writes NaN and inf as null; json.dumps keeps them
+    if b"null" in out or not out.isascii() or b"\x7f" in out:
         return json.dumps(to_jsonable(obj), separators=(",", ":"))
     return out.decode()
 

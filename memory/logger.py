@@ -39,8 +39,8 @@ class BackgroundLogger:
     def submit(self, *args: Any, reservoir: tuple[str, np.ndarray] | None = None,
                candidate: tuple[int, float, np.ndarray | None] | None = None,
                **kwargs: Any) -> Future:
-        """Queue ``store.log_frame(*args, **kwargs)``; then, with the new frame id,
-        ``store.reservoir.offer(scene, id, features)`` and ``store.candidates.add(cand_id, id, time,
+        """Queue ``store.log_frame(*args, reservoir=reservoir, **kwargs)`` (the offer in the row's
+        transaction); then, with the new frame id, ``store.candidates.add(cand_id, id, time,
         features)`` when given. Returns a Future of the frame id."""
         self._raise()
         fut: Future = Future()

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from memory.blobs import decode_npy, encode_npy
+from memory.errors import StoreError
 
 
 @dataclass(frozen=True)
@@ -45,9 +46,17 @@ class ReservoirItem:
     offered_n: int  # the item's position in its scene's stream (1-based)
 
 
+def check_scene(scene) -> str:
+    """A reservoir's scene: a non-empty name (a NULL key would open a new reservoir per offer)."""
+    if not isinstance(scene, str) or not scene:
+        raise StoreError(f"reservoir offer: the scene must be a non-empty name, got {scene!r}")
+    return scene
+
+
 def offer(conn: sqlite3.Connection, policy: ReservoirPolicy, scene: str, frame_id: int,
           features: np.ndarray, capacity: int) -> bool:
     """Offer one frame inside the caller's write transaction; True if it was kept."""
+    check_scene(scene)
     row = conn.execute("SELECT seen, capacity FROM reservoir_scenes WHERE scene = ?",
                        [scene]).fetchone()
     if row is None:

@@ -19,8 +19,7 @@ Typical use (the agent)::
     fid = store.log_frame("drive-0", 17, 1.7, "day", {"day": .9, "night": .1}, novelty=0.2,
                           flagged=False, chosen_set="day", rgb=rgb, x=x,
                           features={"pooled": vec}, detections={"boxes": b, "scores": s,
-                          "classes": c})
-    store.reservoir.offer("day", fid, vec)
+                          "classes": c}, reservoir=("day", vec))   # offered in the row's transaction
     if store.bank.version() != seen_version: ...            # cheap poll for hot reload
 """
 from __future__ import annotations
@@ -437,6 +436,8 @@ class Store:
         ``reservoir``: ``(scene, pooled features)`` offered to that scene's reservoir in the same
         transaction as the row (``store.reservoir.offer`` would commit a second one per frame).
         """
+        if reservoir is not None:
+            _res.check_scene(reservoir[0])  # before any blob is written
         if rgb is not None and x is not None and np.asarray(rgb).shape[:2] != np.asarray(x).shape[:2]:
             raise StoreError(f"frame {drive}/{index}: rgb {np.shape(rgb)} and x {np.shape(x)} "
                              f"do not pair")
@@ -471,8 +472,7 @@ class Store:
                 c.execute("INSERT INTO features(frame_id, name, sha, shape, dtype) "
                           "VALUES (?, ?, ?, ?, ?)", [fid, name, b[0], shape, dtype])
             if reservoir is not None:
-                _res.offer(c, self.policy, reservoir[0], fid, np.asarray(reservoir[1]),
-                                 self.config.reservoir_capacity)
+                _res.offer(c, self.policy, reservoir[0], fid, np.asarray(reservoir[1]), self.config.reservoir_capacity)
         return fid
 
     def _npy_blob(self, name: str, arr: np.ndarray, half: bool

@@ -95,3 +95,17 @@ def test_an_offer_made_with_the_frame_row_keeps_the_same_draws(tmp_path):
             kept[joint] = [(it.frame_id, it.offered_n, it.features.tolist()) for it in s.reservoir.items("day")]
             assert s.reservoir.counts()["day"]["seen"] == 60
     assert kept[True] == kept[False] and len(kept[True]) == 5
+
+
+def test_an_offer_without_a_scene_name_is_refused_before_anything_is_written(tmp_path):
+    import pytest
+
+    from memory.errors import StoreError
+
+    with Store.open(tmp_path / "agent") as s:
+        for scene in (None, ""):
+            with pytest.raises(StoreError, match="non-empty name"):
+                s.log_frame("d", 1, 1.0, None, None, 0.0, False, "day", reservoir=(scene, np.zeros(2, np.float32)))
+            with pytest.raises(StoreError, match="non-empty name"):
+                s.reservoir.offer(scene, 1, np.zeros(2, np.float32))
+        assert s.reservoir.counts() == {} and s.frame_count() == 0

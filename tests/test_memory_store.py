@@ -473,7 +473,10 @@ def test_the_frames_log_json_is_the_standard_encoders_text():
               "classes": rng.integers(0, 3, 100)},
              {"day": 0.12345, "night": np.float32(0.5)}, {"boxes": np.zeros((0, 4)), "labels": np.zeros(0, np.int64)},
              {"t": np.arange(6).reshape(2, 3).T, "b": np.array([True, False]), "s": np.array(["a"])},
-             {1: [np.int64(3), np.float16(0.5), None]}, {"nan": float("nan"), "inf": np.array([np.inf])}]
+             {1: [np.int64(3), np.float16(0.5), None]}, {"nan": float("nan"), "inf": np.array([np.inf])},
+             {"zero_d": np.array(3), "flag": np.array(True)}, {"text": "caf\u00e9 \u2028 a\x7fb"}]
     for c in cases:
         assert dumps(c) == json.dumps(to_jsonable(c), separators=(",", ":"))
     assert dumps(None) is None
+    with pytest.raises(TypeError):  # what json.dumps refused, dumps refuses too
+        dumps({"when": __import__("datetime").date(2026, 1, 1)})

@@ -36,7 +36,7 @@ def _smoother_mean(prev: float | None, raw: float, history: deque, cfg: "Hystere
 
 
 def _smoother_median(prev: float | None, raw: float, history: deque, cfg: "HysteresisConfig") -> float:
-    return float(statistics.median(history))  # np.median's value, at a tenth of its cost on a few floats
+    return float(statistics.median(history))  # np.median's value without numpy's per-call overhead on a few floats
 
 
 # name -> f(previous smoothed or None, raw, last `window` raw scores incl. this one, config).
