@@ -91,7 +91,7 @@ def test_the_job_row_runs_the_product_job_and_scores_the_bank_on_every_scene(age
     assert all(g is not None and g["ci95"] is not None for g in row["known"].values())
     assert 0 <= row["old_scene_top1"]["before"] <= 1 and 0 <= row["old_scene_top1"]["after"] <= 1
     assert sum(row["routing"].values()) == len(world.indices(scenes={"fog"}, split="test"))
-    assert "| 60 | job | done (kept the trained module) |" in lines[-1]
+    assert "| 60 | job | done (kept the trained module; " in lines[-1]
     run = {"scene": "fog", "split": "test", "base": {"x": 0.1, "rgb": 0.1, "agnostic": 0.1, "x-adapter": 0.1},
            "rows": [row]}
     text = table([run])

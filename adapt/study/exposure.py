@@ -356,7 +356,8 @@ def _job_row(base, models_dir, world, plan, scene: str, n: int, buffer: int, spl
     known = ", ".join(f"{s} {format_gain(g)}" for s, g in row["known"].items())
     kept = "rejected" if not j["accepted"] else "kept " + ("the trained module" if j["adopted"] == "trained"
                                                            else f"a copy of {j['adopted']}")
-    log(f"| {n} | job | {j['status']} ({kept}) | {row['map50']:.3f} {row['ci95']} | "
+    log(f"| {n} | job | {j['status']} ({kept}; {j['accepted_jobs']} of {j['jobs']} jobs accepted) | "
+        f"{row['map50']:.3f} {row['ci95']} | "
         f"{format_gain(row['vs_fallback'])} | {format_gain(row['vs_x_adapter'])} | known: {known} | old-scene top-1 "
         f"{top['before']} -> {top['after']} | job {j['seconds']:.0f} s |")
     return row

@@ -91,6 +91,7 @@ def job_row(base, models_dir: Path, world, plan, scene: str, samples: list, spli
                 "held_frames": metrics.get("held_frames"), "seconds_by_step": metrics.get("seconds")}
 
     infos = [job_info(j) for j in jobs]
+    lead = next((i for i in infos if i["accepted"]), infos[0])  # the row speaks for an accepted job if any
     return {"mode": f"{ROUTED} (the adapted bank, routed by its classifier at {conf})", "min_confidence": conf,
             "map50": round(after["map50"][ROUTED][scene], 4), "ci95": after["ci95_map50"][ROUTED][scene],
             "vs_fallback": paired_gain(after, ROUTED, ref, fallback, scene),
@@ -101,5 +102,6 @@ def job_row(base, models_dir: Path, world, plan, scene: str, samples: list, spli
             "old_scene_top1": {"before": _known_top1(ref, known), "after": _known_top1(after, known)},
             "routing": after["routing"].get(ROUTED, {}).get(scene),
             "routing_before": ref["routing"].get(ROUTED, {}).get(scene),
-            "job": {**infos[0], "seconds": round(job_s, 1), "bank": bank, "jobs": len(infos)},
+            "job": {**lead, "seconds": round(job_s, 1), "bank": bank, "jobs": len(infos),
+                    "accepted_jobs": sum(bool(i["accepted"]) for i in infos)},
             "jobs": infos, "params": sum(params) if params else None, "x_alone": None, "rgb_alone": None}
