@@ -38,18 +38,21 @@ def main() -> None:
             continue
         run = json.loads(path.read_text())
         r = next(r for r in run["rows"] if r["variant"] == "job")
-        j, o = r["job"], oracle[scene]
+        jobs = r.get("jobs") or [r["job"]]  # the agent's split may queue several jobs
+        accepted = [i for i in jobs if i["accepted"]]
+        j, o = {**r["job"], **(accepted[0] if accepted else jobs[0])}, oracle[scene]
         agn = run["base"]["agnostic"]
         rec = (r["map50"] - agn) / (o["oracle_adaptive"] - agn) if o["oracle_leads"] else None
         worst_scene, worst = min(r["known"].items(), key=lambda kv: kv[1]["ci95"][1])
         drop = r["old_scene_top1"]["before"] - r["old_scene_top1"]["after"]
         beats = r["vs_fallback"]["ci95"][0] > 0 and r["vs_x_adapter"]["ci95"][0] > 0
-        trained = j["accepted"] and j["adopted"] == "trained" and j["kept"] == "trained"
+        trained = bool(accepted) and all(i["adopted"] == "trained" and i["kept"] == "trained" for i in accepted)
         known_ok = all(g["ci95"][1] >= 0 for g in r["known"].values())
         ok = beats and trained and rec is not None and rec >= 0.6 and known_ok and drop <= 0.02
         met += ok
         kept = "the trained module" if j["adopted"] == "trained" else f"a copy of {j['adopted']}"
-        gate = "accepted, kept " + kept if j["accepted"] else "rejected"
+        gate = ("accepted, kept " + kept if accepted else "rejected") + (
+            f" ({len(accepted)} of {len(jobs)} jobs accepted)" if len(jobs) > 1 else "")
         print(f"| {scene} | {gate} | {r['map50']:.3f} | {_g(r['vs_fallback'])} | {_g(r['vs_x_adapter'])} | "
               f"{'-' if rec is None else f'{rec:.2f}'} ({o['oracle_adaptive']:.3f}; agnostic here {agn:.3f}, "
               f"there {o['agnostic']:.3f}) | {worst_scene} {_g(worst)} | {r['old_scene_top1']['before']:.3f} -> "
