@@ -50,7 +50,8 @@ def main() -> None:
         known_ok = all(g["ci95"][1] >= 0 for g in r["known"].values())
         ok = beats and trained and rec is not None and rec >= 0.6 and known_ok and drop <= 0.02
         met += ok
-        kept = "the trained module" if j["adopted"] == "trained" else f"a copy of {j['adopted']}"
+        kept = (f"a copy of {j['adopted']}" if j["adopted"] != "trained" else "the trained module"
+                if j["kept"] == "trained" else f"{j['kept']}'s set with its own trained X normalisation")
         gate = ("accepted, kept " + kept if accepted else "rejected") + (
             f" ({len(accepted)} of {len(jobs)} jobs accepted)" if len(jobs) > 1 else "")
         print(f"| {scene} | {gate} | {r['map50']:.3f} | {_g(r['vs_fallback'])} | {_g(r['vs_x_adapter'])} | "
