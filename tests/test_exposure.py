@@ -82,8 +82,8 @@ def test_the_job_row_runs_the_product_job_and_scores_the_bank_on_every_scene(age
     assert times == sorted(times) and len(set(times)) == len(times)
     world = PairedDataset(agent_world.stills)
     lines = []
-    row = exposure._job_row(load_models(agent_world.models, "cpu"), agent_world.models, world, plan, "fog", 60, 30,
-                            "test", drives, 1000, lines.append)
+    row = exposure._job_row(load_models(agent_world.models, "cpu"), agent_world.models, world, plan, "fog", 60,
+                            samples, "test", drives, 1000, lines.append)
     assert row["job"]["status"] == "done" and row["job"]["accepted"] is True and row["job"]["adopted"] == "trained"
     assert row["job"]["bank"][-1].startswith("new-") and row["params"] > 0 and row["min_confidence"] == 0.8
     assert row["buffer"] == 30 and 0 < row["train"] < 30  # the job's own train block, not the whole buffer

@@ -228,14 +228,13 @@ class Agent:
         unknown = st.state == "unknown"
         keep_images = unknown or st.over
         labels = ({"boxes": np.asarray(s.boxes), "labels": np.asarray(s.labels)} if s.labelled else None)
+        replay = not unknown and not st.over and scene is not None and conf >= self.config.min_confidence
         fid = self.store.log_frame(
             s.drive, s.frame_index, t, scene, {k: float(v) for k, v in zip(scenes, probs)}, st.raw, unknown, set_name,
             rgb=s.rgb if keep_images else None, x=s.x if keep_images else None,
             features={"pooled": pooled} if keep_images else None,
             detections={"boxes": det.boxes, "scores": det.scores, "classes": det.classes},
-            labels=labels, true_scene=s.scene,
-            reservoir=(scene, pooled) if not unknown and not st.over and scene is not None
-            and conf >= self.config.min_confidence else None)
+            labels=labels, true_scene=s.scene, reservoir=(scene, pooled) if replay else None)
         self.recent.append((st.index, fid, t, pooled, keep_images, scene))
         jobs = self._buffer(st, fid, t, pooled)
         return FrameResult(fid, s.frame_index, t, scene, conf, st.raw, st.smoothed, st.state, st.event, set_name,

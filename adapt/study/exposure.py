@@ -119,13 +119,13 @@ def buffered_samples(plan, scene: str, n: int, buffer: int):
     return out, drives
 
 
-def exposure_data(plan, scene: str, n: int, buffer: int, model):
-    """(train, val) PreparedSets of exposure n: each drive's last VAL_FRACTION (after GAP frames) validates."""
-    samples, drives = buffered_samples(plan, scene, n, buffer)
+def exposure_blocks(samples: list, model):
+    """(train, val) PreparedSets of ``buffered_samples``' pairs: each drive's last VAL_FRACTION
+    (after GAP frames) validates."""
     train = [s for (_, i, cut), s in samples if i < cut - GAP]
     val = [s for (_, i, cut), s in samples if i >= cut]
     prep = lambda ss: prepare_samples(iter(ss), len(ss), model.image_size, model.class_names)  # noqa: E731
-    return prep(train), prep(val), drives
+    return prep(train), prep(val)
 
 
 def pseudo_labelled(base, ps, teacher: str = TEACHER):
@@ -290,7 +290,8 @@ def learning_curve(base, world, plan, scene: str, exposures: list[int], variants
         if not todo:
             continue
         t = time.perf_counter()
-        gt_train, gt_val, drives = exposure_data(plan, scene, n, buffer, base)
+        samples, drives = buffered_samples(plan, scene, n, buffer)  # rendered once: the module rows' and the job row's
+        gt_train, gt_val = exposure_blocks(samples, base)
         log(f"exposure {n}: {drives} drives, buffer train {len(gt_train)} + val {len(gt_val)} ({time.perf_counter() - t:.0f} s)")
         pseudo = None
         for name, arm in todo:
@@ -298,7 +299,7 @@ def learning_curve(base, world, plan, scene: str, exposures: list[int], variants
                 if arm != "gt":  # the job's own pseudo-labels come from the fallback, a rival it is judged against
                     log(f"exposure {n}: the job row takes ground truth only; no {arm} row")
                     continue
-                rows.append(_job_row(base, models_dir, world, plan, scene, n, buffer, split, drives, stack_params, log))
+                rows.append(_job_row(base, models_dir, world, plan, scene, n, samples, split, drives, stack_params, log))
                 if on_row is not None:
                     on_row(result)
                 continue
@@ -337,14 +338,13 @@ def learning_curve(base, world, plan, scene: str, exposures: list[int], variants
     return result
 
 
-def _job_row(base, models_dir, world, plan, scene: str, n: int, buffer: int, split: str, drives: int,
+def _job_row(base, models_dir, world, plan, scene: str, n: int, samples: list, split: str, drives: int,
              stack_params: int, log: Callable[[str], None]) -> dict:
     from adapt.study.exposure_job import job_row
 
     if models_dir is None:
         raise DataError("the job row needs the stack's folder (learning_curve's models_dir)")
     t = time.perf_counter()
-    samples, _ = buffered_samples(plan, scene, n, buffer)
     torch.manual_seed(0)  # as every row: a resumed row is the row an uninterrupted run makes
     got = job_row(base, models_dir, world, plan, scene, samples, split, log)
     j = got["job"]  # train / val: the job's own blocks of the buffer (the rest is its gate's tail and gaps)

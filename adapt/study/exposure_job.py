@@ -57,9 +57,9 @@ def job_row(base, models_dir: Path, world, plan, scene: str, samples: list, spli
             store = agent.store
             frames = [s for _, s in samples]
             cand = store.candidates.open(frames[0].time, capacity=len(frames))
+            scenes = list(agent.model.scenes)  # the stack's: no job runs before the buffer is whole
             for s in frames:
                 probs, pooled, _st, set_name, det = agent._infer(s)
-                scenes = list(agent.model.scenes)
                 fid = store.log_frame(s.drive, s.frame_index, s.time, scenes[int(probs.argmax())],
                                       {k: float(v) for k, v in zip(scenes, probs)}, 0.0, True, set_name,
                                       rgb=s.rgb, x=s.x, features={"pooled": pooled},
