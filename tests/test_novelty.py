@@ -337,3 +337,40 @@ def test_split_conditions_keeps_one_blob_whole():
     # too few frames for two conditions of min_size each: one condition, no fitting
     small = find_conditions(np.random.default_rng(0).normal(size=(15, 4)), min_size=10)
     assert small.n_conditions == 1 and small.bic == {}
+
+
+def test_split_conditions_merges_a_piece_that_alternates_with_another_in_time():
+    """Two blobs whose frames come and go in runs of 2-3 (a kind of street inside one scene) are
+    one condition; the same blobs one after the other are two, also when two streams' frames
+    interleave in time."""
+    rng = np.random.default_rng(3)
+    base = np.r_[10.0, np.zeros(31)]
+    a, b = blob(rng, 160, base), blob(rng, 160, base + np.r_[0.0, 8.0, np.zeros(30)])
+    assert find_conditions(np.r_[a, b], np.arange(320.0)).n_conditions == 2
+    pattern = np.tile(np.r_[np.zeros(3), np.ones(2)], 64).astype(bool)  # a a a b b ...
+    x = np.empty((320, 32))
+    x[~pattern], x[pattern] = np.r_[a, blob(rng, 32, base)], b[:128]
+    split = find_conditions(x, np.arange(320.0))
+    assert split.n_conditions == 1 and not split.labels.any() and "merged" in split.reason, split.reason
+    kept = find_conditions(x, np.arange(320.0), min_run=1.0)  # no merging: the blobs are apart
+    assert kept.n_conditions == 2
+    # two cars at the same times, one a then b, the other b then a: per stream the runs are long
+    cars = np.r_[a[:80], b[:80], b[80:], a[80:]]
+    times = np.r_[np.arange(160.0), np.arange(160.0)]
+    streams = ["car1"] * 160 + ["car2"] * 160
+    two = find_conditions(cars, times, streams=streams)
+    assert two.n_conditions == 2 and np.bincount(two.labels).tolist() == [160, 160], two.reason
+    assert find_conditions(cars, times).n_conditions == 1  # as one stream, a and b alternate frame by frame
+    with pytest.raises(ValueError, match="stream names"):
+        find_conditions(cars, times, streams=streams[:-1])
+
+
+def test_mahalanobis_embed_makes_its_distance_euclidean():
+    rng = np.random.default_rng(0)
+    x = np.r_[rng.normal(0, 1, (200, 6)), rng.normal(3, 2, (200, 6))]
+    mon = NoveltyMonitor(MonitorConfig(score="mahalanobis", normalize=False)).fit(
+        features=x, labels=np.r_[np.zeros(200, int), np.ones(200, int)])
+    e, mu = mon.embed(x[:50]), mon.embed(mon.scorer_.means_)
+    d2 = ((e[:, None, :] - mu[None, :, :]) ** 2).sum(-1).min(axis=1)
+    assert np.allclose(d2, mon.score(features=x[:50]), rtol=1e-6, atol=1e-8)
+    assert NoveltyMonitor(MonitorConfig(score="msp")).fit(logits=rng.normal(size=(10, 3))).embed(x) is None

@@ -322,7 +322,11 @@ class Agent:
         if not refine:  # a refinement is one scene by construction: its next version trains on the whole buffer
             feats = np.stack([it.features for it in items]).astype(np.float32)
             times = np.asarray([it.time for it in items])
-            split = find_conditions(feats, times, max_clusters=self.config.max_clusters,
+            drives = [f.drive for f in self.store.frames([it.frame_id for it in items])]
+            # the monitor's metric separates scenes; raw pooled features split by street
+            embedded = self.monitor.embed(feats)
+            split = find_conditions(feats if embedded is None else embedded, times, streams=drives,
+                                    normalize=embedded is None, max_clusters=self.config.max_clusters,
                                     min_size=self.config.min_frames, seed=self.config.job.seed)
         groups = [cand_id]
         if split is not None and split.n_conditions > 1:

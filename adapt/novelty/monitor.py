@@ -257,6 +257,14 @@ class MahalanobisScore(_FeatureScore):
         self._quad_mu = np.einsum("cd,cd->c", self.means_ @ self.precision_, self.means_)
         return self
 
+    def embed(self, features) -> np.ndarray:
+        """Features in the space where this score's distance is Euclidean (prepared, then whitened
+        by the shared precision): frames of two known scenes are as far apart there as it sees them."""
+        self._require_fitted()
+        x = self._prep(features)
+        _check_width(x.shape[1], self.means_.shape[1], self.name, "dim")
+        return x @ np.linalg.cholesky(self.precision_)
+
     def score(self, logits=None, features=None) -> np.ndarray:
         self._require_fitted()
         x = self._prep(features)
@@ -381,6 +389,13 @@ class NoveltyMonitor:
         """Raw per-frame novelty scores, shape (frames,), higher = more novel."""
         self._require("scorer_", "fit")
         return self.scorer_.score(logits=logits, features=features)
+
+    def embed(self, features) -> np.ndarray | None:
+        """Features in the score's own metric space (mahalanobis: whitened), or None for scores
+        with no such space; the agent splits a buffer into conditions there."""
+        self._require("scorer_", "fit")
+        embed = getattr(self.scorer_, "embed", None)
+        return None if embed is None else embed(features)
 
     def calibrate(self, logits=None, features=None, tpr: float | None = None) -> float:
         """Set threshold_ on known-scene VALIDATION frames (not the training frames: knn and
