@@ -79,3 +79,21 @@ def test_no_function_is_over_80_lines(path):
     long = [f"{n.name} ({n.end_lineno - n.lineno + 1} lines, line {n.lineno})" for n in ast.walk(ast.parse(path.read_text()))
             if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.end_lineno - n.lineno + 1 > 80]
     assert not long, f"{path.relative_to(ROOT)}: split {long}"
+
+
+def _is_property(fn: ast.FunctionDef) -> bool:
+    return any(ast.unparse(d) in ("property", "functools.cached_property", "cached_property") or
+               ast.unparse(d).endswith((".setter", ".getter")) for d in fn.decorator_list)
+
+
+@pytest.mark.parametrize("path", _sources(), ids=lambda p: str(p.relative_to(ROOT)))
+def test_no_class_has_over_30_public_methods(path):
+    """Properties read as attributes and are not counted."""
+    big = []
+    for n in ast.walk(ast.parse(path.read_text())):
+        if isinstance(n, ast.ClassDef):
+            public = [m.name for m in n.body if isinstance(m, (ast.FunctionDef, ast.AsyncFunctionDef))
+                      and not m.name.startswith("_") and not _is_property(m)]
+            if len(public) > 30:
+                big.append(f"{n.name} ({len(public)})")
+    assert not big, f"{path.relative_to(ROOT)}: {big} public methods; group them by object"
