@@ -174,16 +174,37 @@ def decode_png(data: bytes, what: str = "image") -> np.ndarray:
     return img
 
 
+# (dtype.str, shape) -> the header np.save writes for it; bounded, shapes repeat frame after frame
+_NPY_HEADERS: dict[tuple[str, tuple[int, ...]], bytes] = {}
+_NPY_HEADERS_MAX = 256
+
+
 def encode_npy(arr: np.ndarray, half: bool = False) -> bytes:
-    """``.npy`` bytes; ``half`` stores floating arrays as float16 (feature caches)."""
+    """``.npy`` bytes; ``half`` stores floating arrays as float16 (feature caches).
+
+    The bytes are np.save's: plain numeric dtypes reuse the header np.save wrote for the same
+    dtype and shape the first time and append the raw data (np.save's own header parsing costs
+    more than the data of a pooled vector)."""
     arr = np.asarray(arr)
     if arr.dtype == object:
         raise StoreError("object arrays cannot be stored")
     if half and np.issubdtype(arr.dtype, np.floating):
         arr = arr.astype(np.float16)
+    arr = np.ascontiguousarray(arr)
+    dt = arr.dtype
+    simple = dt.kind in "biufc" and dt.fields is None and dt.subdtype is None
+    key = (dt.str, arr.shape)
+    header = _NPY_HEADERS.get(key) if simple else None
+    if header is not None:
+        return header + arr.tobytes()
     buf = io.BytesIO()
-    np.save(buf, np.ascontiguousarray(arr), allow_pickle=False)
-    return buf.getvalue()
+    np.save(buf, arr, allow_pickle=False)
+    out = buf.getvalue()
+    if simple:
+        if len(_NPY_HEADERS) >= _NPY_HEADERS_MAX:
+            _NPY_HEADERS.clear()
+        _NPY_HEADERS[key] = out[:len(out) - arr.nbytes]
+    return out
 
 
 def decode_npy(data: bytes, what: str = "array") -> np.ndarray:

@@ -480,3 +480,40 @@ def test_the_frames_log_json_is_the_standard_encoders_text():
     assert dumps(None) is None
     with pytest.raises(TypeError):  # what json.dumps refused, dumps refuses too
         dumps({"when": __import__("datetime").date(2026, 1, 1)})
+
+
+def test_encode_npy_writes_np_saves_bytes():
+    """encode_npy's cached header + raw data is byte for byte what np.save writes, on the first
+    call for a dtype and shape and on later ones (0-d, non-contiguous, big-endian, structured)."""
+    import io
+
+    from memory import blobs
+    from memory.blobs import decode_npy, encode_npy
+
+    def reference(a, half=False):
+        a = np.asarray(a)
+        if half and np.issubdtype(a.dtype, np.floating):
+            a = a.astype(np.float16)
+        buf = io.BytesIO()
+        np.save(buf, np.ascontiguousarray(a), allow_pickle=False)
+        return buf.getvalue()
+
+    rng = np.random.default_rng(0)
+    base = rng.standard_normal((6, 5, 4))
+    cases = [base.astype(np.float32)[0, 0], base.astype(np.float32), base.astype(np.float64)[::2, :, 1:],
+             base.T, np.asfortranarray(base), np.float32(2.5), np.array(7, np.int64), np.zeros((0, 4)),
+             np.arange(12, dtype=np.uint8).reshape(3, 4), np.array([True, False]),
+             base[0].astype(np.complex64), base[0].astype(">f4"), base[0].astype(np.int16)[:, ::-1],
+             np.zeros(3, dtype=[("a", "<f4"), ("b", "<i2")]), np.array(["2026-01-01", "2026-01-03"], dtype="datetime64[D]"),
+             rng.standard_normal((1, 100000)).astype(np.float32)]
+    blobs._NPY_HEADERS.clear()
+    for _ in range(2):  # the first pass fills the header cache, the second reads it
+        for c in cases:
+            for half in (False, True):
+                got = encode_npy(c, half)
+                assert got == reference(c, half), (np.asarray(c).dtype, np.shape(c), half)
+                back = decode_npy(got)
+                assert back.shape == (np.shape(c) or (1,)) and back.tobytes() == np.asarray(c).astype(back.dtype).tobytes()
+    assert ("<f4", (4,)) in blobs._NPY_HEADERS and not any(k[0].startswith("|V") for k in blobs._NPY_HEADERS)
+    with pytest.raises(StoreError):
+        encode_npy(np.array([{}], dtype=object))
