@@ -57,16 +57,15 @@ def offer(conn: sqlite3.Connection, policy: ReservoirPolicy, scene: str, frame_i
           features: np.ndarray, capacity: int) -> bool:
     """Offer one frame inside the caller's write transaction; True if it was kept."""
     check_scene(scene)
-    row = conn.execute("SELECT seen, capacity FROM reservoir_scenes WHERE scene = ?",
+    # one statement counts the offer and reads the count back (a scene keeps the capacity it started with)
+    row = conn.execute("UPDATE reservoir_scenes SET seen = seen + 1 WHERE scene = ? RETURNING seen, capacity",
                        [scene]).fetchone()
     if row is None:
-        conn.execute("INSERT INTO reservoir_scenes(scene, seen, capacity) VALUES (?, 0, ?)",
+        conn.execute("INSERT INTO reservoir_scenes(scene, seen, capacity) VALUES (?, 1, ?)",
                      [scene, capacity])
-        seen = 0
+        n = 1
     else:
-        seen, capacity = row  # a scene keeps the capacity it started with
-    n = seen + 1
-    conn.execute("UPDATE reservoir_scenes SET seen = ? WHERE scene = ?", [n, scene])
+        n, capacity = row
     slot = policy.slot_for(scene, n, capacity)
     if slot is None:
         return False

@@ -109,3 +109,41 @@ def test_an_offer_without_a_scene_name_is_refused_before_anything_is_written(tmp
             with pytest.raises(StoreError, match="non-empty name"):
                 s.reservoir.offer(scene, 1, np.zeros(2, np.float32))
         assert s.reservoir.counts() == {} and s.frame_count() == 0
+
+
+def test_offer_writes_the_rows_the_select_then_update_offer_wrote(tmp_path):
+    """The one-statement offer (UPDATE ... RETURNING) leaves the tables as the former SELECT,
+    INSERT/UPDATE offer did: counts, capacities kept per scene after a config change, items."""
+    from memory.blobs import encode_npy
+    from memory.reservoir import offer
+
+    def reference(conn, policy, scene, frame_id, features, capacity):
+        row = conn.execute("SELECT seen, capacity FROM reservoir_scenes WHERE scene = ?", [scene]).fetchone()
+        if row is None:
+            conn.execute("INSERT INTO reservoir_scenes(scene, seen, capacity) VALUES (?, 0, ?)", [scene, capacity])
+            seen = 0
+        else:
+            seen, capacity = row
+        n = seen + 1
+        conn.execute("UPDATE reservoir_scenes SET seen = ? WHERE scene = ?", [n, scene])
+        slot = policy.slot_for(scene, n, capacity)
+        if slot is None:
+            return False
+        conn.execute("INSERT OR REPLACE INTO reservoir(scene, slot, frame_id, features, offered_n) "
+                     "VALUES (?, ?, ?, ?, ?)", [scene, slot, frame_id, encode_npy(features), n])
+        return True
+
+    tables = {}
+    for name, fn in (("new", offer), ("old", reference)):
+        with Store.open(tmp_path / name, config=StoreConfig(reservoir_capacity=4, seed=3)) as s:
+            for k in range(1, 80):
+                if k == 40:
+                    s.update_config(reservoir_capacity=7)  # "fog" starts after this, "day" keeps 4
+                scene = "day" if k % 3 or k < 40 else "fog"
+                fid = s.log_frame("d", k, float(k), scene, None, 0.0, False, "day")
+                with s._write() as c:
+                    fn(c, s.policy, scene, fid, np.array([k, k / 7], np.float32), s.config.reservoir_capacity)
+            tables[name] = [s.conn.execute(f"SELECT * FROM {t} ORDER BY 1, 2").fetchall()
+                            for t in ("reservoir_scenes", "reservoir")]
+    assert tables["new"] == tables["old"]
+    assert [r[2] for r in tables["new"][0]] == [4, 7] and len(tables["new"][1]) == 11
