@@ -109,9 +109,10 @@ class BankSync:
         self.monitor = base_monitor
         self.state = BankState()
 
-    def sync(self, store: Store, force: bool = False) -> bool:
-        """Load what changed since the last call; True if anything did. Cheap when nothing did."""
-        version = store.bank.version()
+    def sync(self, store: Store, force: bool = False, version: int | None = None) -> bool:
+        """Load what changed since the last call; True if anything did. Cheap when nothing did.
+        ``version``: the bank version the caller has just read (saves reading it again)."""
+        version = store.bank.version() if version is None else int(version)
         if version == self.state.version and not force:
             return False
         entries = [e for e in store.bank.active(SET_KIND) if e.name not in self.base_sets]

@@ -176,7 +176,7 @@ class Agent:
         if version == self._bad_bank_version:
             return False
         try:
-            changed = self.bank.sync(self.store)
+            changed = self.bank.sync(self.store, version=version)
         except (StoreError, ModelError) as e:  # a broken entry must not stop the driving loop
             self._bad_bank_version = version
             self.log(f"bank version {version} not loaded, driving on with the current bank: {e}")
