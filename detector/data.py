@@ -127,6 +127,24 @@ def prepare_samples(samples: Iterable[Sample], n: int, size: int, class_names: S
                        names, list(class_names))
 
 
+def prepare_frame(s: Sample, size: int, class_names: Sequence[str]) -> tuple[np.ndarray, np.ndarray, float]:
+    """One frame as ``prepare_samples([s], 1, ...)`` prepares it, with the same checks: rgb
+    (1, S, S, 3) and x (1, S, S) uint8 and the scale (float32, as ``PreparedSet.scale`` holds
+    it). A frame that is already S x S uint8 is its own letterbox, so it is used without a copy
+    (read-only: the model's input is a float copy)."""
+    rgb, x = s.rgb, s.x
+    if not (isinstance(rgb, np.ndarray) and isinstance(x, np.ndarray) and rgb.dtype == x.dtype == np.uint8
+            and rgb.shape == (size, size, 3) and x.shape == (size, size)
+            and rgb.flags.c_contiguous and x.flags.c_contiguous):
+        ps = prepare_samples([s], 1, size, class_names)
+        return ps.rgb, ps.x, float(ps.scale[0])
+    np.asarray(s.boxes, np.float32).reshape(-1, 4)  # what prepare_sample refuses, this refuses too
+    labels = np.asarray(s.labels, np.int64).reshape(-1)
+    if len(labels) and (labels.min() < 0 or labels.max() >= len(class_names)):
+        raise ModelError(f"{s.name}: label {int(labels.max())} outside the {len(class_names)} classes")
+    return rgb[None], x[None], 1.0
+
+
 def prepare(dataset, indices: Sequence[int] | None, size: int, progress: Progress | None = None) -> PreparedSet:
     """Decode and letterbox ``dataset[indices]`` (all when None) into one ``PreparedSet``."""
     indices = list(range(len(dataset))) if indices is None else list(indices)

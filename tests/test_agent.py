@@ -425,3 +425,38 @@ def test_a_reopened_stretch_too_short_to_refine_goes_back_to_backing_its_scene(a
         assert any(f"candidate {cand.id} back to adapted" in line for line in lines), lines
     finally:
         ag.close()
+
+
+def test_prepare_frame_is_prepare_samples_of_one_frame():
+    """The agent's one-frame preparation gives prepare_samples' arrays and scale, and refuses
+    what it refuses with the same error, for frames at the model's size and others."""
+    from detector.data import prepare_frame, prepare_samples
+    from detector.errors import ModelError
+    from scenarios.sample import Sample
+
+    rng = np.random.default_rng(0)
+    names = ["car", "person", "bike"]
+
+    def sample(h, w, labels=(0, 2), boxes=None, **kw):
+        rgb, x = rng.integers(0, 256, (h, w, 3), np.uint8), rng.integers(0, 256, (h, w), np.uint8)
+        boxes = np.tile([1.0, 2.0, 5.0, 6.0], (len(labels), 1)) if boxes is None else boxes
+        return Sample("s", kw.pop("rgb", rgb), kw.pop("x", x), np.asarray(boxes, np.float32),
+                      np.asarray(labels, np.int64), **kw)
+
+    at_size = sample(SIZE, SIZE)
+    cases = [at_size, sample(SIZE, SIZE, labels=()), sample(SIZE // 2, SIZE), sample(SIZE + 9, SIZE - 3),
+             sample(SIZE, SIZE, rgb=np.asfortranarray(at_size.rgb)), sample(SIZE, SIZE, x=at_size.x.astype(np.int16))]
+    for s in cases:
+        ps = prepare_samples([s], 1, SIZE, names)
+        rgb, x, scale = prepare_frame(s, SIZE, names)
+        assert rgb.dtype == x.dtype == np.uint8 and rgb.shape == ps.rgb.shape and x.shape == ps.x.shape
+        assert np.array_equal(rgb, ps.rgb) and np.array_equal(x, ps.x) and scale == float(ps.scale[0])
+    assert np.shares_memory(prepare_frame(at_size, SIZE, names)[0], at_size.rgb)  # no copy at the model's size
+    for bad, err in ((sample(SIZE, SIZE, labels=(0, 3)), ModelError), (sample(SIZE, SIZE, labels=(-1,)), ModelError),
+                     (sample(SIZE, SIZE, x=at_size.x[:-1]), ModelError), (sample(SIZE, SIZE, boxes=np.ones((2, 3))), ValueError)):
+        msgs = []
+        for fn in (lambda s: prepare_samples([s], 1, SIZE, names), lambda s: prepare_frame(s, SIZE, names)):
+            with pytest.raises(err) as e:
+                fn(bad)
+            msgs.append(str(e.value))
+        assert msgs[0] == msgs[1]

@@ -23,7 +23,7 @@ from adapt.errors import ConfigError
 from adapt.agent.sources import Source
 from adapt.job.params import JOB_KIND, JobParams, enqueue
 from detector.checkpoint import load_models
-from detector.data import prepare_samples, to_unit
+from detector.data import prepare_frame, to_unit
 from detector.errors import ModelError
 from detector.model import Features, resolve_device
 from memory.errors import StoreError
@@ -193,8 +193,8 @@ class Agent:
     @torch.no_grad()
     def _infer(self, s: Sample):
         m = self.model
-        ps = prepare_samples([s], 1, m.image_size, m.class_names)
-        r, t = m.inputs(to_unit(ps.rgb).to(self.device), to_unit(ps.x).to(self.device))
+        rgb, x, scale = prepare_frame(s, m.image_size, m.class_names)
+        r, t = m.inputs(to_unit(rgb).to(self.device), to_unit(x).to(self.device))
         if self.onnx is not None:
             rgb_maps, pooled_np, logits_np = self.onnx.frame(r.numpy())
             pooled, logits = torch.from_numpy(pooled_np), torch.from_numpy(logits_np)
@@ -209,7 +209,7 @@ class Agent:
             set_name = self.config.unknown_route
         else:
             set_name = m.route(probs, "adaptive", self.config.min_confidence)[0]
-        scale = torch.as_tensor([1.0 / float(ps.scale[0])], device=self.device)
+        scale = torch.as_tensor([1.0 / scale], device=self.device)
         if self.onnx is not None:
             det = m.decode(*self.onnx.fused_outputs(rgb_maps, t.numpy(), [set_name]), img_scale=scale)[0]
         else:
@@ -230,7 +230,7 @@ class Agent:
         labels = ({"boxes": np.asarray(s.boxes), "labels": np.asarray(s.labels)} if s.labelled else None)
         replay = not unknown and not st.over and scene is not None and conf >= self.config.min_confidence
         fid = self.store.log_frame(
-            s.drive, s.frame_index, t, scene, {k: float(v) for k, v in zip(scenes, probs)}, st.raw, unknown, set_name,
+            s.drive, s.frame_index, t, scene, dict(zip(scenes, probs.tolist())), st.raw, unknown, set_name,
             rgb=s.rgb if keep_images else None, x=s.x if keep_images else None,
             features={"pooled": pooled} if keep_images else None,
             detections={"boxes": det.boxes, "scores": det.scores, "classes": det.classes},
