@@ -36,6 +36,8 @@ def to_jsonable(obj: Any, decimals: int = 3) -> Any:
 def _rounded(obj: Any, decimals: int = 3) -> Any:
     """As ``to_jsonable`` but float arrays stay arrays (rounded), for orjson's numpy encoder;
     TypeError for anything but plain JSON values and numpy, so ``dumps`` hands it to json."""
+    if type(obj) is float:  # the frame's scene probabilities: to_jsonable's answer without its type tests
+        return round(obj, decimals)
     if isinstance(obj, np.ndarray):
         if obj.ndim == 0 or obj.dtype.kind not in "fiub":
             return to_jsonable(obj, decimals)
