@@ -68,6 +68,9 @@ class JobConfig:
     # epoch), so a job's time stops growing with its buffer; None: every batch (`rgbx agent-bench
     # --max-batches` measures what it saves).
     max_batches: int | None = None
+    # Epochs without a better early-stopping block before the X normalisation's fit stops (its
+    # best epoch is kept either way; at max epochs or more it never stops early).
+    xnorm_patience: int = 4
 
     def __post_init__(self) -> None:  # a bad value fails here, not as a cryptic error deep in a job
         if self.module not in JOB_MODULES:
@@ -79,6 +82,8 @@ class JobConfig:
         if self.max_batches is not None and (isinstance(self.max_batches, bool) or not isinstance(self.max_batches, int)
                                              or self.max_batches < 1):
             raise ConfigError(f"job max_batches must be a whole number >= 1 (or None: every batch), got {self.max_batches!r}")
+        if isinstance(self.xnorm_patience, bool) or not isinstance(self.xnorm_patience, int) or self.xnorm_patience < 1:
+            raise ConfigError(f"job xnorm_patience must be a whole number >= 1, got {self.xnorm_patience!r}")
         if not 0.0 < self.holdout_fraction < 1.0:
             raise ConfigError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
         if not 0.0 <= self.val_fraction < 1.0 - self.holdout_fraction:

@@ -300,7 +300,7 @@ class AdaptationJob:
         held-out tail stays the gate's)."""
         train_ps, val_ps, _ = self.block_samples
         cfg = get_preset(self.model.config.preset).train
-        cfg.max_epochs, cfg.patience, cfg.warmup_steps, cfg.seed = self.cfg.epochs or 20, 4, 10, self.cfg.seed
+        cfg.max_epochs, cfg.patience, cfg.warmup_steps, cfg.seed = self.cfg.epochs or 20, self.cfg.xnorm_patience, 10, self.cfg.seed
         cfg.max_batches = self.cfg.max_batches
         self.log(f"train: X normalisation for {self.set_name} on {len(train_ps)} frames, {held} held out, {stop}")
         pairs, m = train_x_norm(self.model, train_ps, val_ps, cfg, progress=self.heartbeat)
