@@ -5,6 +5,7 @@ Images and feature tensors are blobs (by sha); the row holds only metadata and c
 """
 from __future__ import annotations
 
+import functools
 import json
 import sqlite3
 from dataclasses import dataclass, field
@@ -42,7 +43,7 @@ def _rounded(obj: Any, decimals: int = 3) -> Any:
         if obj.ndim == 0 or obj.dtype.kind not in "fiub":
             return to_jsonable(obj, decimals)
         if obj.dtype.kind == "f":
-            return np.round(obj.astype(np.float64), decimals)
+            return obj.astype(np.float64).round(decimals)  # np.round's own method, without its wrapper
         return np.ascontiguousarray(obj)
     if isinstance(obj, dict):
         return {str(k): _rounded(v, decimals) for k, v in obj.items()}
@@ -118,10 +119,13 @@ def row_to_frame(r, features: dict[str, str] | None = None) -> Frame:
                  features or {})
 
 
+@functools.lru_cache(maxsize=16)
+def _insert_sql(cols: tuple[str, ...]) -> str:
+    return f"INSERT INTO frames({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))})"
+
+
 def insert(conn: sqlite3.Connection, values: dict) -> int:
-    cols = list(values)
-    cur = conn.execute(f"INSERT INTO frames({', '.join(cols)}) VALUES "
-                       f"({', '.join('?' * len(cols))})", [values[c] for c in cols])
+    cur = conn.execute(_insert_sql(tuple(values)), list(values.values()))
     return int(cur.lastrowid)
 
 
