@@ -227,9 +227,8 @@ class _FeatureScore(NoveltyScore):
         if zc is None:
             u = (v if cols is None else v[cols[0]:cols[1]]).astype(np.float64)
         else:
-            keep = np.concatenate((v[:zc[0]], v[zc[1]:])) if cols is None else v[cols[0]:cols[1]]
-            u = np.empty(keep.shape[0] + zc[1] - zc[0])
-            u[:keep.shape[0]], u[keep.shape[0]:] = keep, v[zc[0]:zc[1]]
+            keep = (v[:zc[0]], v[zc[1]:]) if cols is None else (v[cols[0]:cols[1]],)
+            u = np.concatenate((*keep, v[zc[0]:zc[1]]), dtype=np.float64)
         k = u.shape[0] - (0 if zc is None else zc[1] - zc[0])
         if k == 0 or not np.isfinite(u).all():
             return None
