@@ -379,31 +379,35 @@ def test_mahalanobis_embed_makes_its_distance_euclidean():
 @pytest.mark.parametrize("cfg", [{}, {"normalize": False}, {"columns": [3, 15]},
                                  {"columns": [3, 15], "zscore_columns": [15, 20]},
                                  {"zscore_columns": [4, 9]}, {"zscore_columns": [4, 9], "normalize": False}])
-def test_mahalanobis_one_frame_path_gives_the_batch_score(cfg):
-    """The agent's one-frame fast path scores each frame as the batch path scores it (float32
-    and float64 frames, a few frames whose unused columns are NaN), and leaves errors to it."""
+def test_mahalanobis_one_frame_path_gives_the_batch_paths_bits(cfg):
+    """The agent's one-frame preparation gives exactly _prep's array, so a frame's score is the
+    same float as before (float32 and float64 frames; NaN in a column no score reads), and it
+    leaves every refusal to _prep."""
     rng = np.random.default_rng(4)
     train = np.c_[rng.normal(0, 1, (300, 14)) + rng.integers(0, 3, (300, 1)), 5.0 + 0.1 * rng.normal(0, 1, (300, 6))]
-    labels = rng.integers(0, 3, 300)
-    mon = NoveltyMonitor(MonitorConfig(score="mahalanobis", **cfg)).fit(features=train, labels=labels)
+    mon = NoveltyMonitor(MonitorConfig(score="mahalanobis", **cfg)).fit(features=train, labels=rng.integers(0, 3, 300))
     sc = mon.scorer_
     test = np.r_[rng.normal(0, 1, (40, 20)) * 3, train[:10]]
-    for x in (test, test.astype(np.float32)):
-        batch = sc._score_batch(x)
-        one = np.concatenate([mon.score(features=x[i:i + 1]) for i in range(len(x))])
-        assert sc._prep_one(x[:1]) is not None
-        np.testing.assert_allclose(one, batch, rtol=1e-9, atol=1e-9)
-        assert one.dtype == batch.dtype == np.float64 and mon.score(features=x[:1]).shape == (1,)
-    if cfg.get("columns"):  # a column outside the slices the score reads may be anything
-        odd = test[:1].copy()
-        odd[0, :cfg["columns"][0]] = np.nan
-        assert np.isfinite(mon.score(features=odd)).all()
-        np.testing.assert_allclose(mon.score(features=odd), sc._score_batch(odd), rtol=1e-9)
+    odd = test[:5].copy()
+    odd[:, :cfg.get("columns", [0])[0]] = np.nan
+    for x in (test, test.astype(np.float32), odd):
+        for i in range(len(x)):
+            one = x[i:i + 1]
+            fast = sc._prep_one(one)
+            assert fast is not None and fast.dtype == np.float64
+            np.testing.assert_array_equal(fast, sc._prep(one))
+        scores = np.concatenate([mon.score(features=x[i:i + 1]) for i in range(len(x))])
+        sc._prep_one = lambda f: None  # the batch path alone, as every frame was scored before
+        try:
+            np.testing.assert_array_equal(scores, np.concatenate([mon.score(features=x[i:i + 1]) for i in range(len(x))]))
+        finally:
+            del sc._prep_one
+        np.testing.assert_allclose(scores, mon.score(features=x), rtol=1e-9)
     bad = test[:1].copy()
     bad[0, 5] = np.inf
     with pytest.raises(ValueError, match="NaN or inf"):
         mon.score(features=bad)
     with pytest.raises(ModelError):  # too narrow: the fast path hands it to the checks
         mon.score(features=test[:1, :8])
-    assert sc._prep_one(test[:1].astype(int)) is None and sc._prep_one(test[:2]) is None
-    np.testing.assert_allclose(mon.score(features=test[:1].astype(int)), sc._score_batch(test[:1].astype(int)))
+    assert sc._prep_one(test[:1].astype(int)) is None and sc._prep_one(test[:2]) is None and sc._prep_one(bad) is None
+    np.testing.assert_array_equal(mon.score(features=test[:1].astype(int)), mon.score(features=test[:1].astype(int).tolist()))

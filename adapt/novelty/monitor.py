@@ -215,9 +215,9 @@ class _FeatureScore(NoveltyScore):
         return np.concatenate([x, (z - self.zmean_) / self.zstd_], axis=1)
 
     def _prep_one(self, features) -> np.ndarray | None:
-        """One frame prepared as ``_prep`` prepares it, (D,) float64, in a few numpy calls (the
-        agent scores frame by frame); None for anything but a finite float (1, D) array that has
-        the columns, so ``_prep`` runs and raises its own error."""
+        """One frame prepared as ``_prep`` prepares it, the same (1, D) float64 bits, in a few
+        numpy calls (the agent scores frame by frame); None for anything but a finite float
+        (1, D) array that has the columns, so ``_prep`` runs and raises its own error."""
         x = features
         if not isinstance(x, np.ndarray) or x.ndim != 2 or x.shape[0] != 1 or x.dtype.kind != "f":
             return None
@@ -225,18 +225,19 @@ class _FeatureScore(NoveltyScore):
         if max([c[1] for c in (cols, zc) if c is not None] + [0]) > v.shape[0]:
             return None
         if zc is None:
-            u = (v if cols is None else v[cols[0]:cols[1]]).astype(np.float64)
+            u = (v if cols is None else v[cols[0]:cols[1]]).astype(np.float64)[None]
         else:
             keep = (v[:zc[0]], v[zc[1]:]) if cols is None else (v[cols[0]:cols[1]],)
-            u = np.concatenate((*keep, v[zc[0]:zc[1]]), dtype=np.float64)
-        k = u.shape[0] - (0 if zc is None else zc[1] - zc[0])
+            u = np.concatenate((*keep, v[zc[0]:zc[1]]), dtype=np.float64)[None]
+        k = u.shape[1] - (0 if zc is None else zc[1] - zc[0])
         if k == 0 or not np.isfinite(u).all():
             return None
-        if self.normalize:
-            u[:k] /= max(float(np.sqrt(u[:k] @ u[:k])), 1e-12)
+        if self.normalize:  # np.linalg.norm's own sum for real rows, without its dispatch
+            w = u[:, :k]
+            w /= np.maximum(np.sqrt(np.add.reduce(w * w, axis=1, keepdims=True)), 1e-12)
         if zc is not None:
-            u[k:] -= self.zmean_
-            u[k:] /= self.zstd_
+            u[:, k:] -= self.zmean_
+            u[:, k:] /= self.zstd_
         return u
 
 
@@ -292,15 +293,9 @@ class MahalanobisScore(_FeatureScore):
 
     def score(self, logits=None, features=None) -> np.ndarray:
         self._require_fitted()
-        u = self._prep_one(features)
-        if u is not None and u.shape[0] == self.means_.shape[1]:
-            px = u @ self.precision_  # one frame: the same terms as below, on vectors
-            d = (px @ u) - 2.0 * (px @ self._mu_t) + self._quad_mu
-            return np.maximum(d.min(keepdims=True), 0.0)
-        return self._score_batch(features)
-
-    def _score_batch(self, features) -> np.ndarray:
-        x = self._prep(features)
+        x = self._prep_one(features)
+        if x is None:
+            x = self._prep(features)
         _check_width(x.shape[1], self.means_.shape[1], self.name, "dim")
         # d_c(x) = x'Px - 2 mu_c'Px + mu_c'P mu_c, all classes at once without an (N, C, D) temp
         px = x @ self.precision_
