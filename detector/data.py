@@ -94,6 +94,11 @@ def prepare_sample(s: Sample, size: int) -> dict:
             "image_id": s.image_id}
 
 
+def _check_labels(name: str, labels: np.ndarray, class_names: Sequence[str]) -> None:
+    if len(labels) and (labels.min() < 0 or labels.max() >= len(class_names)):
+        raise ModelError(f"{name}: label {int(labels.max())} outside the {len(class_names)} classes")
+
+
 def prepare_samples(samples: Iterable[Sample], n: int, size: int, class_names: Sequence[str],
                     fallback_ids: Sequence[int] | None = None, progress: Progress | None = None) -> PreparedSet:
     """Letterbox ``n`` samples into one ``PreparedSet`` (what the agent uses for buffered
@@ -110,8 +115,7 @@ def prepare_samples(samples: Iterable[Sample], n: int, size: int, class_names: S
         if k >= n:
             raise ModelError(f"more than the announced {n} samples")
         p = prepare_sample(s, size)
-        if len(p["labels"]) and (p["labels"].min() < 0 or p["labels"].max() >= len(class_names)):
-            raise ModelError(f"{s.name}: label {int(p['labels'].max())} outside the {len(class_names)} classes")
+        _check_labels(s.name, p["labels"], class_names)
         rgb[k], x[k], scale[k], orig[k] = p["rgb"], p["x"], p["scale"], p["orig_size"]
         boxes.append(p["boxes"])
         labels.append(p["labels"])
@@ -139,9 +143,7 @@ def prepare_frame(s: Sample, size: int, class_names: Sequence[str]) -> tuple[np.
         ps = prepare_samples([s], 1, size, class_names)
         return ps.rgb, ps.x, float(ps.scale[0])
     np.asarray(s.boxes, np.float32).reshape(-1, 4)  # what prepare_sample refuses, this refuses too
-    labels = np.asarray(s.labels, np.int64).reshape(-1)
-    if len(labels) and (labels.min() < 0 or labels.max() >= len(class_names)):
-        raise ModelError(f"{s.name}: label {int(labels.max())} outside the {len(class_names)} classes")
+    _check_labels(s.name, np.asarray(s.labels, np.int64).reshape(-1), class_names)
     return rgb[None], x[None], 1.0
 
 
