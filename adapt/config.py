@@ -71,6 +71,10 @@ class JobConfig:
     # Epochs without a better early-stopping block before the X normalisation's fit stops (its
     # best epoch is kept either way; at max epochs or more it never stops early).
     xnorm_patience: int = 4
+    # With module "xnorm", a fresh x-passthrough set (thermal alone through the fused head) carrying
+    # the trained normalisation is one more candidate on the early-stopping block: where the RGB
+    # branch carries no signal (snow, fog) the stack's sets never learned to ignore it.
+    xnorm_x_only: bool = False
 
     def __post_init__(self) -> None:  # a bad value fails here, not as a cryptic error deep in a job
         if self.module not in JOB_MODULES:
@@ -84,6 +88,8 @@ class JobConfig:
             raise ConfigError(f"job max_batches must be a whole number >= 1 (or None: every batch), got {self.max_batches!r}")
         if isinstance(self.xnorm_patience, bool) or not isinstance(self.xnorm_patience, int) or self.xnorm_patience < 1:
             raise ConfigError(f"job xnorm_patience must be a whole number >= 1, got {self.xnorm_patience!r}")
+        if not isinstance(self.xnorm_x_only, bool):
+            raise ConfigError(f"job xnorm_x_only must be true or false, got {self.xnorm_x_only!r}")
         if not 0.0 < self.holdout_fraction < 1.0:
             raise ConfigError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
         if not 0.0 <= self.val_fraction < 1.0 - self.holdout_fraction:

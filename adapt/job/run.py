@@ -9,6 +9,7 @@ crash anywhere leaves the bank as it was.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import functools
 import importlib.util
 import json
@@ -44,6 +45,8 @@ STEPS = ("labels", "cache", "train", "classifier", "monitor", "gate", "refit", "
 SET_FILE = "set.safetensors"  # the trained set, in the job folder and in its bank entry
 ADOPTED_FILE = "adopted.safetensors"  # a copy of the unknown-scene set, when the gate keeps that
 REFIT_FILE = "refit_set.safetensors"  # the accepted recipe trained again on every buffered frame (JobConfig.refit)
+# the candidate of JobConfig.xnorm_x_only: a fresh set that hands the X maps on unchanged (its conv init's name)
+X_ONLY = "x-passthrough"
 
 StepHook = Callable[[str], None]  # called with a step's name before it runs (tests inject crashes)
 
@@ -307,10 +310,11 @@ class AdaptationJob:
         states, scores = {}, {}
 
         def candidate(parent: str) -> None:  # the normalisation carried by a copy of ``parent``
-            self.model.put_set(self.set_name, self.model.bank[parent].with_xnorm(pairs), {"parent": parent}, replace=True)
+            self.model.put_set(self.set_name, self._start_set(parent).with_xnorm(pairs), {"parent": parent}, replace=True)
 
         # every candidate carries the same normalisation, so one cache of its X maps serves them all
-        for parent in dict.fromkeys(p for p in (init, self.fallback, self.unknown_set) if p in self.model.sets):
+        rivals = [p for p in (init, self.fallback, self.unknown_set) if p in self.model.sets]
+        for parent in dict.fromkeys(rivals + ([X_ONLY] if self.cfg.xnorm_x_only else [])):
             candidate(parent)
             scores[parent] = score_set_on_cache(self.model, self.set_name, self.cache_for(self.set_name, "val"))[0]
             states[parent] = self.model.bank[self.set_name]
@@ -334,6 +338,12 @@ class AdaptationJob:
             "module_values": fs.xnorm_values(), "module_val_map50": scores, "module_kept": best,
             "xnorm_fit": {k: m[k] for k in ("best_map50", "best_epoch", "epochs", "seconds")},
             "set_fit": {k: fm[k] for k in ("best_map50", "best_epoch", "epochs", "seconds")}}
+
+    def _start_set(self, parent: str):
+        """The set a candidate copies: a bank set, or for X_ONLY a fresh x-passthrough set."""
+        if parent == X_ONLY:
+            return self.model.bank.new_set(cfg=dataclasses.replace(self.model.bank.cfg, conv_init="x-passthrough"))
+        return self.model.bank[parent]
 
     # ---- 4. classifier ------------------------------------------------------------------------
     def replay(self) -> tuple[np.ndarray, list[str], np.ndarray, list[str]]:
@@ -500,7 +510,7 @@ class AdaptationJob:
             parent = train["init_from"] if kept == "trained" else kept
             set_epochs = None
             try:
-                self.model.put_set(self.set_name, self.model.bank[parent].with_xnorm(pairs), {"parent": parent}, replace=True)
+                self.model.put_set(self.set_name, self._start_set(parent).with_xnorm(pairs), {"parent": parent}, replace=True)
                 if kept == "trained":
                     fcfg = get_preset(self.model.config.preset).fusion_train
                     set_epochs = train["set_fit"]["best_epoch"] + 1
