@@ -176,17 +176,19 @@ def fit_branch_params(model: RGBXDetector, branch: str, params: list[torch.nn.Pa
 
 def train_x_norm(model: RGBXDetector, train: PreparedSet, val: PreparedSet, cfg: TrainConfig,
                  progress: Progress | None = None) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], dict]:
-    """A scene's X normalisation: the affine weight and bias of every BatchNorm layer of the X
-    detector trained with its own loss on ``train`` (statistics frozen, everything else fixed),
-    early stopping on X's validation mAP@0.5. Trains a copy: ``model`` is unchanged. Returns the
-    (weight, bias) pairs of ``model.x_norm_layers()`` (what a set carries) and the fit metrics."""
+    """A scene's X normalisation: the affine weight and bias of the BatchNorm layers a set
+    carries (``model.x_norm_layers()``: X backbone and BiFPN) trained with the X detector's own
+    loss on ``train`` (statistics frozen, everything else fixed, the X head's own BatchNorm too:
+    the fused head, which decodes a set's maps, is a copy of it and no set changes it), early
+    stopping on X's validation mAP@0.5. Trains a copy: ``model`` is unchanged. Returns those
+    (weight, bias) pairs and the fit metrics."""
     import copy
 
     if len(train) == 0 or len(val) == 0:
         raise ModelError("X normalisation: empty train or validation set")
     work = copy.deepcopy(model)
     work.set_trainable("none")
-    params = [p for m in bn_layers(work.x) for p in (m.weight, m.bias)]
+    params = [p for m in work.x_norm_layers() for p in (m.weight, m.bias)]
     torch.manual_seed(cfg.seed)
     result = fit_branch_params(work, "x", params, train, val, cfg, module=FrozenStats(work.x), progress=progress,
                                label="x normalisation")

@@ -7,6 +7,7 @@ import json
 from dataclasses import asdict
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -14,9 +15,13 @@ from adapt.agent.runtime import JOB_KIND
 from adapt.config import JobConfig
 from adapt.agent.worker import work
 from detector.checkpoint import add_set_file, load_set, save_set
+from detector.config import TrainConfig
+from detector.data import prepare_samples
 from detector.errors import ModelError
 from detector.model import RGBXDetector
+from detector.train_detector import train_x_norm
 from memory.store import Store
+from scenarios.sample import Sample
 
 SIZE = 64
 
@@ -120,6 +125,29 @@ def test_a_job_can_train_an_x_normalisation(agent_copy):
         if status["status"] == "done":
             (entry,) = st.bank.active()
             assert load_set(st.root / entry.path)[0].has_xnorm
+
+
+def test_the_x_normalisation_fit_trains_what_a_set_carries_and_nothing_else(model):
+    # the X head's BatchNorm is left alone: the fused head that decodes a set's maps is a copy of it
+    ps = prepare_samples([Sample("a", np.zeros((SIZE, SIZE, 3), np.uint8), np.zeros((SIZE, SIZE), np.uint8),
+                                 np.asarray([[8, 8, 40, 40]], np.float32), np.asarray([1]))], 1, SIZE, model.class_names)
+    cfg = TrainConfig(max_epochs=1, patience=1, warmup_steps=1, batch_size=1)
+    pairs, m = train_x_norm(model, ps, ps, cfg)
+    assert m["parameters"] == sum(2 * b.num_features for b in model.x_norm_layers())
+    assert [w.shape for w, _ in pairs] == [w.shape for w, _ in model.x_norm_pairs()]
+
+
+def test_the_x_only_candidate_scores_the_normalised_x_detector_alone(agent_copy):
+    # a fresh x-passthrough set in front of the fused head (a frozen copy of the X head) decodes
+    # what the X detector with the trained normalisation decodes: the same mAP on the same block
+    jid = requeue_with(agent_copy, module="xnorm", epochs=2, init_from="fallback", xnorm_x_only=True)
+    status = work(agent_copy, once=True, device="cpu")[0]
+    assert status["id"] == jid and status["status"] in ("done", "rejected"), status
+    train = json.loads((agent_copy / "jobs" / str(jid) / "train.json").read_text())
+    scores = train["module_val_map50"]
+    assert set(scores) >= {"agnostic", "x-passthrough", "trained"}
+    assert scores["x-passthrough"] == pytest.approx(train["xnorm_fit"]["best_map50"], abs=1e-3)
+    assert train["module_kept"] in scores
 
 
 def test_an_accepted_module_is_refit_on_every_buffered_frame_and_that_is_banked(agent_copy):
