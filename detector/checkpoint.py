@@ -9,8 +9,9 @@ Layout of a model directory::
     MODELS/head.safetensors           fused head (class_net + box_net)
     MODELS/classifier.safetensors     scene classifier; classifier.json: in_features, scenes
     MODELS/sets/NAME.safetensors      one fusion set; NAME.json: channels, levels, FusionConfig,
-                                      zero_rgb, xnorm_channels (a set with its own X
-                                      normalisation), meta (scene, version, parent, metrics, created)
+                                      zero_rgb, xnorm_channels / headnorm_channels (a set with
+                                      its own X and fused-head normalisation), meta (scene,
+                                      version, parent, metrics, created)
 
 Every file is written to a temporary name and renamed; model.json is written last, so a directory
 with a model.json names only parts that are whole. One set can be added to a bank alone
@@ -120,7 +121,8 @@ def save_set(model: RGBXDetector, name: str, path: str | Path, meta: dict | None
     _write_json(_set_json(path), {
         "kind": "fusion_set", "format": FORMAT_VERSION, "name": as_name or name, "channels": fs.channels,
         "num_levels": fs.num_levels, "fusion": to_dict(fs.cfg), "zero_rgb": fs.zero_rgb,
-        **({"xnorm_channels": fs.xnorm_channels} if fs.has_xnorm else {}), "sha256": sha, "meta": info,
+        **({"xnorm_channels": fs.xnorm_channels} if fs.has_xnorm else {}),
+        **({"headnorm_channels": fs.headnorm_channels} if fs.has_headnorm else {}), "sha256": sha, "meta": info,
     })
     return sha
 
@@ -131,11 +133,13 @@ def load_set(path: str | Path) -> tuple[FusionSet, dict]:
     info = _read_json(_set_json(path), "fusion_set")
     try:
         cfg = from_dict(FusionConfig, info["fusion"])
-        xc = info.get("xnorm_channels") or []
-        if not isinstance(xc, list) or not all(isinstance(c, int) and not isinstance(c, bool) and 0 < c < 100_000 for c in xc):
-            raise ModelError(f"{_set_json(path)}: xnorm_channels must be a list of channel counts")
+        chans = {}
+        for key in ("xnorm_channels", "headnorm_channels"):
+            c = chans[key] = info.get(key) or []
+            if not isinstance(c, list) or not all(isinstance(n, int) and not isinstance(n, bool) and 0 < n < 100_000 for n in c):
+                raise ModelError(f"{_set_json(path)}: {key} must be a list of channel counts")
         fs = FusionSet(int(info["channels"]), int(info["num_levels"]), cfg, zero_rgb=bool(info.get("zero_rgb", False)),
-                       xnorm_channels=xc)
+                       **chans)
     except KeyError as e:
         raise ModelError(f"{_set_json(path)}: missing field {e}") from None
     _load_state(fs, path)

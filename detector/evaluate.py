@@ -87,7 +87,7 @@ def run_modes(model: RGBXDetector, ps: PreparedSet, modes: Sequence[str], batch_
                     f = feats
                     if any(n in model.bank and model.bank[n].has_xnorm for n in names):  # that set's own X maps
                         f = Features(feats.rgb, model.x_maps(t, names), pooled)
-                    dets[m] += model.decode(*model.head_outputs(model.fuse(f, names)), img_scale=scale)
+                    dets[m] += model.decode(*model.head_outputs(model.fuse(f, names), names), img_scale=scale)
                 sets[m] += names
             probs_all.append(probs.float().cpu().numpy())
             if progress is not None:

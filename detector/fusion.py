@@ -187,40 +187,62 @@ class FusionSet(nn.ModuleList):
     its channel count), kept as buffers ``xnorm_w{i}`` / ``xnorm_b{i}``. Frames routed to such a
     set get X features computed with them (``RGBXDetector.x_maps``): the deficit of a scene the
     X detector never saw lives in its features, and its normalisation is a small part of it.
+
+    ``headnorm_channels``: with it, the same for the fused head's BatchNorm layers (buffers
+    ``headnorm_w{i}`` / ``headnorm_b{i}``), which decode only this set's frames
+    (``RGBXDetector.head_outputs``). The X normalisation is fitted through the X head, of which
+    the fused head is a copy: a set carries what was fitted, the head's part too.
     """
 
     def __init__(self, channels: int, num_levels: int, cfg: FusionConfig, zero_rgb: bool = False,
-                 xnorm_channels: list[int] | None = None):
+                 xnorm_channels: list[int] | None = None, headnorm_channels: list[int] | None = None):
         super().__init__([build_block(channels, cfg) for _ in range(num_levels)])
         self.channels = channels
         self.num_levels = num_levels
         self.cfg = cfg
         self.zero_rgb = zero_rgb
         self.xnorm_channels = [int(c) for c in (xnorm_channels or [])]
-        for i, c in enumerate(self.xnorm_channels):  # buffers, not modules: iterating the set yields its blocks only
-            self.register_buffer(f"xnorm_w{i}", torch.ones(c))
-            self.register_buffer(f"xnorm_b{i}", torch.zeros(c))
+        self.headnorm_channels = [int(c) for c in (headnorm_channels or [])]
+        for prefix, chans in (("xnorm", self.xnorm_channels), ("headnorm", self.headnorm_channels)):
+            for i, c in enumerate(chans):  # buffers, not modules: iterating the set yields its blocks only
+                self.register_buffer(f"{prefix}_w{i}", torch.ones(c))
+                self.register_buffer(f"{prefix}_b{i}", torch.zeros(c))
 
     @property
     def has_xnorm(self) -> bool:
         return bool(self.xnorm_channels)
 
+    @property
+    def has_headnorm(self) -> bool:
+        return bool(self.headnorm_channels)
+
     def xnorm(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """(weight, bias) per X BatchNorm layer ([] for a set without its own X normalisation)."""
         return [(getattr(self, f"xnorm_w{i}"), getattr(self, f"xnorm_b{i}")) for i in range(len(self.xnorm_channels))]
 
-    def with_xnorm(self, pairs: list[tuple[torch.Tensor, torch.Tensor]]) -> "FusionSet":
-        """A copy of this set carrying ``pairs`` as its X normalisation."""
-        out = FusionSet(self.channels, self.num_levels, self.cfg, self.zero_rgb, [int(w.numel()) for w, _ in pairs])
-        state = {k: v for k, v in self.state_dict().items() if not k.startswith("xnorm_")}
-        state |= {f"xnorm_w{i}": w.detach().clone() for i, (w, _) in enumerate(pairs)}
-        state |= {f"xnorm_b{i}": b.detach().clone() for i, (_, b) in enumerate(pairs)}
+    def headnorm(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """(weight, bias) per fused-head BatchNorm layer ([] for a set without its own)."""
+        return [(getattr(self, f"headnorm_w{i}"), getattr(self, f"headnorm_b{i}"))
+                for i in range(len(self.headnorm_channels))]
+
+    def with_xnorm(self, pairs: list[tuple[torch.Tensor, torch.Tensor]],
+                   head: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> "FusionSet":
+        """A copy of this set carrying ``pairs`` as its X normalisation and ``head`` (if given)
+        as its fused head's; whatever normalisation the set carried before is not kept."""
+        head = head or []
+        out = FusionSet(self.channels, self.num_levels, self.cfg, self.zero_rgb, [int(w.numel()) for w, _ in pairs],
+                        [int(w.numel()) for w, _ in head])
+        state = {k: v for k, v in self.state_dict().items() if not k.startswith(("xnorm_", "headnorm_"))}
+        for prefix, ps in (("xnorm", pairs), ("headnorm", head)):
+            state |= {f"{prefix}_w{i}": w.detach().clone() for i, (w, _) in enumerate(ps)}
+            state |= {f"{prefix}_b{i}": b.detach().clone() for i, (_, b) in enumerate(ps)}
         out.load_state_dict(state, strict=True)
         return out.to(next(self.parameters()).device)
 
     def xnorm_values(self) -> int:
-        """Numbers the X normalisation adds to the set's size (its parameters are counted apart)."""
-        return 2 * sum(self.xnorm_channels)
+        """Numbers the X and head normalisations add to the set's size (its parameters are
+        counted apart)."""
+        return 2 * sum(self.xnorm_channels) + 2 * sum(self.headnorm_channels)
 
     def forward(self, rgb: list[torch.Tensor], x: list[torch.Tensor]) -> list[torch.Tensor]:
         """rgb, x: lists of num_levels maps (B, C, H_l, W_l) -> list of fused maps, same shapes."""

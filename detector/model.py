@@ -141,6 +141,36 @@ class FrameOutput:
         return {s: float(p) for s, p in zip(self.scenes, self.scene_probs)}
 
 
+def _bn_of(*modules: nn.Module) -> list[nn.modules.batchnorm._BatchNorm]:
+    return [m for part in modules for m in part.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+
+
+def _pairs(layers) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    return [(b.weight.detach().clone(), b.bias.detach().clone()) for b in layers]
+
+
+@contextlib.contextmanager
+def _swapped(layers, pairs: list[tuple[torch.Tensor, torch.Tensor]], what: str):
+    """BatchNorm ``layers`` with the affine ``pairs`` in place (nothing for no pairs), restored on exit."""
+    if not pairs:
+        yield
+        return
+    if [b.num_features for b in layers] != [int(w.numel()) for w, _ in pairs]:
+        raise ModelError(f"{what} has {len(pairs)} layers that do not match this model's {len(layers)}")
+    saved = _pairs(layers)
+    with torch.no_grad():
+        for b, (w, bias) in zip(layers, pairs):
+            b.weight.copy_(w)
+            b.bias.copy_(bias)
+    try:
+        yield
+    finally:
+        with torch.no_grad():
+            for b, (w, bias) in zip(layers, saved):
+                b.weight.copy_(w)
+                b.bias.copy_(bias)
+
+
 class FusedHead(nn.Module):
     """The class net + box net that decodes fused maps: ``forward(maps) -> (class_out, box_out)``."""
 
@@ -395,7 +425,22 @@ class RGBXDetector(nn.Module):
 
     def x_norm_pairs(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """The X branch's current (weight, bias) per layer of ``x_norm_layers`` (copies)."""
-        return [(b.weight.detach().clone(), b.bias.detach().clone()) for b in self.x_norm_layers()]
+        return _pairs(self.x_norm_layers())
+
+    def x_head_norm_layers(self) -> list[nn.modules.batchnorm._BatchNorm]:
+        """The BatchNorm layers of the X branch's own head (class net, then box net)."""
+        return _bn_of(self.x.class_net, self.x.box_net)
+
+    def head_norm_layers(self) -> list[nn.modules.batchnorm._BatchNorm]:
+        """The fused head's BatchNorm layers, in the order of ``x_head_norm_layers``: what a set's
+        head normalisation replaces (FusionSet.headnorm_channels)."""
+        return _bn_of(self.head.class_net, self.head.box_net)
+
+    @property
+    def head_is_x(self) -> bool:
+        """The fused head is a copy of the X head (FusionConfig.head "x"): what the X head's
+        normalisation learns carries over to it."""
+        return self.config.fusion.head == "x"
 
     @contextlib.contextmanager
     def _x_norm_of(self, set_name: str | None):
@@ -403,25 +448,16 @@ class RGBXDetector(nn.Module):
         set without one); restored on exit. It changes the branch in place: one caller at a time
         (the agent and its inline job take turns; a worker holds its own model)."""
         fs = None if set_name is None else self.bank[set_name]
-        if fs is None or not fs.has_xnorm:
+        with _swapped(self.x_norm_layers(), fs.xnorm() if fs is not None else [], f"set {set_name!r}: its X normalisation"):
             yield
-            return
-        layers = self.x_norm_layers()
-        if [b.num_features for b in layers] != fs.xnorm_channels:
-            raise ModelError(f"set {set_name!r}: its X normalisation has {len(fs.xnorm_channels)} layers that do not "
-                             f"match this X branch's {len(layers)}")
-        saved = self.x_norm_pairs()
-        with torch.no_grad():
-            for b, (w, bias) in zip(layers, fs.xnorm()):
-                b.weight.copy_(w)
-                b.bias.copy_(bias)
-        try:
+
+    @contextlib.contextmanager
+    def _head_norm_of(self, set_name: str | None):
+        """The fused head with set ``set_name``'s head normalisation swapped in (as _x_norm_of)."""
+        fs = None if set_name is None else self.bank[set_name]
+        with _swapped(self.head_norm_layers(), fs.headnorm() if fs is not None else [],
+                      f"set {set_name!r}: its head normalisation"):
             yield
-        finally:
-            with torch.no_grad():
-                for b, (w, bias) in zip(layers, saved):
-                    b.weight.copy_(w)
-                    b.bias.copy_(bias)
 
     def x_maps(self, t: torch.Tensor, set_names: list[str | None] | None = None) -> list[torch.Tensor]:
         """Normalised X input -> X BiFPN maps; frames routed to a set with its own X
@@ -494,9 +530,47 @@ class RGBXDetector(nn.Module):
         return np.stack([a.float().cpu().numpy() for a in fs.channel_attention()])
 
     # ---- head and decoding ------------------------------------------------------------------
-    def head_outputs(self, fused: list[torch.Tensor]) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-        """Fused maps -> (class_out, box_out): per level (B, A*num_classes, H_l, W_l), (B, A*4, H_l, W_l)."""
-        return self.head(fused)
+    def head_outputs(self, fused: list[torch.Tensor], set_names: list[str | None] | None = None
+                     ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """Fused maps -> (class_out, box_out): per level (B, A*num_classes, H_l, W_l), (B, A*4, H_l, W_l).
+        Frames fused by a set with its own head normalisation (``set_names``, one per frame) are
+        decoded with it."""
+        owners = [n if n is not None and n in self.bank and self.bank[n].has_headnorm else None
+                  for n in (set_names or [None] * fused[0].shape[0])]
+        groups: dict[str | None, list[int]] = {}
+        for i, o in enumerate(owners):
+            groups.setdefault(o, []).append(i)
+        if len(groups) == 1:
+            return self._head_with(owners[0], fused)
+        cls: list[torch.Tensor] = []
+        box: list[torch.Tensor] = []
+        for owner, idx in groups.items():
+            index = torch.tensor(idx, device=fused[0].device)
+            c, b = self._head_with(owner, [m.index_select(0, index) for m in fused])
+            if not cls:
+                cls = [o.new_empty((len(owners), *o.shape[1:])) for o in c]
+                box = [o.new_empty((len(owners), *o.shape[1:])) for o in b]
+            for level in range(len(c)):
+                cls[level].index_copy_(0, index, c[level])
+                box[level].index_copy_(0, index, b[level])
+        return cls, box
+
+    def _head_with(self, set_name: str | None, fused: list[torch.Tensor]):
+        """The fused head with set ``set_name``'s head normalisation, if it has one, passed in
+        as parameters (torch.func.functional_call): nothing is changed in place, so a set trains
+        through it and its gradients see the values its forward used."""
+        fs = None if set_name is None else self.bank[set_name]
+        if fs is None or not fs.has_headnorm:
+            return self.head(fused)
+        named = [n for n, m in self.head.named_modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+        layers = self.head_norm_layers()
+        if [b.num_features for b in layers] != fs.headnorm_channels:
+            raise ModelError(f"set {set_name!r}: its head normalisation has {len(fs.headnorm_channels)} layers that "
+                             f"do not match this model's {len(layers)}")
+        params = {}
+        for n, (w, b) in zip(named, fs.headnorm()):
+            params[f"{n}.weight"], params[f"{n}.bias"] = w, b
+        return torch.func.functional_call(self.head, params, (fused,), strict=False)
 
     def branch_outputs(self, branch: str, maps: list[torch.Tensor]) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """A branch's own head on its BiFPN maps (single-modal modes)."""
@@ -580,7 +654,7 @@ class RGBXDetector(nn.Module):
                 else:
                     names = self.route(probs, mode, min_confidence)
                     feats = Features(self.bifpn("rgb", rb), self.x_maps(t, names), pooled)
-                    outs = self.head_outputs(self.fuse(feats, names))
+                    outs = self.head_outputs(self.fuse(feats, names), names)
             if outs is None:
                 from detector.late import late_fusion
 

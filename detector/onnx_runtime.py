@@ -3,8 +3,9 @@ that runs them for every mode but ``late``.
 
 Graphs (opset ``OPSET``, batch axis dynamic, image size fixed): ``rgb`` (normalised RGB -> its
 BiFPN maps and the frame vector), ``rgb_head`` and ``x_head`` (each branch's own head), ``x``
-(normalised X -> BiFPN maps) and ``x@SET`` for a set with its own X normalisation, ``set@SET`` (both branches'
-maps -> fused maps), ``head`` (fused maps -> class and box outputs) and ``classifier`` (frame
+(normalised X -> BiFPN maps) and ``x@SET`` for a set with its own X normalisation, ``set@SET`` (both branches
+maps -> fused maps), ``head`` (fused maps -> class and box outputs) and ``head@SET`` for a set
+with its own head normalisation, and ``classifier`` (frame
 vector -> scene logits). Input normalisation, routing, box decoding and NMS stay in
 torch, shared with the eager detector, so both decode the same raw outputs the same way.
 ``manifest.json`` holds the opset, the sha256 of every graph and of the model files it came
@@ -114,13 +115,18 @@ class _Examples:
 
 
 def _set_graphs(model: RGBXDetector, name: str, ex: _Examples, out: Path, stem: str) -> dict[str, str]:
-    """One bank set's graphs: its fusion and, if it has one, its own X normalisation."""
+    """One bank set's graphs: its fusion and, if it has them, its own X normalisation and head."""
     graphs = {}
     fs = model.bank[name]
     if fs.has_xnorm:
         graphs["x"] = f"{stem.format('x')}.onnx"
         with model._x_norm_of(name):
             _export(_X(model), (ex.t,), out / graphs["x"], ["x"], ex.names("x"))
+    if fs.has_headnorm:
+        graphs["head"] = f"{stem.format('head')}.onnx"
+        with model._head_norm_of(name):
+            _export(_Head(model.head.class_net, model.head.box_net), tuple(ex.rgb_maps), out / graphs["head"],
+                    ex.names("map"), ex.names("cls") + ex.names("box"))
     graphs["set"] = f"{stem.format('set')}.onnx"
     _export(_Set(fs, ex.levels), (*ex.rgb_maps, *ex.x_maps), out / graphs["set"], ex.names("rgb") + ex.names("x"),
             ex.names("fused"))
@@ -128,8 +134,8 @@ def _set_graphs(model: RGBXDetector, name: str, ex: _Examples, out: Path, stem: 
 
 
 def export_entry(model: RGBXDetector, name: str, out: Path) -> dict[str, str]:
-    """The graphs a bank entry adds: set ``name``'s (``set``, and ``x`` when it has its own X
-    normalisation) and the model's classifier (``classifier``), written into ``out``; returns
+    """The graphs a bank entry adds: set ``name``'s (``set``, ``x`` and ``head`` when it has its
+    own X and head normalisation) and the model's classifier (``classifier``), written into ``out``; returns
     {graph: file name}. A job calls it before it registers, so an agent on ONNX Runtime loads
     these (``OnnxDetector.load_entry``) instead of exporting the whole stack again."""
     out = Path(out)
@@ -216,7 +222,7 @@ class OnnxDetector:
         self.sessions.update(fresh)
 
     def drop_set(self, name: str) -> None:
-        for key in (f"set@{name}", f"x@{name}"):
+        for key in (f"set@{name}", f"x@{name}", f"head@{name}"):
             self.sessions.pop(key, None)
 
     def _run(self, graph: str, *arrays: np.ndarray) -> list[np.ndarray]:
@@ -267,7 +273,7 @@ class OnnxDetector:
             sel = slice(None) if len(groups) == 1 else np.asarray(idx)  # one set: no copies
             xg = self._run(f"x@{name}" if f"x@{name}" in self.sessions else "x", t[sel])
             fused = self._run(f"set@{name}", *[m[sel] for m in rgb_maps], *xg)
-            out = self._run("head", *fused)
+            out = self._run(f"head@{name}" if f"head@{name}" in self.sessions else "head", *fused)
             for k in range(L):
                 for store, o in ((cls, out[k]), (box, out[L + k])):
                     if store[k] is None:

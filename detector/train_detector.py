@@ -175,23 +175,26 @@ def fit_branch_params(model: RGBXDetector, branch: str, params: list[torch.nn.Pa
 
 
 def train_x_norm(model: RGBXDetector, train: PreparedSet, val: PreparedSet, cfg: TrainConfig,
-                 progress: Progress | None = None) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], dict]:
+                 progress: Progress | None = None):
     """A scene's X normalisation: the affine weight and bias of the BatchNorm layers a set
-    carries (``model.x_norm_layers()``: X backbone and BiFPN) trained with the X detector's own
-    loss on ``train`` (statistics frozen, everything else fixed, the X head's own BatchNorm too:
-    the fused head, which decodes a set's maps, is a copy of it and no set changes it), early
-    stopping on X's validation mAP@0.5. Trains a copy: ``model`` is unchanged. Returns those
-    (weight, bias) pairs and the fit metrics."""
+    carries, trained with the X detector's own loss on ``train`` (statistics frozen, everything
+    else fixed), early stopping on X's validation mAP@0.5: those of the X backbone and BiFPN
+    (``model.x_norm_layers()``) and, when the fused head is a copy of the X head
+    (``model.head_is_x``), those of the X head, which the set carries for the fused head; with
+    another fused head the X head's stay fixed, so the fit is of what a set can carry. Trains a
+    copy: ``model`` is unchanged. Returns (X pairs, head pairs ([] without), fit metrics)."""
     import copy
 
     if len(train) == 0 or len(val) == 0:
         raise ModelError("X normalisation: empty train or validation set")
     work = copy.deepcopy(model)
     work.set_trainable("none")
-    params = [p for m in work.x_norm_layers() for p in (m.weight, m.bias)]
+    head = work.x_head_norm_layers() if work.head_is_x else []
+    params = [p for m in work.x_norm_layers() + head for p in (m.weight, m.bias)]
     torch.manual_seed(cfg.seed)
     result = fit_branch_params(work, "x", params, train, val, cfg, module=FrozenStats(work.x), progress=progress,
                                label="x normalisation")
     work.eval()
-    return work.x_norm_pairs(), result.as_dict() | {"parameters": sum(p.numel() for p in params),
+    head_pairs = [(b.weight.detach().clone(), b.bias.detach().clone()) for b in head]
+    return work.x_norm_pairs(), head_pairs, result.as_dict() | {"parameters": sum(p.numel() for p in params),
                                                     "train_images": len(train), "val_images": len(val)}

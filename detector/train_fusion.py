@@ -30,7 +30,7 @@ def detection_loss(model: RGBXDetector) -> DetectionLoss:
 
 
 def _loss(model: RGBXDetector, loss_fn: DetectionLoss, feats, names: list[str], targets: dict) -> torch.Tensor:
-    cls_out, box_out = model.head_outputs(model.fuse(feats, names))
+    cls_out, box_out = model.head_outputs(model.fuse(feats, names), names)
     levels = model.num_levels
     loss, _, _ = loss_fn(cls_out, box_out, [targets[f"label_cls_{l}"] for l in range(levels)],
                          [targets[f"label_bbox_{l}"] for l in range(levels)], targets["label_num_positives"])
@@ -67,7 +67,8 @@ def cache_detections(model: RGBXDetector, set_names, cache: FeatureCache, batch_
     try:
         for start in range(0, len(cache), batch_size):
             idx = list(range(start, min(len(cache), start + batch_size)))
-            out = model.head_outputs(model.fuse(cache.features(idx, model.device), [names[i] for i in idx]))
+            routed = [names[i] for i in idx]
+            out = model.head_outputs(model.fuse(cache.features(idx, model.device), routed), routed)
             dets += model.decode(*out, img_scale=cache.img_scale(idx))
     finally:
         model.train(was)

@@ -76,7 +76,7 @@ def test_raw_outputs_and_map_per_mode_match_eager(exported):
 
                     assert names == [o.set_name for o in out]
                     ref = model.head_outputs(model.fuse(Features(model.bifpn("rgb", rb), model.x_maps(t, names), None),
-                                                        names))
+                                                        names), names)
             diff = max(float((a - e).abs().max()) for a, e in zip(cls + box, list(ref[0]) + list(ref[1])))
             assert diff < 1e-3, (mode, diff)
             eager += out
@@ -85,6 +85,32 @@ def test_raw_outputs_and_map_per_mode_match_eager(exported):
         m_onnx = score_prepared(ps, ort).stats()["map50"]
         assert m_eager > 0.1, (mode, m_eager)  # a trained stack: the comparison means something
         assert abs(m_eager - m_onnx) <= 0.002, (mode, m_eager, m_onnx)
+
+
+def test_a_set_with_its_own_x_and_head_normalisation_runs_on_onnx_as_on_torch(tmp_path):
+    from detector.model import Features, RGBXDetector
+
+    torch.manual_seed(0)
+    m = RGBXDetector.from_preset("tiny", ["person", "car"], image_size=64)
+    m.add_set("agnostic")
+    m.eval()
+    moved = lambda layers: [(b.weight.detach() * 1.3, b.bias.detach() + 0.2) for b in layers]  # noqa: E731
+    m.put_set("own", m.bank["agnostic"].with_xnorm(moved(m.x_norm_layers()), moved(m.head_norm_layers())))
+    export(m, tmp_path)
+    onnx = OnnxDetector(m, tmp_path, threads=1)
+    assert {"x@own", "head@own"} <= set(onnx.sessions)
+    rgb, x = torch.rand(4, 3, 64, 64), torch.rand(4, 1, 64, 64)
+    names = ["own", "agnostic", "own", "agnostic"]
+    with torch.no_grad():
+        r, t = m.inputs(rgb, x)
+        rb = m.backbone("rgb", r)
+        ref = m.head_outputs(m.fuse(Features(m.bifpn("rgb", rb), m.x_maps(t, names), None), names), names)
+        plain = m.head_outputs(m.fuse(Features(m.bifpn("rgb", rb), m.x_maps(t, names), None), names))
+    *rgb_maps, _pooled = onnx._run("rgb", r.numpy())
+    cls, box = onnx.fused_outputs(rgb_maps, t.numpy(), names)
+    assert max(float((a - e).abs().max()) for a, e in zip(cls + box, list(ref[0]) + list(ref[1]))) < 1e-3
+    assert float((ref[0][0][0] - plain[0][0][0]).abs().max()) > 1e-2  # the head's own normalisation changed it
+    assert float((ref[0][0][1] - plain[0][0][1]).abs().max()) == 0.0  # and only for its own frames
 
 
 def test_export_command_writes_checked_graphs_and_refuses_a_foreign_folder(tmp_path, capsys):
@@ -174,7 +200,8 @@ def test_a_job_exports_its_entrys_graphs_and_the_agent_runs_them(agent_world, dr
         with torch.no_grad():
             r, t = m.inputs(rgb, x)
             rb = m.backbone("rgb", r)
-            ref = m.head_outputs(m.fuse(Features(m.bifpn("rgb", rb), m.x_maps(t, [name] * 4), None), [name] * 4))
+            ref = m.head_outputs(m.fuse(Features(m.bifpn("rgb", rb), m.x_maps(t, [name] * 4), None), [name] * 4),
+                                 [name] * 4)
             ref_probs = torch.softmax(m.classifier(m.pool(rb, r)), dim=1)
         assert max(float((a - e).abs().max()) for a, e in zip(cls + box, list(ref[0]) + list(ref[1]))) < 1e-3
         assert probs.shape[1] == len(m.scenes) == 3 and float((probs - ref_probs).abs().max()) < 1e-4

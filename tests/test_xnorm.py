@@ -91,6 +91,43 @@ def test_a_cache_given_a_sets_x_maps_equals_one_built_with_them(model):
         base.with_x_set(model, prepare_samples(samples[::-1], 5, SIZE, model.class_names), "moved")
 
 
+def test_a_set_with_head_normalisation_decodes_its_own_frames_with_it_and_trains_through_it(model, tmp_path):
+    head = [(b.weight.detach() * 1.5, b.bias.detach() + 0.1) for b in model.head_norm_layers()]
+    model.put_set("headed", model.bank["agnostic"].with_xnorm(model.x_norm_pairs(), head), replace=True)
+    t = model.inputs(torch.rand(3, 3, SIZE, SIZE), torch.rand(3, 1, SIZE, SIZE))[1]
+    with torch.no_grad():
+        fused = model.bifpn("x", model.backbone("x", t))  # maps of the shapes the head decodes
+    names = ["headed", "agnostic", "headed"]
+    with torch.no_grad():
+        got = model.head_outputs(fused, names)
+        plain = model.head_outputs(fused)
+        with model._head_norm_of("headed"):
+            swapped = model.head(fused)
+    for level in range(len(fused)):
+        assert torch.allclose(got[0][level][[0, 2]], swapped[0][level][[0, 2]], atol=1e-5)
+        assert torch.equal(got[0][level][1], plain[0][level][1])
+    assert not torch.allclose(got[0][0][0], plain[0][0][0])
+    # a set trains through it: its gradient flows and the head's own values never move
+    before = [b.weight.clone() for b in model.head_norm_layers()]
+    model.set_trainable("fusion:headed")
+    feats = [f.requires_grad_(True) for f in fused]
+    model.head_outputs(feats, ["headed"] * 3)[0][0].sum().backward()
+    model.set_trainable("none")
+    assert feats[0].grad is not None and float(feats[0].grad.abs().sum()) > 0
+    assert all(torch.equal(a, b.weight) for a, b in zip(before, model.head_norm_layers()))
+    path = tmp_path / "headed.safetensors"
+    save_set(model, "headed", path)
+    info = json.loads(path.with_suffix(".json").read_text())
+    assert info["headnorm_channels"] == [b.num_features for b in model.head_norm_layers()]
+    fs, _ = load_set(path)
+    assert fs.has_headnorm and all(torch.equal(a, w) for (a, _), (w, _) in zip(fs.headnorm(), head))
+    info["headnorm_channels"] = [True]
+    path.with_suffix(".json").write_text(json.dumps(info))
+    with pytest.raises(ModelError, match="headnorm_channels"):
+        load_set(path)
+    model.remove_set("headed")
+
+
 def test_a_set_with_x_normalisation_round_trips_strictly(model, tmp_path):
     model.put_set("moved", model.bank["agnostic"].with_xnorm(shifted(model)), replace=True)
     path = tmp_path / "moved.safetensors"
@@ -128,18 +165,19 @@ def test_a_job_can_train_an_x_normalisation(agent_copy):
 
 
 def test_the_x_normalisation_fit_trains_what_a_set_carries_and_nothing_else(model):
-    # the X head's BatchNorm is left alone: the fused head that decodes a set's maps is a copy of it
     ps = prepare_samples([Sample("a", np.zeros((SIZE, SIZE, 3), np.uint8), np.zeros((SIZE, SIZE), np.uint8),
                                  np.asarray([[8, 8, 40, 40]], np.float32), np.asarray([1]))], 1, SIZE, model.class_names)
     cfg = TrainConfig(max_epochs=1, patience=1, warmup_steps=1, batch_size=1)
-    pairs, m = train_x_norm(model, ps, ps, cfg)
-    assert m["parameters"] == sum(2 * b.num_features for b in model.x_norm_layers())
+    pairs, head, m = train_x_norm(model, ps, ps, cfg)
+    assert model.head_is_x  # the tiny preset's fused head is a copy of the X head: its part is fitted too
+    assert m["parameters"] == sum(2 * b.num_features for b in model.x_norm_layers() + model.x_head_norm_layers())
     assert [w.shape for w, _ in pairs] == [w.shape for w, _ in model.x_norm_pairs()]
+    assert [w.shape for w, _ in head] == [b.weight.shape for b in model.head_norm_layers()]
 
 
 def test_the_x_only_candidate_scores_the_normalised_x_detector_alone(agent_copy):
-    # a fresh x-passthrough set in front of the fused head (a frozen copy of the X head) decodes
-    # what the X detector with the trained normalisation decodes: the same mAP on the same block
+    # a fresh x-passthrough set in front of the fused head (a copy of the X head) carrying the
+    # fitted X and head normalisation decodes what the fitted X detector decodes: the same mAP
     jid = requeue_with(agent_copy, module="xnorm", epochs=2, init_from="fallback", xnorm_x_only=True)
     status = work(agent_copy, once=True, device="cpu")[0]
     assert status["id"] == jid and status["status"] in ("done", "rejected"), status

@@ -214,7 +214,7 @@ class Agent:
             det = m.decode(*self.onnx.fused_outputs(rgb_maps, t.numpy(), [set_name]), img_scale=scale)[0]
         else:
             feats = Features(m.bifpn("rgb", rb), m.x_maps(t, [set_name]), pooled)
-            det = m.decode(*m.head_outputs(m.fuse(feats, [set_name])), img_scale=scale)[0]
+            det = m.decode(*m.head_outputs(m.fuse(feats, [set_name]), [set_name]), img_scale=scale)[0]
         return probs[0].cpu().numpy(), pooled[0].float().cpu().numpy(), status, set_name, det
 
     def step(self, s: Sample) -> FrameResult:

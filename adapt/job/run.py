@@ -306,11 +306,12 @@ class AdaptationJob:
         cfg.max_epochs, cfg.patience, cfg.warmup_steps, cfg.seed = self.cfg.epochs or 20, self.cfg.xnorm_patience, 10, self.cfg.seed
         cfg.max_batches = self.cfg.max_batches
         self.log(f"train: X normalisation for {self.set_name} on {len(train_ps)} frames, {held} held out, {stop}")
-        pairs, m = train_x_norm(self.model, train_ps, val_ps, cfg, progress=self.heartbeat)
+        pairs, head, m = train_x_norm(self.model, train_ps, val_ps, cfg, progress=self.heartbeat)
         states, scores = {}, {}
 
         def candidate(parent: str) -> None:  # the normalisation carried by a copy of ``parent``
-            self.model.put_set(self.set_name, self._start_set(parent).with_xnorm(pairs), {"parent": parent}, replace=True)
+            self.model.put_set(self.set_name, self._start_set(parent).with_xnorm(pairs, head), {"parent": parent},
+                               replace=True)
 
         # every candidate carries the same normalisation, so one cache of its X maps serves them all
         rivals = [p for p in (init, self.fallback, self.unknown_set) if p in self.model.sets]
@@ -505,12 +506,13 @@ class AdaptationJob:
             cfg.max_epochs, cfg.patience, cfg.warmup_steps, cfg.seed = epochs, epochs, 10, self.cfg.seed
             cfg.max_batches, cfg.eval_every = self.cfg.max_batches, epochs  # fixed epochs: the last kept, scored once
             self.log(f"refit: X normalisation on all {len(every)} buffered frames for {epochs} epochs")
-            pairs, m = train_x_norm(self.model, every, held, cfg, progress=self.heartbeat)
+            pairs, head, m = train_x_norm(self.model, every, held, cfg, progress=self.heartbeat)
             kept = train["module_kept"]
             parent = train["init_from"] if kept == "trained" else kept
             set_epochs = None
             try:
-                self.model.put_set(self.set_name, self._start_set(parent).with_xnorm(pairs), {"parent": parent}, replace=True)
+                self.model.put_set(self.set_name, self._start_set(parent).with_xnorm(pairs, head), {"parent": parent},
+                                   replace=True)
                 if kept == "trained":
                     fcfg = get_preset(self.model.config.preset).fusion_train
                     set_epochs = train["set_fit"]["best_epoch"] + 1
