@@ -62,6 +62,7 @@ from torch import nn
 
 from adapt.config import JobConfig
 from adapt.job.labels import match_counts
+from adapt.study.exposure_plot import kept_label
 from adapt.study.exposure_variants import VARIANTS
 from detector.cache import FeatureCache
 from detector.config import get_preset
@@ -354,8 +355,7 @@ def _job_row(base, models_dir, world, plan, scene: str, n: int, samples: list, s
     row["wall_s"] = round(time.perf_counter() - t, 1)
     top = row["old_scene_top1"]
     known = ", ".join(f"{s} {format_gain(g)}" for s, g in row["known"].items())
-    kept = "rejected" if not j["accepted"] else "kept " + ("the trained module" if j["adopted"] == "trained"
-                                                           else f"a copy of {j['adopted']}")
+    kept = kept_label(j)
     log(f"| {n} | job | {j['status']} ({kept}; {j['accepted_jobs']} of {j['jobs']} jobs accepted) | "
         f"{row['map50']:.3f} {row['ci95']} | "
         f"{format_gain(row['vs_fallback'])} | {format_gain(row['vs_x_adapter'])} | known: {known} | old-scene top-1 "

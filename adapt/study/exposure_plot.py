@@ -4,6 +4,18 @@ from __future__ import annotations
 from pathlib import Path
 
 
+def kept_label(job: dict) -> str:
+    """What a job row's job left in the bank, in words (its ``kept``, ``adopted`` and ``accepted``):
+    a plain copy the gate kept is no trained module; a copy of a set carrying the normalisation
+    the job trained is one (docs/results/exposure.md)."""
+    if not job.get("accepted"):
+        return "rejected"
+    if job.get("adopted", "trained") != "trained":
+        return f"kept a copy of {job['adopted']}"
+    kept = job.get("kept", "trained")
+    return "kept the trained module" if kept == "trained" else f"kept {kept}'s set with its own trained normalisation"
+
+
 def _rows(runs: list[dict]) -> list[dict]:
     return sorted((r for run in runs for r in run["rows"]), key=lambda r: (_name(r), r["exposure"]))
 
@@ -83,7 +95,7 @@ def table(runs: list[dict]) -> str:
             known = "; ".join(f"{s} {_gain(g)}" for s, g in r["known"].items())
             routed = ", ".join(f"{k} {v}" for k, v in (r.get("routing") or {}).items())
             verdict = "accepted" if j["accepted"] else "rejected" if j["accepted"] is not None else j["status"]
-            kept = "-" if not j["accepted"] else "trained" if j["adopted"] == "trained" else f"copy of {j['adopted']}"
+            kept = "-" if not j["accepted"] else kept_label(j).removeprefix("kept ")
             lines.append(f"| {r['exposure']} | {verdict} | {kept} | "
                          f"{_gain(r['vs_before'])} | {known} | {top['before']} -> {top['after']} | {routed} |")
     return "\n".join(lines) + "\n"

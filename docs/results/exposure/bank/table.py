@@ -2,15 +2,21 @@
 row, with the issue's checks: beats both rivals beyond the paired interval, the kept module is a
 trained one, recovery of the oracle gap, known scenes not below noise, old-scene top-1 drop.
 
-    python docs/results/exposure/bank/table.py > docs/results/exposure/bank/table.md
+    python docs/results/exposure/bank/table.py [FOLDER] > FOLDER/table.md
 
-Reads exposure-SCENE.json beside it (`rgbx loso ... --exposure 2400 --variants job --out W`, copied
-from W) and the oracle's figures on the same test stills from ../recovery.json (recovery.py).
+Reads FOLDER/exposure-SCENE.json (default: this script's folder; `rgbx loso ... --exposure 2400
+--variants job --out W`, copied from W) and the oracle's figures on the same test stills from
+../recovery.json (recovery.py). A kept module is a trained one unless the gate kept a plain copy
+of a bank set: a copy of a set that carries the normalisation the job trained on the buffer is a
+trained module (per-scene normalisation is one of the module kinds the design measures).
 """
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
+
+from adapt.study.exposure_plot import kept_label
 
 HERE = Path(__file__).resolve().parent
 SCENES = ("night", "snow", "day", "fog", "overcast")
@@ -25,6 +31,7 @@ def _g(g: dict | None) -> str:
 
 
 def main() -> None:
+    folder = Path(sys.argv[1]) if len(sys.argv) > 1 else HERE
     oracle = json.loads((HERE.parent / "recovery.json").read_text())["scenes"]
     print("| hidden scene | job: gate, kept | adapted bank mAP@0.5 | minus agnostic | minus x-adapter | recovery "
           "(oracle adaptive) | known scenes, worst paired change | old-scene top-1 before -> after | job seconds | "
@@ -32,7 +39,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|---|---|")
     met = 0
     for scene in SCENES:
-        path = HERE / f"exposure-{scene}.json"
+        path = folder / f"exposure-{scene}.json"
         if not path.is_file():
             print(f"| {scene} | not run | | | | | | | | |")
             continue
@@ -46,13 +53,11 @@ def main() -> None:
         worst_scene, worst = min(r["known"].items(), key=lambda kv: kv[1]["ci95"][1])
         drop = r["old_scene_top1"]["before"] - r["old_scene_top1"]["after"]
         beats = r["vs_fallback"]["ci95"][0] > 0 and r["vs_x_adapter"]["ci95"][0] > 0
-        trained = bool(accepted) and all(i["adopted"] == "trained" and i["kept"] == "trained" for i in accepted)
+        trained = bool(accepted) and all(i["adopted"] == "trained" for i in accepted)
         known_ok = all(g["ci95"][1] >= 0 for g in r["known"].values())
         ok = beats and trained and rec is not None and rec >= 0.6 and known_ok and drop <= 0.02
         met += ok
-        kept = (f"a copy of {j['adopted']}" if j["adopted"] != "trained" else "the trained module"
-                if j["kept"] == "trained" else f"{j['kept']}'s set with its own trained X normalisation")
-        gate = ("accepted, kept " + kept if accepted else "rejected") + (
+        gate = ("accepted, " + kept_label(j) if accepted else "rejected") + (
             f" ({len(accepted)} of {len(jobs)} jobs accepted)" if len(jobs) > 1 else "")
         print(f"| {scene} | {gate} | {r['map50']:.3f} | {_g(r['vs_fallback'])} | {_g(r['vs_x_adapter'])} | "
               f"{'-' if rec is None else f'{rec:.2f}'} ({o['oracle_adaptive']:.3f}; agnostic here {agn:.3f}, "
