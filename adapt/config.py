@@ -64,6 +64,11 @@ class JobConfig:
     # (the gate's tail too) and bank that; the gate judged the recipe on frames it never trained
     # on. The demo plan's: its job trains on half of a 150-frame buffer (docs/results/exposure.md).
     refit: bool = False
+    # How many epochs the refit's X normalisation trains: "val", the gated fit's best epoch on the
+    # early-stopping block; "tail", once the gate has decided, the best epoch of one more fit on
+    # every frame before the gate's tail, early stopping on that tail (more frames to choose on
+    # than the block between; one fit more).
+    refit_epochs: str = "val"
     # At most this many batches an epoch in each of the job's fits (a new shuffled cut each
     # epoch), so a job's time stops growing with its buffer; None: every batch (`rgbx agent-bench
     # --max-batches` measures what it saves).
@@ -88,6 +93,8 @@ class JobConfig:
             raise ConfigError(f"job max_batches must be a whole number >= 1 (or None: every batch), got {self.max_batches!r}")
         if isinstance(self.xnorm_patience, bool) or not isinstance(self.xnorm_patience, int) or self.xnorm_patience < 1:
             raise ConfigError(f"job xnorm_patience must be a whole number >= 1, got {self.xnorm_patience!r}")
+        if self.refit_epochs not in ("val", "tail"):
+            raise ConfigError(f"job refit_epochs must be 'val' or 'tail', got {self.refit_epochs!r}")
         if not isinstance(self.xnorm_x_only, bool):
             raise ConfigError(f"job xnorm_x_only must be true or false, got {self.xnorm_x_only!r}")
         if not 0.0 < self.holdout_fraction < 1.0:

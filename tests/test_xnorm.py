@@ -208,3 +208,14 @@ def test_an_accepted_module_is_refit_on_every_buffered_frame_and_that_is_banked(
         assert entry.metrics["refit"] is True
         banked, _ = load_set(st.root / entry.path)
     assert all(torch.equal(w0, w1) and torch.equal(b0, b1) for (w0, b0), (w1, b1) in zip(banked.xnorm(), again.xnorm()))
+
+
+def test_the_refit_can_take_its_epochs_from_a_fit_chosen_on_the_gates_tail(agent_copy):
+    jid = requeue_with(agent_copy, module="xnorm", epochs=2, init_from="fallback", refit=True, refit_epochs="tail",
+                       gate_level=None, gate_margin=-1.0, gate_max_cls_drop=1.0, adopt_unknown_set=False)
+    status = work(agent_copy, once=True, device="cpu")[0]
+    assert status["id"] == jid and status["status"] == "done", status
+    refit = json.loads((agent_copy / "jobs" / str(jid) / "refit.json").read_text())
+    assert refit["xnorm_epochs_on_tail"] in (1, 2) and refit["xnorm_epochs"] == refit["xnorm_epochs_on_tail"]
+    with pytest.raises(ValueError, match="refit_epochs"):
+        JobConfig(refit_epochs="test")

@@ -501,8 +501,11 @@ class AdaptationJob:
             gated, gated_meta = self.model.bank[self.set_name], self.model.bank.meta[self.set_name]
             every = self.prepared(_load(self.dir / "labels.json")["rows"])
             held = self.block_samples[2]
-            cfg = get_preset(self.model.config.preset).train
             epochs = train["xnorm_fit"]["best_epoch"] + 1
+            chosen = None
+            if self.cfg.refit_epochs == "tail":
+                epochs = chosen = self._refit_epochs_on_tail()
+            cfg = get_preset(self.model.config.preset).train
             cfg.max_epochs, cfg.patience, cfg.warmup_steps, cfg.seed = epochs, epochs, 10, self.cfg.seed
             cfg.max_batches, cfg.eval_every = self.cfg.max_batches, epochs  # fixed epochs: the last kept, scored once
             self.log(f"refit: X normalisation on all {len(every)} buffered frames for {epochs} epochs")
@@ -527,10 +530,25 @@ class AdaptationJob:
             finally:
                 self.model.put_set(self.set_name, gated, gated_meta, replace=True)
             _dump(result, {"frames": len(every), "xnorm_epochs": epochs, "set_epochs": set_epochs,
+                           "xnorm_epochs_on_tail": chosen,
                            "xnorm_map50_on_tail": m["best_map50"], "seconds": round(_time.perf_counter() - t0, 3)})
         r = _load(result)
         self.log(f"refit: on {r['frames']} frames in {r['seconds']:.0f} s")
         return {"refit": r}
+
+    def _refit_epochs_on_tail(self) -> int:
+        """JobConfig.refit_epochs "tail": the X normalisation fitted on every frame before the
+        gate's tail (and its gap), early stopping on the tail; its best epoch, counted from 1."""
+        rows = _load(self.dir / "labels.json")["rows"]
+        held = self._ranges(len(rows))[2]
+        before = self.prepared(rows[:max(1, held.start - self.cfg.holdout_gap)])
+        cfg = get_preset(self.model.config.preset).train
+        cfg.max_epochs, cfg.patience, cfg.warmup_steps, cfg.seed = self.cfg.epochs or 20, self.cfg.xnorm_patience, 10, self.cfg.seed
+        cfg.max_batches = self.cfg.max_batches
+        _, _, m = train_x_norm(self.model, before, self.block_samples[2], cfg, progress=self.heartbeat)
+        self.log(f"refit: epochs chosen on the gate's {len(held)} frames after a fit on the {len(before)} before "
+                 f"them: {m['best_epoch'] + 1} (X mAP@0.5 {m['best_map50']:.3f})")
+        return m["best_epoch"] + 1
 
     # ---- 8. register --------------------------------------------------------------------------
     def step_register(self) -> dict:
