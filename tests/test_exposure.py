@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 import adapt.study.exposure as exposure
-from adapt.study.exposure_plot import table
+from adapt.study.exposure_plot import kept_label, table
 from detector.data import PreparedSet
 from detector.model import Detections
 
@@ -63,6 +63,14 @@ def test_the_table_keeps_the_label_arms_apart():
     assert "**+0.050 [+0.010, +0.090]**" in text
 
 
+def test_what_a_job_kept_is_said_apart_from_a_plain_copy():
+    assert kept_label({"accepted": False, "adopted": None, "kept": "trained"}) == "rejected"
+    assert kept_label({"accepted": True, "adopted": "x-adapter", "kept": "trained"}) == "kept a copy of x-adapter"
+    assert kept_label({"accepted": True, "adopted": "trained", "kept": "trained"}) == "kept the trained module"
+    assert (kept_label({"accepted": True, "adopted": "trained", "kept": "x-adapter"})
+            == "kept x-adapter's set with its own trained normalisation")
+
+
 def test_the_job_row_runs_the_product_job_and_scores_the_bank_on_every_scene(agent_world):
     """The job row: the buffer through the agent's own enqueue and a real job (gate open: margin
     -1), then the adapted bank on every scene's test stills at the agent's routing confidence,
@@ -95,4 +103,4 @@ def test_the_job_row_runs_the_product_job_and_scores_the_bank_on_every_scene(age
     run = {"scene": "fog", "split": "test", "base": {"x": 0.1, "rgb": 0.1, "agnostic": 0.1, "x-adapter": 0.1},
            "rows": [row]}
     text = table([run])
-    assert "| job |" in text and "adapted bank" in text and "| 60 | accepted | trained |" in text
+    assert "| job |" in text and "adapted bank" in text and "| 60 | accepted | the trained module |" in text
