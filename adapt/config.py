@@ -67,7 +67,8 @@ class JobConfig:
     # How many epochs the refit's X normalisation trains: "val", the gated fit's best epoch on the
     # early-stopping block; "tail", once the gate has decided, the best epoch of one more fit on
     # every frame before the gate's tail, early stopping on that tail (more frames to choose on
-    # than the block between; one fit more).
+    # than the block between; one fit more). "val": in snow, where the block chose 3 epochs, the
+    # tail chose 2 and val stills moved by 0.002 (docs/results/exposure.md).
     refit_epochs: str = "val"
     # At most this many batches an epoch in each of the job's fits (a new shuffled cut each
     # epoch), so a job's time stops growing with its buffer; None: every batch (`rgbx agent-bench
@@ -77,8 +78,9 @@ class JobConfig:
     # best epoch is kept either way; at max epochs or more it never stops early).
     xnorm_patience: int = 4
     # With module "xnorm", a fresh x-passthrough set (thermal alone through the fused head) carrying
-    # the trained normalisation is one more candidate on the early-stopping block: where the RGB
-    # branch carries no signal (snow, fog) the stack's sets never learned to ignore it.
+    # the trained normalisation is one more candidate on the early-stopping block, for scenes where
+    # the RGB branch carries no signal (snow, fog). Off: the buffer ranked it first in snow and the
+    # val stills 0.025 lower (docs/results/exposure.md, "The module holds what was fitted").
     xnorm_x_only: bool = False
 
     def __post_init__(self) -> None:  # a bad value fails here, not as a cryptic error deep in a job

@@ -218,7 +218,7 @@ class OnnxDetector:
                                  f"from its recorded sha256")
         fresh = {("classifier" if part == "classifier" else f"{part}@{name}"): self._session(path)
                  for part, path in files.items()}
-        self.drop_set(name)  # a new version may lack the old one's own X normalisation
+        self.drop_set(name)  # a new version may lack the old one's own X or head normalisation
         self.sessions.update(fresh)
 
     def drop_set(self, name: str) -> None:

@@ -175,7 +175,7 @@ def fit_branch_params(model: RGBXDetector, branch: str, params: list[torch.nn.Pa
 
 
 def train_x_norm(model: RGBXDetector, train: PreparedSet, val: PreparedSet, cfg: TrainConfig,
-                 progress: Progress | None = None):
+                 progress: Progress | None = None) -> tuple[list, list, dict]:
     """A scene's X normalisation: the affine weight and bias of the BatchNorm layers a set
     carries, trained with the X detector's own loss on ``train`` (statistics frozen, everything
     else fixed), early stopping on X's validation mAP@0.5: those of the X backbone and BiFPN

@@ -110,7 +110,7 @@ def test_a_set_with_its_own_x_and_head_normalisation_runs_on_onnx_as_on_torch(tm
     cls, box = onnx.fused_outputs(rgb_maps, t.numpy(), names)
     assert max(float((a - e).abs().max()) for a, e in zip(cls + box, list(ref[0]) + list(ref[1]))) < 1e-3
     assert float((ref[0][0][0] - plain[0][0][0]).abs().max()) > 1e-2  # the head's own normalisation changed it
-    assert float((ref[0][0][1] - plain[0][0][1]).abs().max()) == 0.0  # and only for its own frames
+    assert float((ref[0][0][1] - plain[0][0][1]).abs().max()) < 1e-5  # and only for its own frames
 
 
 def test_export_command_writes_checked_graphs_and_refuses_a_foreign_folder(tmp_path, capsys):

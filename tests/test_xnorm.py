@@ -105,7 +105,7 @@ def test_a_set_with_head_normalisation_decodes_its_own_frames_with_it_and_trains
             swapped = model.head(fused)
     for level in range(len(fused)):
         assert torch.allclose(got[0][level][[0, 2]], swapped[0][level][[0, 2]], atol=1e-5)
-        assert torch.equal(got[0][level][1], plain[0][level][1])
+        assert torch.allclose(got[0][level][1], plain[0][level][1], atol=1e-5)  # batches of 1 and 3: kernels may differ
     assert not torch.allclose(got[0][0][0], plain[0][0][0])
     # a set trains through it: its gradient flows and the head's own values never move
     before = [b.weight.clone() for b in model.head_norm_layers()]

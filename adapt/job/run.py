@@ -332,7 +332,7 @@ class AdaptationJob:
         best = max(scores, key=scores.get)  # first wins a tie: a copy before the trained set
         parent, fs = (init if best == "trained" else best), states[best]
         self.model.put_set(self.set_name, fs, {"parent": parent}, replace=True)
-        self.log(f"train: X normalisation ({fs.xnorm_values()} values) val X mAP@0.5 {m['best_map50']:.3f}; kept "
+        self.log(f"train: X and head normalisation ({fs.xnorm_values()} values) val X mAP@0.5 {m['best_map50']:.3f}; kept "
                  f"{'a set trained on it' if best == 'trained' else 'a copy of ' + best} (early-stopping block: "
                  + ", ".join(f"{k} {v:.3f}" for k, v in scores.items()) + ")")
         return parent, fm if best == "trained" else m, {
@@ -592,7 +592,7 @@ class AdaptationJob:
         return {"bank_entry": entry.ref}
 
     def _export_graphs(self, dest: Path) -> dict[str, Path]:
-        """The entry's ONNX graphs (set, own X normalisation, grown classifier) beside its weights
+        """The entry's ONNX graphs (set, own X and head normalisation, grown classifier) beside its weights
         and before the registry names them, when onnx is installed: an agent on ONNX Runtime loads
         them at its hot reload, and a crash leaves no entry without its graphs."""
         if importlib.util.find_spec("onnx") is None:

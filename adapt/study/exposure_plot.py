@@ -13,7 +13,11 @@ def kept_label(job: dict) -> str:
     if job.get("adopted", "trained") != "trained":
         return f"kept a copy of {job['adopted']}"
     kept = job.get("kept", "trained")
-    return "kept the trained module" if kept == "trained" else f"kept {kept}'s set with its own trained normalisation"
+    if kept == "trained":
+        return "kept the trained module"
+    if kept == "x-passthrough":  # adapt.job.run.X_ONLY: a fresh set, not one of the bank's
+        return "kept thermal alone with its own trained normalisation"
+    return f"kept {kept}'s set with its own trained normalisation"
 
 
 def _rows(runs: list[dict]) -> list[dict]:
