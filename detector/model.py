@@ -149,14 +149,37 @@ def _pairs(layers) -> list[tuple[torch.Tensor, torch.Tensor]]:
     return [(b.weight.detach().clone(), b.bias.detach().clone()) for b in layers]
 
 
+def _check_pairs(layers, pairs: list[tuple[torch.Tensor, torch.Tensor]], what: str) -> None:
+    if [b.num_features for b in layers] != [int(w.numel()) for w, _ in pairs]:
+        raise ModelError(f"{what} has {len(pairs)} layers that do not match this model's {len(layers)}")
+
+
+def _per_owner(owners: list[str | None], run) -> list[torch.Tensor]:
+    """``run(owner, index)`` -> a list of per-frame tensors for the frames of ``index`` (None:
+    every frame), once per owner among ``owners`` (one per frame); stitched back in frame order."""
+    groups: dict[str | None, list[int]] = {}
+    for i, o in enumerate(owners):
+        groups.setdefault(o, []).append(i)
+    if len(groups) == 1:
+        return run(owners[0], None)
+    out: list[torch.Tensor] = []
+    for owner, idx in groups.items():
+        index = torch.tensor(idx)
+        parts = run(owner, index)
+        if not out:
+            out = [p.new_empty((len(owners), *p.shape[1:])) for p in parts]
+        for o, p in zip(out, parts):
+            o.index_copy_(0, index.to(p.device), p)
+    return out
+
+
 @contextlib.contextmanager
 def _swapped(layers, pairs: list[tuple[torch.Tensor, torch.Tensor]], what: str):
     """BatchNorm ``layers`` with the affine ``pairs`` in place (nothing for no pairs), restored on exit."""
     if not pairs:
         yield
         return
-    if [b.num_features for b in layers] != [int(w.numel()) for w, _ in pairs]:
-        raise ModelError(f"{what} has {len(pairs)} layers that do not match this model's {len(layers)}")
+    _check_pairs(layers, pairs, what)
     saved = _pairs(layers)
     with torch.no_grad():
         for b, (w, bias) in zip(layers, pairs):
@@ -420,8 +443,7 @@ class RGBXDetector(nn.Module):
     def x_norm_layers(self) -> list[nn.modules.batchnorm._BatchNorm]:
         """The BatchNorm layers of the X backbone and BiFPN, in module order: what a set's X
         normalisation replaces (FusionSet.xnorm_channels)."""
-        return [m for part in (self.x.backbone, self.x.fpn) for m in part.modules()
-                if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+        return _bn_of(self.x.backbone, self.x.fpn)
 
     def x_norm_pairs(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """The X branch's current (weight, bias) per layer of ``x_norm_layers`` (copies)."""
@@ -464,22 +486,12 @@ class RGBXDetector(nn.Module):
         normalisation (``set_names``, one per frame) get maps computed with it."""
         owners = [n if n is not None and n in self.bank and self.bank[n].has_xnorm else None
                   for n in (set_names or [None] * t.shape[0])]
-        groups: dict[str | None, list[int]] = {}
-        for i, o in enumerate(owners):
-            groups.setdefault(o, []).append(i)
-        if len(groups) == 1:
-            with self._x_norm_of(owners[0]):
-                return self.bifpn("x", self.backbone("x", t))
-        out: list[torch.Tensor] | None = None
-        for owner, idx in groups.items():
-            index = torch.tensor(idx, device=t.device)
+
+        def run(owner: str | None, index: torch.Tensor | None) -> list[torch.Tensor]:
             with self._x_norm_of(owner):
-                maps = self.bifpn("x", self.backbone("x", t.index_select(0, index)))
-            if out is None:
-                out = [m.new_empty((t.shape[0], *m.shape[1:])) for m in maps]
-            for level, m in enumerate(maps):
-                out[level].index_copy_(0, index, m)
-        return out
+                return self.bifpn("x", self.backbone("x", t if index is None else t.index_select(0, index.to(t.device))))
+
+        return _per_owner(owners, run)
 
     # ---- classifier and routing -------------------------------------------------------------
     def classify(self, pooled: torch.Tensor) -> torch.Tensor:
@@ -537,23 +549,14 @@ class RGBXDetector(nn.Module):
         decoded with it."""
         owners = [n if n is not None and n in self.bank and self.bank[n].has_headnorm else None
                   for n in (set_names or [None] * fused[0].shape[0])]
-        groups: dict[str | None, list[int]] = {}
-        for i, o in enumerate(owners):
-            groups.setdefault(o, []).append(i)
-        if len(groups) == 1:
-            return self._head_with(owners[0], fused)
-        cls: list[torch.Tensor] = []
-        box: list[torch.Tensor] = []
-        for owner, idx in groups.items():
-            index = torch.tensor(idx, device=fused[0].device)
-            c, b = self._head_with(owner, [m.index_select(0, index) for m in fused])
-            if not cls:
-                cls = [o.new_empty((len(owners), *o.shape[1:])) for o in c]
-                box = [o.new_empty((len(owners), *o.shape[1:])) for o in b]
-            for level in range(len(c)):
-                cls[level].index_copy_(0, index, c[level])
-                box[level].index_copy_(0, index, b[level])
-        return cls, box
+
+        def run(owner: str | None, index: torch.Tensor | None) -> list[torch.Tensor]:
+            maps = fused if index is None else [m.index_select(0, index.to(m.device)) for m in fused]
+            c, b = self._head_with(owner, maps)
+            return [*c, *b]
+
+        out = _per_owner(owners, run)
+        return out[:len(fused)], out[len(fused):]
 
     def _head_with(self, set_name: str | None, fused: list[torch.Tensor]):
         """The fused head with set ``set_name``'s head normalisation, if it has one, passed in
@@ -562,13 +565,11 @@ class RGBXDetector(nn.Module):
         fs = None if set_name is None else self.bank[set_name]
         if fs is None or not fs.has_headnorm:
             return self.head(fused)
-        named = [n for n, m in self.head.named_modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
-        layers = self.head_norm_layers()
-        if [b.num_features for b in layers] != fs.headnorm_channels:
-            raise ModelError(f"set {set_name!r}: its head normalisation has {len(fs.headnorm_channels)} layers that "
-                             f"do not match this model's {len(layers)}")
+        # named_modules walks class net then box net: the order of head_norm_layers
+        named = [(n, m) for n, m in self.head.named_modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+        _check_pairs([m for _, m in named], fs.headnorm(), f"set {set_name!r}: its head normalisation")
         params = {}
-        for n, (w, b) in zip(named, fs.headnorm()):
+        for (n, _), (w, b) in zip(named, fs.headnorm()):
             params[f"{n}.weight"], params[f"{n}.bias"] = w, b
         return torch.func.functional_call(self.head, params, (fused,), strict=False)
 

@@ -302,9 +302,7 @@ class AdaptationJob:
         of the fallback, ``init`` or the unknown-scene set carrying the normalisation (the
         held-out tail stays the gate's)."""
         train_ps, val_ps, _ = self.block_samples
-        cfg = get_preset(self.model.config.preset).train
-        cfg.max_epochs, cfg.patience, cfg.warmup_steps, cfg.seed = self.cfg.epochs or 20, self.cfg.xnorm_patience, 10, self.cfg.seed
-        cfg.max_batches = self.cfg.max_batches
+        cfg = self._xnorm_fit_cfg()
         self.log(f"train: X normalisation for {self.set_name} on {len(train_ps)} frames, {held} held out, {stop}")
         pairs, head, m = train_x_norm(self.model, train_ps, val_ps, cfg, progress=self.heartbeat)
         states, scores = {}, {}
@@ -339,6 +337,13 @@ class AdaptationJob:
             "module_values": fs.xnorm_values(), "module_val_map50": scores, "module_kept": best,
             "xnorm_fit": {k: m[k] for k in ("best_map50", "best_epoch", "epochs", "seconds")},
             "set_fit": {k: fm[k] for k in ("best_map50", "best_epoch", "epochs", "seconds")}}
+
+    def _xnorm_fit_cfg(self):
+        """The X normalisation's fit with early stopping (the gated fit, and the tail's choice of refit epochs)."""
+        cfg = get_preset(self.model.config.preset).train
+        cfg.max_epochs, cfg.patience, cfg.warmup_steps, cfg.seed = self.cfg.epochs or 20, self.cfg.xnorm_patience, 10, self.cfg.seed
+        cfg.max_batches = self.cfg.max_batches
+        return cfg
 
     def _start_set(self, parent: str):
         """The set a candidate copies: a bank set, or for X_ONLY a fresh x-passthrough set."""
@@ -542,10 +547,7 @@ class AdaptationJob:
         rows = _load(self.dir / "labels.json")["rows"]
         held = self._ranges(len(rows))[2]
         before = self.prepared(rows[:max(1, held.start - self.cfg.holdout_gap)])
-        cfg = get_preset(self.model.config.preset).train
-        cfg.max_epochs, cfg.patience, cfg.warmup_steps, cfg.seed = self.cfg.epochs or 20, self.cfg.xnorm_patience, 10, self.cfg.seed
-        cfg.max_batches = self.cfg.max_batches
-        _, _, m = train_x_norm(self.model, before, self.block_samples[2], cfg, progress=self.heartbeat)
+        _, _, m = train_x_norm(self.model, before, self.block_samples[2], self._xnorm_fit_cfg(), progress=self.heartbeat)
         self.log(f"refit: epochs chosen on the gate's {len(held)} frames after a fit on the {len(before)} before "
                  f"them: {m['best_epoch'] + 1} (X mAP@0.5 {m['best_map50']:.3f})")
         return m["best_epoch"] + 1
