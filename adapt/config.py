@@ -82,6 +82,10 @@ class JobConfig:
     # the RGB branch carries no signal (snow, fog). Off: the buffer ranked it first in snow and the
     # val stills 0.025 lower (docs/results/exposure.md, "The module holds what was fitted").
     xnorm_x_only: bool = False
+    # With module "xnorm": the X normalisation's fit starts from the buffer's own BatchNorm
+    # statistics mixed into the stack's by this prior (AdaBN folded into the affine it trains),
+    # not from the X detector's; None: from the X detector's.
+    xnorm_prior: float | None = None
 
     def __post_init__(self) -> None:  # a bad value fails here, not as a cryptic error deep in a job
         if self.module not in JOB_MODULES:
@@ -99,6 +103,9 @@ class JobConfig:
             raise ConfigError(f"job refit_epochs must be 'val' or 'tail', got {self.refit_epochs!r}")
         if not isinstance(self.xnorm_x_only, bool):
             raise ConfigError(f"job xnorm_x_only must be true or false, got {self.xnorm_x_only!r}")
+        if self.xnorm_prior is not None and (isinstance(self.xnorm_prior, bool) or not isinstance(self.xnorm_prior, (int, float))
+                                             or not 0.0 < self.xnorm_prior <= 1.0):
+            raise ConfigError(f"job xnorm_prior must be in (0, 1] (or None), got {self.xnorm_prior!r}")
         if not 0.0 < self.holdout_fraction < 1.0:
             raise ConfigError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
         if not 0.0 <= self.val_fraction < 1.0 - self.holdout_fraction:

@@ -174,21 +174,61 @@ def fit_branch_params(model: RGBXDetector, branch: str, params: list[torch.nn.Pa
             p.requires_grad_(False)
 
 
+@torch.no_grad()
+def adabn_pairs(model: RGBXDetector, ps: PreparedSet, prior: float, batch_size: int = 16) -> list:
+    """AdaBN folded into a set's X normalisation: (weight, bias) per layer of ``model.x_norm_layers()``
+    that, with the layers' own running statistics, normalise as the statistics (1 - prior) source
+    + prior ``ps``'s would (w s / s', b + w (mu - mu') / s', s = sqrt(var + eps)). The buffer's
+    statistics are the X backbone's and BiFPN's in training mode over ``ps`` (each layer sees the
+    batch-normalised maps of the layers before it, as in AdaBN). ``model`` is unchanged."""
+    import copy
+
+    if not 0.0 <= prior <= 1.0:
+        raise ModelError(f"AdaBN prior must be in [0, 1], got {prior}")
+    if len(ps) < 2:
+        raise ModelError(f"AdaBN needs at least 2 frames, got {len(ps)}")
+    work = copy.deepcopy(model.x)
+    layers = bn_layers(torch.nn.Sequential(work.backbone, work.fpn))
+    for b in layers:
+        b.reset_running_stats()
+        b.momentum = None  # a plain average over the batches
+        b.train()
+    # near-equal batches: a last batch of one frame has no statistics in a 1x1 map
+    for idx in np.array_split(np.arange(len(ps)), -(-len(ps) // batch_size)):
+        b = make_batch(ps, idx.tolist()).to(model.device)
+        work.fpn(list(work.backbone(branch_input(model, "x", b))))
+    out = []
+    for src, new in zip(model.x_norm_layers(), layers):
+        mu = (1 - prior) * src.running_mean + prior * new.running_mean
+        var = (1 - prior) * src.running_var + prior * new.running_var
+        s, s_new = torch.sqrt(src.running_var + src.eps), torch.sqrt(var + src.eps)
+        w = src.weight.detach()
+        out.append(((w * s / s_new).clone(), (src.bias.detach() + w * (src.running_mean - mu) / s_new).clone()))
+    return out
+
+
 def train_x_norm(model: RGBXDetector, train: PreparedSet, val: PreparedSet, cfg: TrainConfig,
-                 progress: Progress | None = None) -> tuple[list, list, dict]:
+                 progress: Progress | None = None, prior: float | None = None) -> tuple[list, list, dict]:
     """A scene's X normalisation: the affine weight and bias of the BatchNorm layers a set
     carries, trained with the X detector's own loss on ``train`` (statistics frozen, everything
     else fixed), early stopping on X's validation mAP@0.5: those of the X backbone and BiFPN
     (``model.x_norm_layers()``) and, when the fused head is a copy of the X head
     (``model.head_is_x``), those of the X head, which the set carries for the fused head; with
-    another fused head the X head's stay fixed, so the fit is of what a set can carry. Trains a
-    copy: ``model`` is unchanged. Returns (X pairs, head pairs ([] without), fit metrics)."""
+    another fused head the X head's stay fixed, so the fit is of what a set can carry. ``prior``:
+    start from ``train``'s own statistics mixed in by that prior (``adabn_pairs``) instead of
+    the X detector's normalisation. Trains a copy: ``model`` is unchanged. Returns (X pairs,
+    head pairs ([] without), fit metrics)."""
     import copy
 
     if len(train) == 0 or len(val) == 0:
         raise ModelError("X normalisation: empty train or validation set")
     work = copy.deepcopy(model)
     work.set_trainable("none")
+    if prior is not None:
+        with torch.no_grad():
+            for b, (w, bias) in zip(work.x_norm_layers(), adabn_pairs(model, train, prior)):
+                b.weight.copy_(w)
+                b.bias.copy_(bias)
     head = work.x_head_norm_layers() if work.head_is_x else []
     params = [p for m in work.x_norm_layers() + head for p in (m.weight, m.bias)]
     torch.manual_seed(cfg.seed)
@@ -196,5 +236,5 @@ def train_x_norm(model: RGBXDetector, train: PreparedSet, val: PreparedSet, cfg:
                                label="x normalisation")
     work.eval()
     head_pairs = [(b.weight.detach().clone(), b.bias.detach().clone()) for b in head]
-    return work.x_norm_pairs(), head_pairs, result.as_dict() | {"parameters": sum(p.numel() for p in params),
+    return work.x_norm_pairs(), head_pairs, result.as_dict() | {"parameters": sum(p.numel() for p in params), "prior": prior,
                                                     "train_images": len(train), "val_images": len(val)}

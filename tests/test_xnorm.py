@@ -3,6 +3,7 @@ other frames and the X branch itself are untouched, files round-trip strictly, a
 ``module="xnorm"`` trains one, gates it on its own X maps and registers it."""
 from __future__ import annotations
 
+import copy
 import json
 from dataclasses import asdict
 from pathlib import Path
@@ -16,10 +17,10 @@ from adapt.config import JobConfig
 from adapt.agent.worker import work
 from detector.checkpoint import add_set_file, load_set, save_set
 from detector.config import TrainConfig
-from detector.data import prepare_samples
+from detector.data import make_batch, prepare_samples
 from detector.errors import ModelError
 from detector.model import RGBXDetector
-from detector.train_detector import train_x_norm
+from detector.train_detector import adabn_pairs, train_x_norm
 from memory.store import Store
 from scenarios.sample import Sample
 
@@ -70,7 +71,7 @@ def test_a_cache_given_a_sets_x_maps_equals_one_built_with_them(model):
     import numpy as np
 
     from detector.cache import FeatureCache
-    from detector.data import prepare_samples
+    from detector.data import make_batch, prepare_samples
     from scenarios.sample import Sample
 
     rng = np.random.default_rng(0)
@@ -211,11 +212,55 @@ def test_an_accepted_module_is_refit_on_every_buffered_frame_and_that_is_banked(
 
 
 def test_the_refit_can_take_its_epochs_from_a_fit_chosen_on_the_gates_tail(agent_copy):
+    # with an AdaBN start (xnorm_prior): every one of the job's three X-normalisation fits takes it
     jid = requeue_with(agent_copy, module="xnorm", epochs=2, init_from="fallback", refit=True, refit_epochs="tail",
-                       gate_level=None, gate_margin=-1.0, gate_max_cls_drop=1.0, adopt_unknown_set=False)
+                       gate_level=None, gate_margin=-1.0, gate_max_cls_drop=1.0, adopt_unknown_set=False,
+                       xnorm_prior=0.5)
     status = work(agent_copy, once=True, device="cpu")[0]
     assert status["id"] == jid and status["status"] == "done", status
     refit = json.loads((agent_copy / "jobs" / str(jid) / "refit.json").read_text())
     assert refit["xnorm_epochs_on_tail"] in (1, 2) and refit["xnorm_epochs"] == refit["xnorm_epochs_on_tail"]
+    assert json.loads((agent_copy / "jobs" / str(jid) / "train.json").read_text())["xnorm_fit"]["prior"] == 0.5
     with pytest.raises(ValueError, match="refit_epochs"):
         JobConfig(refit_epochs="test")
+    for bad in (0, 1.5, True, "0.5"):
+        with pytest.raises(ValueError, match="xnorm_prior"):
+            JobConfig(xnorm_prior=bad)
+
+
+def test_adabn_folded_into_the_affine_normalises_as_the_mixed_statistics_would(model):
+    # a set carrying adabn_pairs gives the X maps of the X branch whose running statistics are
+    # (1 - prior) source + prior buffer; prior 0 is the branch's own normalisation
+    rng = np.random.default_rng(0)
+    frames = [Sample("a", rng.integers(0, 255, (SIZE, SIZE, 3), dtype=np.uint8),
+                     rng.integers(100, 255, (SIZE, SIZE), dtype=np.uint8),  # a brighter X than the source's
+                     np.zeros((0, 4), np.float32), np.zeros((0,), np.int64)) for _ in range(6)]
+    ps = prepare_samples(frames, len(frames), SIZE, model.class_names)
+    t = torch.rand(2, 3, SIZE, SIZE)
+    model.put_set("same", model.bank["agnostic"].with_xnorm(adabn_pairs(model, ps, 0.0, batch_size=3)), replace=True)
+    assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(model.x_maps(t), model.x_maps(t, ["same"] * 2)))
+    before = [(b.running_mean.clone(), b.running_var.clone()) for b in model.x_norm_layers()]
+    model.put_set("adapted", model.bank["agnostic"].with_xnorm(adabn_pairs(model, ps, 0.7, batch_size=3)), replace=True)
+    assert all(torch.equal(b.running_mean, m) and torch.equal(b.running_var, v)
+               for b, (m, v) in zip(model.x_norm_layers(), before))  # the model is unchanged
+    ref = copy.deepcopy(model)
+    layers = [b for m in (ref.x.backbone, ref.x.fpn) for b in m.modules() if isinstance(b, torch.nn.BatchNorm2d)]
+    for b in layers:
+        b.reset_running_stats()
+        b.momentum = None
+        b.train()
+    with torch.no_grad():
+        for i in (0, 3):  # adabn_pairs' batches of 3
+            bt = make_batch(ps, range(i, i + 3))
+            ref.x.fpn(list(ref.x.backbone(ref.normalize_x(bt.x))))
+    for b, (m0, v0) in zip(layers, before):
+        b.running_mean.mul_(0.7).add_(0.3 * m0)
+        b.running_var.mul_(0.7).add_(0.3 * v0)
+        b.eval()
+    got, want = model.x_maps(t, ["adapted"] * 2), ref.x_maps(t)
+    assert not torch.allclose(got[0], model.x_maps(t)[0], atol=1e-3)  # the statistics moved the maps
+    assert all(torch.allclose(a, b, atol=1e-4, rtol=1e-4) for a, b in zip(got, want))
+    with pytest.raises(ModelError, match="prior"):
+        adabn_pairs(model, ps, 1.5)
+    with pytest.raises(ModelError, match="at least 2 frames"):
+        adabn_pairs(model, ps.subset([0]), 0.5)

@@ -304,7 +304,7 @@ class AdaptationJob:
         train_ps, val_ps, _ = self.block_samples
         cfg = self._xnorm_fit_cfg()
         self.log(f"train: X normalisation for {self.set_name} on {len(train_ps)} frames, {held} held out, {stop}")
-        pairs, head, m = train_x_norm(self.model, train_ps, val_ps, cfg, progress=self.heartbeat)
+        pairs, head, m = train_x_norm(self.model, train_ps, val_ps, cfg, progress=self.heartbeat, prior=self.cfg.xnorm_prior)
         states, scores = {}, {}
 
         def candidate(parent: str) -> None:  # the normalisation carried by a copy of ``parent``
@@ -335,7 +335,7 @@ class AdaptationJob:
                  + ", ".join(f"{k} {v:.3f}" for k, v in scores.items()) + ")")
         return parent, fm if best == "trained" else m, {
             "module_values": fs.xnorm_values(), "module_val_map50": scores, "module_kept": best,
-            "xnorm_fit": {k: m[k] for k in ("best_map50", "best_epoch", "epochs", "seconds")},
+            "xnorm_fit": {k: m[k] for k in ("best_map50", "best_epoch", "epochs", "seconds", "prior")},
             "set_fit": {k: fm[k] for k in ("best_map50", "best_epoch", "epochs", "seconds")}}
 
     def _xnorm_fit_cfg(self):
@@ -514,7 +514,7 @@ class AdaptationJob:
             cfg.max_epochs, cfg.patience, cfg.warmup_steps, cfg.seed = epochs, epochs, 10, self.cfg.seed
             cfg.max_batches, cfg.eval_every = self.cfg.max_batches, epochs  # fixed epochs: the last kept, scored once
             self.log(f"refit: X normalisation on all {len(every)} buffered frames for {epochs} epochs")
-            pairs, head, m = train_x_norm(self.model, every, held, cfg, progress=self.heartbeat)
+            pairs, head, m = train_x_norm(self.model, every, held, cfg, progress=self.heartbeat, prior=self.cfg.xnorm_prior)
             kept = train["module_kept"]
             parent = train["init_from"] if kept == "trained" else kept
             set_epochs = None
@@ -547,7 +547,8 @@ class AdaptationJob:
         rows = _load(self.dir / "labels.json")["rows"]
         held = self._ranges(len(rows))[2]
         before = self.prepared(rows[:max(1, held.start - self.cfg.holdout_gap)])
-        _, _, m = train_x_norm(self.model, before, self.block_samples[2], self._xnorm_fit_cfg(), progress=self.heartbeat)
+        _, _, m = train_x_norm(self.model, before, self.block_samples[2], self._xnorm_fit_cfg(), progress=self.heartbeat,
+                              prior=self.cfg.xnorm_prior)
         self.log(f"refit: epochs chosen on the gate's {len(held)} frames after a fit on the {len(before)} before "
                  f"them: {m['best_epoch'] + 1} (X mAP@0.5 {m['best_map50']:.3f})")
         return m["best_epoch"] + 1
