@@ -21,9 +21,11 @@ import pytest
 import torch
 
 from adapt.study.loso import arm_recovery, recovery, resolve_hidden, run_loso
+from adapt.novelty.monitor import MonitorConfig
 from adapt.study.loso_report import compare
+from adapt.study.stages import agent_config
 from scenarios.errors import DataError
-from scenarios.loso import get_plan
+from scenarios.loso import PLANS, get_plan
 
 # night and day: the first scenes whose loop worked at this size. In a development run with style
 # statistics (docs/results/loso-tiny.md) fog and snow were novel too (AUROC 1.000), but their jobs
@@ -56,6 +58,16 @@ def _run(study, h):
 
 
 # ------------------------------------------------------------------------------ pure helpers
+@pytest.mark.parametrize("name", sorted(PLANS))
+def test_every_plans_overrides_build_the_configs_they_override(name):
+    # scenarios may not import adapt, so a plan's job and monitor overrides are dicts: checked here
+    plan = get_plan(name)
+    assert agent_config(plan, "gt").job.seed == plan.seed
+    MonitorConfig.from_dict(dict(plan.hysteresis))
+    with pytest.raises(ValueError, match="job config"):
+        agent_config(plan.with_(job={**plan.job, "refti": True}), "gt")
+
+
 def test_recovery_is_null_without_anything_to_recover():
     assert recovery(0.6, 0.4, 0.6) == 1.0
     assert recovery(0.5, 0.4, 0.6) == 0.5

@@ -71,7 +71,7 @@ def test_a_cache_given_a_sets_x_maps_equals_one_built_with_them(model):
     import numpy as np
 
     from detector.cache import FeatureCache
-    from detector.data import make_batch, prepare_samples
+    from detector.data import prepare_samples
     from scenarios.sample import Sample
 
     rng = np.random.default_rng(0)

@@ -58,8 +58,8 @@ def agent_config(plan, labels: str) -> AgentConfig:
     plan's other job fields."""
     return AgentConfig(trigger_frames=plan.trigger_frames, min_frames=min(plan.min_frames, plan.trigger_frames),
                        min_span_s=plan.min_span_s, unknown_set=plan.unknown_set,
-                       job=JobConfig(labels=labels, seed=plan.seed, epochs=plan.job_epochs, init_from=plan.job_init_from,
-                                      **plan.job))
+                       job=JobConfig.from_dict({"labels": labels, "seed": plan.seed, "epochs": plan.job_epochs,
+                                                "init_from": plan.job_init_from, **plan.job}))
 
 
 def plan_world(plan, root: Path, progress: Progress | None = None) -> PairedDataset:
@@ -79,7 +79,7 @@ def ensure_base(ds, out: Path, preset: str, exclude: str | None = None, score: s
     and smoothing. A monitor fitted with another score or hysteresis is refitted (seconds; the
     detectors are kept)."""
     out = Path(out)
-    monitor = MonitorConfig(score=score, **(hysteresis or {}))
+    monitor = MonitorConfig.from_dict({"score": score, **(hysteresis or {})})  # a plan's typo: one clear line
     if (out / "model.json").is_file() and (out / "monitor.json").is_file():
         # compared as fitted: the base fit fills in the model's feature columns
         if load_base_monitor(out).config == model_monitor_config(load_models(out, resolve_device("cpu")), monitor):
