@@ -17,6 +17,7 @@ from adapt.zoo import STACKS  # noqa: E402
 from detector.checkpoint import load_models  # noqa: E402
 from detector.coco import score_prepared  # noqa: E402
 from detector.data import make_batch, prepare  # noqa: E402
+from detector.errors import ModelError  # noqa: E402
 from detector.onnx_runtime import MODES, OnnxDetector, export  # noqa: E402
 
 STACK = STACKS / "demo-deploy-night"
@@ -111,6 +112,12 @@ def test_a_set_with_its_own_x_and_head_normalisation_runs_on_onnx_as_on_torch(tm
     assert max(float((a - e).abs().max()) for a, e in zip(cls + box, list(ref[0]) + list(ref[1]))) < 1e-3
     assert float((ref[0][0][0] - plain[0][0][0]).abs().max()) > 1e-2  # the head's own normalisation changed it
     assert float((ref[0][0][1] - plain[0][0][1]).abs().max()) < 1e-5  # and only for its own frames
+    man = json.loads((tmp_path / "manifest.json").read_text())
+    for key in ("graphs", "sha256"):
+        man[key].pop("head@own")  # an export from before the set carried its head's normalisation
+    (tmp_path / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(ModelError, match="no head@own graph"):
+        OnnxDetector(m, tmp_path, threads=1)
 
 
 def test_export_command_writes_checked_graphs_and_refuses_a_foreign_folder(tmp_path, capsys):
