@@ -55,7 +55,7 @@ def test_every_base_stack_came_from_the_zoo(study):
 @pytest.mark.parametrize("h", HIDDEN)
 def test_the_oracle_leads_the_fallback_on_the_hidden_scene(study, h):
     gap = study[1]["runs"][h]["arms"]["gt"]["oracle_gap_hidden"]
-    assert gap["ci95"][0] > 0.05, gap  # night +0.21, fog +0.26 on the earlier deploy runs
+    assert gap["ci95"][0] > 0.05, gap  # night +0.18 [+0.12, +0.24], fog +0.17 [+0.11, +0.24] on the shipped stacks
 
 
 @pytest.mark.parametrize("h", HIDDEN)
@@ -64,7 +64,11 @@ def test_the_hidden_scene_is_flagged_and_opens_a_candidate_with_a_recorded_job(s
     assert run["novelty"]["auroc"] >= 0.95 and run["novelty"]["fpr95"] <= 0.10, run["novelty"]
     r = run["arms"]["gt"]
     hid = [s for s in r["drive"]["segments"] if s["hidden"]][0]
-    assert r["candidates_hidden"] >= 1 and hid["flagged"] >= 0.8, r["drive"]["segments"]
+    # a job needs trigger_frames flagged frames of the segment; once an accepted one lands, the rest
+    # of it is a known scene (night: 0.70 flagged, fog, rejected: 0.97, measured on the shipped stacks)
+    before = [s for s in r["drive"]["segments"] if s["start"] < hid["start"]]
+    assert r["candidates_hidden"] >= 1 and hid["flagged"] >= PLAN.trigger_frames / PLAN.hidden_frames, r["drive"]["segments"]
+    assert hid["flagged"] > max(s["flagged"] for s in before), r["drive"]["segments"]
     assert r["jobs"] and all(j["status"] in ("done", "rejected") for j in r["jobs"]), r["jobs"]
     assert r["job_status"] in ("done", "rejected") and r["gate"], r["gate"]
     assert (run["recovery"] is None) == (not r["new_sets"]), (run["recovery"], r["new_sets"])
