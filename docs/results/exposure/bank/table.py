@@ -2,11 +2,12 @@
 row, with the issue's checks: beats both rivals beyond the paired interval, the kept module is a
 trained one, recovery of the oracle gap, known scenes not below noise, old-scene top-1 drop.
 
-    python docs/results/exposure/bank/table.py [FOLDER] > FOLDER/table.md
+    python docs/results/exposure/bank/table.py [FOLDER [RECOVERY]] > FOLDER/table.md
 
 Reads FOLDER/exposure-SCENE.json (default: this script's folder; `rgbx loso ... --exposure 2400
 --variants job --out W`, copied from W) and the oracle's figures on the same test stills from
-../recovery.json (recovery.py). A kept module is a trained one unless the gate kept a plain copy
+RECOVERY (recovery.py's output; default ../recovery.json, the session-17 oracle's;
+../recovery-shipped.json is the shipped demo-oracle's). A kept module is a trained one unless the gate kept a plain copy
 of a bank set: a copy of a set that carries the normalisation the job trained on the buffer is a
 trained module (per-scene normalisation is one of the module kinds the design measures).
 """
@@ -32,7 +33,8 @@ def _g(g: dict | None) -> str:
 
 def main() -> None:
     folder = Path(sys.argv[1]) if len(sys.argv) > 1 else HERE
-    oracle = json.loads((HERE.parent / "recovery.json").read_text())["scenes"]
+    rec_file = Path(sys.argv[2]) if len(sys.argv) > 2 else HERE.parent / "recovery.json"
+    oracle = json.loads(rec_file.read_text())["scenes"]
     print("| hidden scene | job: gate, kept | adapted bank mAP@0.5 | minus agnostic | minus x-adapter | recovery "
           "(oracle adaptive) | known scenes, worst paired change | old-scene top-1 before -> after | job seconds | "
           "all five checks |")
