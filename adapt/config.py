@@ -82,9 +82,8 @@ class JobConfig:
     # the RGB branch carries no signal (snow, fog). Off: the buffer ranked it first in snow and the
     # val stills 0.025 lower (docs/results/exposure.md, "The module holds what was fitted").
     xnorm_x_only: bool = False
-    # With module "xnorm": the X normalisation's fit starts from the buffer's own BatchNorm
-    # statistics mixed into the stack's by this prior (AdaBN folded into the affine it trains),
-    # not from the X detector's; None: from the X detector's.
+    # With module "xnorm", start the X normalisation's fit from the buffer's BatchNorm statistics
+    # mixed in by this prior. Off: on val 1.0 tied the job, 0.5 lost (docs/results/exposure.md).
     xnorm_prior: float | None = None
 
     def __post_init__(self) -> None:  # a bad value fails here, not as a cryptic error deep in a job

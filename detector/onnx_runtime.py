@@ -204,12 +204,13 @@ class OnnxDetector:
         self._options.inter_op_num_threads = 1
         self.model, self.manifest = model, m
         # a set that carries its own normalisation runs only on its own graphs: a missing one is a stale export
-        missing = [f"{part}@{n}" for n in model.sets for part, own in (("x", model.bank[n].has_xnorm),
-                                                                        ("head", model.bank[n].has_headnorm))
-                   if own and f"{part}@{n}" not in m["graphs"]]
-        if missing:
-            raise ModelError(f"{onnx_dir}: no {missing[0]} graph for a set with its own normalisation; "
-                             f"export this stack again with rgbx export")
+        for n in model.sets:
+            for part, own in (("x", model.bank[n].has_xnorm), ("head", model.bank[n].has_headnorm)):
+                if own != (f"{part}@{n}" in m["graphs"]):
+                    why = "no" if own else "a stale"
+                    raise ModelError(f"{onnx_dir}: {why} {part}@{n} graph for set {n!r}, which "
+                                     f"{'carries' if own else 'does not carry'} its own normalisation; "
+                                     f"export this stack again with rgbx export")
         self.sessions = {k: self._session(onnx_dir / v) for k, v in m["graphs"].items()}
         self.levels = m["levels"]
 

@@ -187,8 +187,10 @@ def adabn_pairs(model: RGBXDetector, ps: PreparedSet, prior: float, batch_size: 
         raise ModelError(f"AdaBN prior must be in [0, 1], got {prior}")
     if len(ps) < 2:
         raise ModelError(f"AdaBN needs at least 2 frames, got {len(ps)}")
-    work = copy.deepcopy(model.x)
-    layers = bn_layers(torch.nn.Sequential(work.backbone, work.fpn))
+    work = copy.deepcopy(model.x).eval()  # only the BatchNorm layers train (no drop-path)
+    layers = bn_layers(work.backbone) + bn_layers(work.fpn)  # the order of x_norm_layers
+    if len(layers) != len(model.x_norm_layers()):
+        raise ModelError("AdaBN: the X branch's layers do not match its normalisation layers")
     for b in layers:
         b.reset_running_stats()
         b.momentum = None  # a plain average over the batches

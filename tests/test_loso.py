@@ -66,6 +66,8 @@ def test_every_plans_overrides_build_the_configs_they_override(name):
     MonitorConfig.from_dict(dict(plan.hysteresis))
     with pytest.raises(ValueError, match="job config"):
         agent_config(plan.with_(job={**plan.job, "refti": True}), "gt")
+    with pytest.raises(ValueError, match="set by the plan's own fields"):
+        agent_config(plan.with_(job={**plan.job, "seed": 3}), "gt")
 
 
 def test_recovery_is_null_without_anything_to_recover():

@@ -18,6 +18,7 @@ import pytest
 import torch
 
 from adapt import zoo
+from adapt.novelty.monitor import MonitorConfig
 from adapt.study.loso import run_loso
 from scenarios.loso import get_plan
 
@@ -64,10 +65,12 @@ def test_the_hidden_scene_is_flagged_and_opens_a_candidate_with_a_recorded_job(s
     assert run["novelty"]["auroc"] >= 0.95 and run["novelty"]["fpr95"] <= 0.10, run["novelty"]
     r = run["arms"]["gt"]
     hid = [s for s in r["drive"]["segments"] if s["hidden"]][0]
-    # a job needs trigger_frames flagged frames of the segment; once an accepted one lands, the rest
-    # of it is a known scene (night: 0.70 flagged, fog, rejected: 0.97, measured on the shipped stacks)
+    # a job needs trigger_frames buffered frames, k - 1 of them from before the unknown state began;
+    # once an accepted one lands the rest is a known scene (night 0.70, fog, rejected, 0.97 measured)
+    k = MonitorConfig.from_dict(dict(PLAN.hysteresis)).k
     before = [s for s in r["drive"]["segments"] if s["start"] < hid["start"]]
-    assert r["candidates_hidden"] >= 1 and hid["flagged"] >= PLAN.trigger_frames / PLAN.hidden_frames, r["drive"]["segments"]
+    assert r["candidates_hidden"] >= 1, r["drive"]["segments"]
+    assert hid["flagged"] >= (PLAN.trigger_frames - k + 1) / PLAN.hidden_frames, r["drive"]["segments"]
     assert hid["flagged"] > max(s["flagged"] for s in before), r["drive"]["segments"]
     assert r["jobs"] and all(j["status"] in ("done", "rejected") for j in r["jobs"]), r["jobs"]
     assert r["job_status"] in ("done", "rejected") and r["gate"], r["gate"]

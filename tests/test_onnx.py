@@ -118,6 +118,10 @@ def test_a_set_with_its_own_x_and_head_normalisation_runs_on_onnx_as_on_torch(tm
     (tmp_path / "manifest.json").write_text(json.dumps(man))
     with pytest.raises(ModelError, match="no head@own graph"):
         OnnxDetector(m, tmp_path, threads=1)
+    export(m, tmp_path / "again")
+    m.put_set("own", m.bank["agnostic"], replace=True)  # the set lost its own normalisation since
+    with pytest.raises(ModelError, match="a stale x@own graph"):
+        OnnxDetector(m, tmp_path / "again", threads=1)
 
 
 def test_export_command_writes_checked_graphs_and_refuses_a_foreign_folder(tmp_path, capsys):

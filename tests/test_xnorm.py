@@ -220,6 +220,7 @@ def test_the_refit_can_take_its_epochs_from_a_fit_chosen_on_the_gates_tail(agent
     assert status["id"] == jid and status["status"] == "done", status
     refit = json.loads((agent_copy / "jobs" / str(jid) / "refit.json").read_text())
     assert refit["xnorm_epochs_on_tail"] in (1, 2) and refit["xnorm_epochs"] == refit["xnorm_epochs_on_tail"]
+    assert refit["xnorm_prior"] == 0.5  # the refit's fit took the prior too
     assert json.loads((agent_copy / "jobs" / str(jid) / "train.json").read_text())["xnorm_fit"]["prior"] == 0.5
     with pytest.raises(ValueError, match="refit_epochs"):
         JobConfig(refit_epochs="test")

@@ -534,7 +534,7 @@ class AdaptationJob:
                          {"scene": self.name, "parent": parent, "job": self.job.id, "module": self.cfg.module, "refit": True})
             finally:
                 self.model.put_set(self.set_name, gated, gated_meta, replace=True)
-            _dump(result, {"frames": len(every), "xnorm_epochs": epochs, "set_epochs": set_epochs,
+            _dump(result, {"frames": len(every), "xnorm_epochs": epochs, "set_epochs": set_epochs, "xnorm_prior": m["prior"],
                            "xnorm_epochs_on_tail": chosen,
                            "xnorm_map50_on_tail": m["best_map50"], "seconds": round(_time.perf_counter() - t0, 3)})
         r = _load(result)

@@ -12,6 +12,7 @@ from typing import Callable, Iterator
 
 from adapt.bank_files import BankSync
 from adapt.config import DEFAULT_SCORE, AgentConfig, JobConfig
+from adapt.errors import ConfigError
 from adapt.novelty.base_fit import fit_base_monitor, load_base_monitor, model_monitor_config, monitor_splits
 from adapt.novelty.monitor import MonitorConfig
 from detector.checkpoint import load_models
@@ -56,6 +57,9 @@ def ensure_world(root: Path, scenes, per_scene: int, size: int, modality: str, s
 def agent_config(plan, labels: str) -> AgentConfig:
     """The agent of a LOSO plan: its trigger sizes, the job's label source, seed, epochs and the
     plan's other job fields."""
+    own = sorted(set(plan.job) & {"labels", "seed", "epochs", "init_from"})
+    if own:  # the plan has fields of its own for these: two places would disagree
+        raise ConfigError(f"LOSO plan {plan.name!r}: job overrides {own} are set by the plan's own fields")
     return AgentConfig(trigger_frames=plan.trigger_frames, min_frames=min(plan.min_frames, plan.trigger_frames),
                        min_span_s=plan.min_span_s, unknown_set=plan.unknown_set,
                        job=JobConfig.from_dict({"labels": labels, "seed": plan.seed, "epochs": plan.job_epochs,
@@ -79,6 +83,8 @@ def ensure_base(ds, out: Path, preset: str, exclude: str | None = None, score: s
     and smoothing. A monitor fitted with another score or hysteresis is refitted (seconds; the
     detectors are kept)."""
     out = Path(out)
+    if "score" in (hysteresis or {}):
+        raise ConfigError("hysteresis overrides may not set the score (it has its own argument)")
     monitor = MonitorConfig.from_dict({"score": score, **(hysteresis or {})})  # a plan's typo: one clear line
     if (out / "model.json").is_file() and (out / "monitor.json").is_file():
         # compared as fitted: the base fit fills in the model's feature columns
