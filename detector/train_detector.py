@@ -175,6 +175,31 @@ def fit_branch_params(model: RGBXDetector, branch: str, params: list[torch.nn.Pa
 
 
 @torch.no_grad()
+def batch_statistics(layers: list, forward, batches) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """(mean, var) per BatchNorm layer of ``layers``: the plain average of its batch statistics
+    while ``forward(index)`` runs each index list of ``batches`` with those layers in training
+    mode (AdaBN; each layer sees the batch-normalised maps of the ones before it). The layers'
+    running statistics, momentum and mode are restored afterwards."""
+    saved = [(b.running_mean.clone(), b.running_var.clone(), b.num_batches_tracked.clone(), b.momentum, b.training)
+             for b in layers]
+    for b in layers:
+        b.reset_running_stats()
+        b.momentum = None  # a plain average over the batches
+        b.train()
+    try:
+        for idx in batches:
+            forward(idx)
+        return [(b.running_mean.clone(), b.running_var.clone()) for b in layers]
+    finally:
+        for b, (mu, var, n, mom, mode) in zip(layers, saved):
+            b.running_mean.copy_(mu)
+            b.running_var.copy_(var)
+            b.num_batches_tracked.copy_(n)
+            b.momentum = mom
+            b.train(mode)
+
+
+@torch.no_grad()
 def adabn_pairs(model: RGBXDetector, ps: PreparedSet, prior: float, batch_size: int = 16) -> list:
     """AdaBN folded into a set's X normalisation: (weight, bias) per layer of ``model.x_norm_layers()``
     that, with the layers' own running statistics, normalise as the statistics (1 - prior) source
@@ -191,18 +216,16 @@ def adabn_pairs(model: RGBXDetector, ps: PreparedSet, prior: float, batch_size: 
     layers = bn_layers(work.backbone) + bn_layers(work.fpn)  # the order of x_norm_layers
     if len(layers) != len(model.x_norm_layers()):
         raise ModelError("AdaBN: the X branch's layers do not match its normalisation layers")
-    for b in layers:
-        b.reset_running_stats()
-        b.momentum = None  # a plain average over the batches
-        b.train()
+
+    def forward(idx) -> None:
+        work.fpn(list(work.backbone(branch_input(model, "x", make_batch(ps, idx).to(model.device)))))
+
     # near-equal batches: a last batch of one frame has no statistics in a 1x1 map
-    for idx in np.array_split(np.arange(len(ps)), -(-len(ps) // batch_size)):
-        b = make_batch(ps, idx.tolist()).to(model.device)
-        work.fpn(list(work.backbone(branch_input(model, "x", b))))
+    batches = [i.tolist() for i in np.array_split(np.arange(len(ps)), -(-len(ps) // batch_size))]
     out = []
-    for src, new in zip(model.x_norm_layers(), layers):
-        mu = (1 - prior) * src.running_mean + prior * new.running_mean
-        var = (1 - prior) * src.running_var + prior * new.running_var
+    for src, (new_mu, new_var) in zip(model.x_norm_layers(), batch_statistics(layers, forward, batches)):
+        mu = (1 - prior) * src.running_mean + prior * new_mu
+        var = (1 - prior) * src.running_var + prior * new_var
         s, s_new = torch.sqrt(src.running_var + src.eps), torch.sqrt(var + src.eps)
         w = src.weight.detach()
         out.append(((w * s / s_new).clone(), (src.bias.detach() + w * (src.running_mean - mu) / s_new).clone()))

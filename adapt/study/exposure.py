@@ -71,7 +71,7 @@ from detector.evaluate import evaluate, format_gain, paired_gain, run_modes
 from detector.files import write_json
 from detector.fusion import count_parameters
 from detector.model import LATE
-from detector.train_detector import FrozenStats, bn_layers, branch_input, fit_branch_params
+from detector.train_detector import FrozenStats, batch_statistics, bn_layers, branch_input, fit_branch_params
 from detector.train_fusion import train_fusion_set
 from scenarios.drive import drive_from_segments, iter_drive
 from scenarios.errors import DataError
@@ -171,21 +171,14 @@ def fit_set(m, train_ps, val_ps, epochs: int | None, l2: float = 0.0, init: str 
 def adabn(model, train_ps, alpha: float, source: dict) -> None:
     """X backbone + BiFPN statistics := (1 - alpha) source + alpha buffer (plain average over the buffer)."""
     layers = model.x_norm_layers()
-    for b, (m0, v0) in zip(layers, source["x"]):
-        b.running_mean.copy_(m0)
-        b.running_var.copy_(v0)
-    mom = [b.momentum for b in layers]
-    for b in layers:
-        b.reset_running_stats()
-        b.momentum = None
-        b.train()
-    for s in range(0, len(train_ps), 16):
-        bt = make_batch(train_ps, range(s, min(len(train_ps), s + 16)))
-        model.x.fpn(list(model.x.backbone(branch_input(model, "x", bt))))
-    for b, m, (m0, v0) in zip(layers, mom, source["x"]):
-        b.momentum = m
-        b.running_mean.mul_(alpha).add_((1 - alpha) * m0)
-        b.running_var.mul_(alpha).add_((1 - alpha) * v0)
+
+    def forward(idx) -> None:
+        model.x.fpn(list(model.x.backbone(branch_input(model, "x", make_batch(train_ps, idx)))))
+
+    batches = [range(s, min(len(train_ps), s + 16)) for s in range(0, len(train_ps), 16)]
+    for b, (mu, var), (m0, v0) in zip(layers, batch_statistics(layers, forward, batches), source["x"]):
+        b.running_mean.copy_(mu).mul_(alpha).add_((1 - alpha) * m0)
+        b.running_var.copy_(var).mul_(alpha).add_((1 - alpha) * v0)
         b.eval()
 
 

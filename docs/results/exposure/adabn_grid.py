@@ -36,6 +36,7 @@ from detector.data import make_batch, prepare
 from detector.evaluate import evaluate, paired_gain
 from detector.files import write_json
 from detector.model import _bn_of
+from detector.train_detector import batch_statistics
 from scenarios.loso import get_plan
 
 ALPHAS = (0.1, 0.2, 0.3, 0.5, 0.7, 1.0)
@@ -47,26 +48,19 @@ def layers_of(m, branch: str):
     return _bn_of(b.backbone, b.fpn)
 
 
-@torch.no_grad()
+def batches(n: int) -> list[range]:
+    """Batches of 16 in order, the last one shorter (the learning curve's x-adabn batching)."""
+    return [range(s, min(n, s + 16)) for s in range(0, n, 16)]
+
+
 def buffer_stats(m, train_ps, branch: str):
     """The buffer's own statistics of ``branch``'s backbone + BiFPN layers (AdaBN, alpha 1)."""
-    layers = layers_of(m, branch)
-    saved = [(b.running_mean.clone(), b.running_var.clone(), b.momentum) for b in layers]
-    for b in layers:
-        b.reset_running_stats()
-        b.momentum = None  # cumulative average over the buffer's batches
-        b.train()
     norm = m.normalize_rgb if branch == "rgb" else m.normalize_x
-    for s in range(0, len(train_ps), 16):
-        bt = make_batch(train_ps, range(s, min(len(train_ps), s + 16)))
-        getattr(m, branch).fpn(list(getattr(m, branch).backbone(norm(getattr(bt, branch)))))
-    out = [(b.running_mean.clone(), b.running_var.clone()) for b in layers]
-    for b, (mu, var, mom) in zip(layers, saved):
-        b.running_mean.copy_(mu)
-        b.running_var.copy_(var)
-        b.momentum = mom
-        b.eval()
-    return out
+
+    def forward(idx) -> None:
+        getattr(m, branch).fpn(list(getattr(m, branch).backbone(norm(getattr(make_batch(train_ps, idx), branch)))))
+
+    return batch_statistics(layers_of(m, branch), forward, batches(len(train_ps)))
 
 
 @torch.no_grad()
@@ -85,20 +79,16 @@ def with_head_stats(m, train_ps, set_name: str, alpha: float):
     """``m`` with its fused head's statistics mixed as the branches' are, taken on the maps
     ``set_name`` fuses from the buffer (``m``'s own, already mixed, branch statistics)."""
     layers = m.head_norm_layers()
-    source = [(b.running_mean.clone(), b.running_var.clone(), b.momentum) for b in layers]
-    for b in layers:
-        b.reset_running_stats()
-        b.momentum = None
-        b.train()
-    for s in range(0, len(train_ps), 16):
-        bt = make_batch(train_ps, range(s, min(len(train_ps), s + 16)))
+
+    def forward(idx) -> None:
+        bt = make_batch(train_ps, idx)
         f = m.frozen_features(bt.rgb, bt.x)
         m.head(m.fuse(f, [set_name] * len(f)))
-    for b, (mu, var, mom) in zip(layers, source):
-        b.running_mean.mul_(alpha).add_((1 - alpha) * mu)
-        b.running_var.mul_(alpha).add_((1 - alpha) * var)
-        b.momentum = mom
-        b.eval()
+
+    for b, (mu, var) in zip(layers, batch_statistics(layers, forward, batches(len(train_ps)))):
+        mu0, var0 = b.running_mean.clone(), b.running_var.clone()
+        b.running_mean.copy_(mu).mul_(alpha).add_((1 - alpha) * mu0)
+        b.running_var.copy_(var).mul_(alpha).add_((1 - alpha) * var0)
     return m
 
 
