@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -138,11 +139,14 @@ class FrozenStats(torch.nn.Module):
 
 def fit_branch_params(model: RGBXDetector, branch: str, params: list[torch.nn.Parameter], train: PreparedSet,
                       val: PreparedSet, cfg: TrainConfig, module: torch.nn.Module | None = None, l2: float = 0.0,
-                      progress: Progress | None = None, label: str | None = None):
+                      progress: Progress | None = None, label: str | None = None,
+                      on_step: Callable[[int, int], None] | None = None):
     """Train ``params`` of ``model`` (everything else frozen) with ``branch``'s own detector loss on
     ``train``, early stopping on ``branch``'s validation mAP@0.5; ``l2`` pulls them toward their
-    start. ``module`` is what the fit loop trains and restores (default: the branch). Returns
-    the fit result; afterwards nothing in ``model`` requires grad."""
+    start. ``module`` is what the fit loop trains and restores (default: the branch).
+    ``on_step(epoch, k)`` runs before step k of each epoch builds its batch (a teacher that
+    relabels ``train`` or follows the student). Returns the fit result; afterwards nothing in
+    ``model`` requires grad."""
     for p in model.parameters():
         p.requires_grad_(False)
     for p in params:
@@ -155,6 +159,8 @@ def fit_branch_params(model: RGBXDetector, branch: str, params: list[torch.nn.Pa
 
     def step_loss(item):
         epoch, k, idx = item
+        if on_step is not None:
+            on_step(epoch, k)
         b = make_batch(train, idx, rng=np.random.default_rng([cfg.seed, epoch, k])).to(model.device)
         loss = bench(branch_input(model, branch, b), b.target)["loss"]
         if start:

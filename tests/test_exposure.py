@@ -42,6 +42,47 @@ def test_pseudo_labels_replace_the_buffers_boxes(monkeypatch):
     np.testing.assert_allclose(ps.boxes[1], [[30, 30, 40, 40]])  # the ground-truth set is left as it was
 
 
+def test_the_mean_teacher_follows_the_student_and_relabels_before_each_epoch(monkeypatch):
+    import torch
+
+    student = torch.nn.Linear(2, 1, bias=False)
+    student.weight.data.fill_(0.0)
+    gt = _prepared([[[10, 10, 20, 20]]])
+    train = _prepared([[]])
+    seen = []
+
+    def fake_detections(model, ps, branch):
+        seen.append((round(model.weight.flatten()[0].item(), 4), branch, ps is gt))
+        return [Detections(np.array([[20, 20, 40, 40]], np.float32), np.array([0.9], np.float32), np.array([0]))]
+
+    monkeypatch.setattr(exposure, "branch_detections", fake_detections)
+    teacher = exposure.MeanTeacher(student, [student.weight], train, gt, momentum=0.5)
+    teacher(0, 0)  # the first step: nothing to follow yet, and epoch 0 keeps the starting labels
+    assert seen == [] and len(train.boxes[0]) == 0
+    student.weight.data.fill_(1.0)
+    teacher(0, 1)
+    assert teacher.model.weight.flatten()[0].item() == 0.5 and seen == []
+    teacher(1, 0)  # follows the student (0.75), then labels the train block with that teacher
+    assert seen == [(0.75, "x", True)]
+    np.testing.assert_allclose(train.boxes[0], [[10, 10, 20, 20]])  # in input pixels, as pseudo_labelled's
+    assert teacher.quality == [{"epoch": 1, "precision": 1.0, "recall": 1.0, "boxes": 1}]
+    assert student.weight.flatten()[0].item() == 1.0 and len(gt.boxes[0]) == 1  # student and gt untouched
+
+
+def test_the_mean_teacher_arm_is_refused_for_variants_without_one():
+    import pytest
+
+    from scenarios.errors import DataError
+
+    assert exposure.resolve_exposure_labels("gt,mean-teacher") == ("gt", "mean-teacher")
+    assert exposure.resolve_exposure_labels("both") == ("gt", "pseudo")
+    with pytest.raises(DataError, match="--labels 'teacher' unknown"):
+        exposure.resolve_exposure_labels("gt,teacher")
+    with pytest.raises(DataError, match="no mean teacher"):
+        exposure.check_labels(("mean-teacher",), ["x-bn+set", "set"])
+    assert exposure.check_labels(("mean-teacher",), ["x-bn", "x-bn+set"]) == ("mean-teacher",)
+
+
 def test_a_label_arm_outside_gt_and_pseudo_is_refused():
     import pytest
 

@@ -40,7 +40,8 @@ def loso(
                                  help="the learning curve instead of the study: frames seen in the hidden scene, "
                                       "e.g. 150,600,2400 (--plan demo --protocol deploy --hide SCENE, from the zoo's "
                                       "stack, on the CPU; writes exposure-SCENE.json, curve-SCENE.png, table-SCENE.md; "
-                                      "a rerun keeps finished rows; --labels gt|pseudo|both picks the label arms; "
+                                      "a rerun keeps finished rows; --labels gt|pseudo|mean-teacher|both (or a comma list) picks the "
+                                      "label arms; "
                                       "--only and --retrain do not apply)"),
     variants: str = typer.Option("set,x-adabn+set,x-bn+set,bn+set", "--variants",
                                  help="with --exposure: module variants, comma list, of " + ", ".join(VARIANTS)
@@ -62,7 +63,12 @@ def loso(
         raise DataError(f"--device {device!r} unknown (choose from {', '.join(DEVICES)})")
     p = resolve_protocol(get_plan(plan), protocol)
     hidden = resolve_hidden(p, hide)
-    arms = resolve_labels(labels)
+    if exposure is not None:
+        from adapt.study.exposure import resolve_exposure_labels
+
+        arms = resolve_exposure_labels(labels)
+    else:
+        arms = resolve_labels(labels)
     if out.exists() and not out.is_dir():
         raise DataError(f"--out {out}: exists and is not a folder")
     if exposure is not None:
@@ -94,7 +100,7 @@ def loso(
 def _exposure(p, hidden: list[str], out: Path, exposure: str, variants: str, buffer: int, split: str,
               as_json: bool, arms: tuple[str, ...] = ("gt",)) -> None:
     """`loso --exposure`: checks first, then one curve per hidden scene."""
-    from adapt.study.exposure import check_variants, run_exposure, stack_for
+    from adapt.study.exposure import check_labels, check_variants, run_exposure, stack_for
     from scenarios.errors import DataError
 
     if p.protocol != "deploy":
@@ -108,6 +114,7 @@ def _exposure(p, hidden: list[str], out: Path, exposure: str, variants: str, buf
     if split not in ("test", "val"):
         raise DataError(f"--split must be test or val, got {split[:40]!r}")
     names = check_variants([v for v in variants.split(",") if v])
+    check_labels(arms, names)
     for scene in hidden:  # every stack before the first curve starts
         stack_for(p, scene)
     runs = {}

@@ -44,7 +44,12 @@ the judgement is not circular, and on the hidden scene's validation stills it be
 candidate that is neither, the training-free late fusion (the RGB branch never saw the scene and
 its confident false boxes pass through late fusion; docs/results/exposure.md). Its precision and
 recall on the buffer against the drives' ground truth are recorded beside the row (evidence
-only, nothing is chosen on them).
+only, nothing is chosen on them). "mean-teacher" (x-bn and x-bn+set only): the same start, but
+the train block is labelled anew before every epoch but the first by a mean teacher, the X
+detector alone with an exponential moving average (MT_MOMENTUM a step) of the student's
+BatchNorm affine; the validation block keeps the starting teacher's boxes, so early stopping
+and the mode are judged as in "pseudo", and the set of x-bn+set trains on the last teacher's
+boxes.
 """
 from __future__ import annotations
 
@@ -71,14 +76,17 @@ from detector.evaluate import evaluate, format_gain, paired_gain, run_modes
 from detector.files import write_json
 from detector.fusion import count_parameters
 from detector.model import LATE
-from detector.train_detector import FrozenStats, batch_statistics, bn_layers, branch_input, fit_branch_params
+from detector.train_detector import (FrozenStats, batch_statistics, bn_layers, branch_detections, branch_input,
+                                     fit_branch_params)
 from detector.train_fusion import train_fusion_set
 from scenarios.drive import drive_from_segments, iter_drive
 from scenarios.errors import DataError
 
 DRIVE_FRAMES, VAL_FRACTION, GAP = 150, 0.2, 4
 ALPHAS = (0.1, 0.3, 1.0)
-LABELS = ("gt", "pseudo")
+LABELS = ("gt", "pseudo", "mean-teacher")
+MEAN_TEACHER_VARIANTS = ("x-bn", "x-bn+set")
+MT_MOMENTUM = 0.99  # fixed before any row ran: one epoch (about 58 steps) moves the teacher half-way
 TEACHER = "x"  # chosen on the hidden scenes' validation stills over late fusion (module docstring)
 PSEUDO_THRESHOLD = JobConfig.pseudo_threshold  # the job's default, measured on buffered frames
 
@@ -132,7 +140,12 @@ def exposure_blocks(samples: list, model):
 def pseudo_labelled(base, ps, teacher: str = TEACHER):
     """``ps`` with its boxes replaced by the ``teacher`` mode of ``base`` (score >= PSEUDO_THRESHOLD),
     and the teacher's precision and recall at IoU 0.5 against the boxes it replaced."""
-    dets = run_modes(base, ps, [teacher])["detections"][teacher]
+    return relabelled(ps, run_modes(base, ps, [teacher])["detections"][teacher])
+
+
+def relabelled(ps, dets: list):
+    """``ps`` with its boxes replaced by ``dets`` (original pixels) scoring at least
+    PSEUDO_THRESHOLD, and their precision and recall at IoU 0.5 against the boxes they replace."""
     out = copy.copy(ps)
     out.boxes, out.labels = [], []
     tp = fp = fn = 0
@@ -148,11 +161,41 @@ def pseudo_labelled(base, ps, teacher: str = TEACHER):
     return out, quality
 
 
-def x_fit(model, train_ps, val_ps, module: nn.Module, params: list, cfg, l2: float = 0.0, branch: str = "x") -> dict:
+def x_fit(model, train_ps, val_ps, module: nn.Module, params: list, cfg, l2: float = 0.0, branch: str = "x",
+          on_step=None) -> dict:
     """Train ``params`` with ``branch``'s own detector loss; early stopping on its validation mAP@0.5."""
-    r = fit_branch_params(model, branch, params, train_ps, val_ps, cfg, module=module, l2=l2, label=f"{branch} module")
+    r = fit_branch_params(model, branch, params, train_ps, val_ps, cfg, module=module, l2=l2, label=f"{branch} module",
+                          on_step=on_step)
     model.eval()
     return {f"best_val_{branch}": round(r.best_score, 4), "epochs": r.epochs, "seconds": round(r.seconds, 1)}
+
+
+class MeanTeacher:
+    """The X detector alone with an exponential moving average of the student's ``params``: before
+    step k of epoch e it follows the student's last step, and before each epoch but the first it
+    writes its boxes over ``train_ps`` (which the fit reads), scoring them against ``gt_ps``'s
+    boxes (evidence only: ``quality``, one entry an epoch)."""
+
+    def __init__(self, student, params: list, train_ps, gt_ps, momentum: float = MT_MOMENTUM):
+        self.model = copy.deepcopy(student)
+        self.model.eval()
+        name = {id(p): n for n, p in student.named_parameters()}
+        mine = dict(self.model.named_parameters())
+        self.pairs = [(mine[name[id(p)]], p) for p in params]
+        self.train_ps, self.gt_ps, self.momentum = train_ps, gt_ps, momentum
+        self.quality: list[dict] = []
+        self._steps = 0
+
+    @torch.no_grad()
+    def __call__(self, epoch: int, k: int) -> None:
+        if self._steps:
+            for t, s in self.pairs:
+                t.mul_(self.momentum).add_(s.detach(), alpha=1 - self.momentum)
+        self._steps += 1
+        if k == 0 and epoch > 0:
+            new, q = relabelled(self.gt_ps, branch_detections(self.model, self.gt_ps, "x"))
+            self.train_ps.boxes[:], self.train_ps.labels[:] = new.boxes, new.labels
+            self.quality.append({"epoch": epoch, **q})
 
 
 def fit_set(m, train_ps, val_ps, epochs: int | None, l2: float = 0.0, init: str = "fallback") -> dict:
@@ -182,8 +225,10 @@ def adabn(model, train_ps, alpha: float, source: dict) -> None:
         b.eval()
 
 
-def run_variant(name: str, base, train_ps, val_ps, world, modes_eval, epochs: int | None = None):
-    """(model copy, candidate modes, extra info). The model copy holds the variant."""
+def run_variant(name: str, base, train_ps, val_ps, world, modes_eval, epochs: int | None = None, mean_teacher=None):
+    """(model copy, candidate modes, extra info). The model copy holds the variant. ``mean_teacher``:
+    the ground-truth train block (images, and the teacher's quality) when x-bn relabels ``train_ps``
+    by a mean teacher."""
     m = copy.deepcopy(base)
     m.eval()
     info: dict = {}
@@ -195,7 +240,8 @@ def run_variant(name: str, base, train_ps, val_ps, world, modes_eval, epochs: in
         info |= {"params": count_parameters(m.bank["new"]), "epochs": r["epochs"], "seconds": round(r["seconds"], 1)}
         return m, ["fixed:new"], info
     if name.endswith("+set"):  # the X part first, then a set on the features it gives
-        m, modes, info = run_variant(name[:-len("+set")], base, train_ps, val_ps, world, modes_eval, epochs)
+        m, modes, info = run_variant(name[:-len("+set")], base, train_ps, val_ps, world, modes_eval, epochs,
+                                     mean_teacher)
         r = fit_set(m, train_ps, val_ps, epochs)
         info["params"] += count_parameters(m.bank["new"])
         info["seconds"] = round(info.get("seconds", 0) + r["seconds"], 1)
@@ -218,7 +264,10 @@ def run_variant(name: str, base, train_ps, val_ps, world, modes_eval, epochs: in
     if name == "x-bn":
         params = [p for b in bn_layers(m.x) for p in (b.weight, b.bias)]
         info["params"] = sum(p.numel() for p in params)
-        info |= x_fit(m, train_ps, val_ps, FrozenStats(m.x), params, det_cfg)
+        teacher = None if mean_teacher is None else MeanTeacher(m, params, train_ps, mean_teacher)
+        info |= x_fit(m, train_ps, val_ps, FrozenStats(m.x), params, det_cfg, on_step=teacher)
+        if teacher is not None:
+            info["teacher_epochs"] = teacher.quality
     elif name == "bn":  # both branches: each one's BN affine with its own loss (the RGB one never saw the scene either)
         info["params"] = 0
         for branch in ("x", "rgb"):
@@ -243,6 +292,27 @@ def run_variant(name: str, base, train_ps, val_ps, world, modes_eval, epochs: in
     return m, list(modes_eval), info
 
 
+def resolve_exposure_labels(labels: str) -> tuple[str, ...]:
+    """``--labels`` of the curve: "both" (gt and pseudo), one arm or a comma list of LABELS."""
+    arms = ("gt", "pseudo") if labels == "both" else tuple(dict.fromkeys(a for a in labels.split(",") if a))
+    bad = [a for a in arms if a not in LABELS]
+    if bad or not arms:
+        raise DataError(f"--labels {(bad or [labels])[0][:40]!r} unknown (choose from {', '.join(LABELS)}, both, "
+                        f"or a comma list)")
+    return arms
+
+
+def check_labels(labels, variants: list[str]) -> tuple[str, ...]:
+    """``labels`` as a tuple of known arms; the mean-teacher arm only with the variants it has."""
+    if not labels or any(a not in LABELS for a in labels):
+        raise DataError(f"label arms {tuple(labels)!r}: each one of {', '.join(LABELS)}")
+    other = [v for v in variants if v not in MEAN_TEACHER_VARIANTS]
+    if "mean-teacher" in labels and other:
+        raise DataError(f"--labels mean-teacher: variant {other[0]!r} has no mean teacher "
+                        f"(only {', '.join(MEAN_TEACHER_VARIANTS)})")
+    return tuple(labels)
+
+
 def check_variants(names: list[str]) -> list[str]:
     bad = [n for n in names if n not in VARIANTS]
     if bad or not names:
@@ -261,8 +331,7 @@ def learning_curve(base, world, plan, scene: str, exposures: list[int], variants
     ``on_row`` sees the result after every new row (to save it); ``labels``: the label arms, each
     row carries its own (rows of files from before the arms read as "gt"); ``models_dir``: the folder
     ``base`` was loaded from, for the "job" row (a fresh agent of it runs the product's job)."""
-    if not labels or any(a not in LABELS for a in labels):
-        raise DataError(f"label arms {labels!r}: each one of {', '.join(LABELS)}")
+    check_labels(labels, variants)
     base.eval()
     fallback = base.config.fallback
     stack_params = sum(p.numel() for p in base.parameters())
@@ -298,7 +367,7 @@ def learning_curve(base, world, plan, scene: str, exposures: list[int], variants
                     on_row(result)
                 continue
             train_ps, val_ps, teacher = gt_train, gt_val, {}
-            if arm == "pseudo":
+            if arm in ("pseudo", "mean-teacher"):
                 if pseudo is None:
                     t = time.perf_counter()
                     (p_train, q_train), (p_val, _) = pseudo_labelled(base, gt_train), pseudo_labelled(base, gt_val)
@@ -307,9 +376,14 @@ def learning_curve(base, world, plan, scene: str, exposures: list[int], variants
                         f"train block, precision {q_train['precision']}, recall {q_train['recall']} against its "
                         f"ground truth ({time.perf_counter() - t:.0f} s)")
                 train_ps, val_ps, teacher = pseudo[0], pseudo[1], {"pseudo": pseudo[2]}
+            if arm == "mean-teacher":  # its own lists: the teacher writes over them, the pseudo rows keep theirs
+                train_ps = copy.copy(train_ps)
+                train_ps.boxes, train_ps.labels = list(train_ps.boxes), list(train_ps.labels)
+                teacher["pseudo"] = {**teacher["pseudo"], "teacher": "mean teacher of x", "momentum": MT_MOMENTUM}
             t = time.perf_counter()
             torch.manual_seed(0)  # per row: a resumed row is the row an uninterrupted run makes
-            m, modes, info = run_variant(name, base, train_ps, val_ps, world, modes_eval, epochs)
+            m, modes, info = run_variant(name, base, train_ps, val_ps, world, modes_eval, epochs,
+                                         gt_train if arm == "mean-teacher" else None)
             if len(modes) > 1:  # choose the mode on validation, never on the scored stills
                 ev = evaluate(m, world, modes=modes, prepared=val_ps, n_boot=0)
                 modes = [max(modes, key=lambda md: ev["map50"][md]["all"])]
