@@ -80,7 +80,7 @@ def test_the_mean_teacher_arm_is_refused_for_variants_without_one():
         exposure.resolve_exposure_labels("gt,teacher")
     with pytest.raises(DataError, match="no mean teacher"):
         exposure.check_labels(("mean-teacher",), ["x-bn+set", "set"])
-    assert exposure.check_labels(("mean-teacher",), ["x-bn", "x-bn+set"]) == ("mean-teacher",)
+    assert exposure.check_labels(("mean-teacher",), ["x-bn+set"]) == ("mean-teacher",)
 
 
 def test_a_label_arm_outside_gt_and_pseudo_is_refused():

@@ -47,9 +47,12 @@ recall on the buffer against the drives' ground truth are recorded beside the ro
 only, nothing is chosen on them). "mean-teacher" (x-bn and x-bn+set only): the same start, but
 the train block is labelled anew before every epoch but the first by a mean teacher, the X
 detector alone with an exponential moving average (MT_MOMENTUM a step) of the student's
-BatchNorm affine; the validation block keeps the starting teacher's boxes, so early stopping
-and the mode are judged as in "pseudo", and the set of x-bn+set trains on the last teacher's
-boxes.
+BatchNorm affine, and the set of x-bn+set trains on the last teacher's boxes. Nothing in the
+buffer can judge such a fit (a block labelled by the starting teacher stops it after its first
+epoch, when it agrees most with that teacher), so each fit runs a fixed number of epochs
+(``epochs``, default MT_EPOCHS) and keeps the last, and the row is scored in one fixed mode,
+MT_MODE; with ``split="val"`` the row also records every candidate mode (``by_mode``), which is
+how epochs and mode are chosen on the val stills before the test stills are read.
 """
 from __future__ import annotations
 
@@ -87,6 +90,8 @@ ALPHAS = (0.1, 0.3, 1.0)
 LABELS = ("gt", "pseudo", "mean-teacher")
 MEAN_TEACHER_VARIANTS = ("x-bn", "x-bn+set")
 MT_MOMENTUM = 0.99  # fixed before any row ran: one epoch (about 58 steps) moves the teacher half-way
+MT_EPOCHS = 10
+MT_MODE = "fixed:new"
 TEACHER = "x"  # chosen on the hidden scenes' validation stills over late fusion (module docstring)
 PSEUDO_THRESHOLD = JobConfig.pseudo_threshold  # the job's default, measured on buffered frames
 
@@ -198,12 +203,16 @@ class MeanTeacher:
             self.quality.append({"epoch": epoch, **q})
 
 
-def fit_set(m, train_ps, val_ps, epochs: int | None, l2: float = 0.0, init: str = "fallback") -> dict:
+def fit_set(m, train_ps, val_ps, epochs: int | None, l2: float = 0.0, init: str = "fallback",
+            keep_last: bool = False) -> dict:
     """A fusion set "new" trained on the features ``m`` gives: from the fallback (the job's
-    recipe) or, with ``init="x"``, from a fresh x-passthrough set (out == X maps at the start)."""
+    recipe) or, with ``init="x"``, from a fresh x-passthrough set (out == X maps at the start).
+    ``keep_last``: ``epochs`` epochs, the last kept (no early stopping)."""
     cfg = copy.deepcopy(get_preset(m.config.preset).fusion_train)
     cfg.seed = 0
     cfg.max_epochs = epochs or cfg.max_epochs
+    if keep_last:
+        cfg.patience = cfg.eval_every = cfg.max_epochs
     if init == "x":
         m.put_set("new", m.bank.new_set(cfg=dataclasses.replace(m.bank.cfg, conv_init="x-passthrough")))
     return train_fusion_set(m, "new", FeatureCache.build(m, train_ps), FeatureCache.build(m, val_ps),
@@ -242,7 +251,8 @@ def run_variant(name: str, base, train_ps, val_ps, world, modes_eval, epochs: in
     if name.endswith("+set"):  # the X part first, then a set on the features it gives
         m, modes, info = run_variant(name[:-len("+set")], base, train_ps, val_ps, world, modes_eval, epochs,
                                      mean_teacher)
-        r = fit_set(m, train_ps, val_ps, epochs)
+        r = fit_set(m, train_ps, val_ps, epochs or (MT_EPOCHS if mean_teacher is not None else None),
+                    keep_last=mean_teacher is not None)
         info["params"] += count_parameters(m.bank["new"])
         info["seconds"] = round(info.get("seconds", 0) + r["seconds"], 1)
         return m, list(dict.fromkeys(modes + ["fixed:new"])), info
@@ -265,6 +275,9 @@ def run_variant(name: str, base, train_ps, val_ps, world, modes_eval, epochs: in
         params = [p for b in bn_layers(m.x) for p in (b.weight, b.bias)]
         info["params"] = sum(p.numel() for p in params)
         teacher = None if mean_teacher is None else MeanTeacher(m, params, train_ps, mean_teacher)
+        if teacher is not None:  # fixed epochs, the last kept: nothing label-free can judge the fit
+            det_cfg.max_epochs = epochs or MT_EPOCHS
+            det_cfg.patience = det_cfg.eval_every = det_cfg.max_epochs
         info |= x_fit(m, train_ps, val_ps, FrozenStats(m.x), params, det_cfg, on_step=teacher)
         if teacher is not None:
             info["teacher_epochs"] = teacher.quality
@@ -310,6 +323,8 @@ def check_labels(labels, variants: list[str]) -> tuple[str, ...]:
     if "mean-teacher" in labels and other:
         raise DataError(f"--labels mean-teacher: variant {other[0]!r} has no mean teacher "
                         f"(only {', '.join(MEAN_TEACHER_VARIANTS)})")
+    if "mean-teacher" in labels and MT_MODE == "fixed:new" and "x-bn" in variants:
+        raise DataError(f"--labels mean-teacher: x-bn has no set to score in {MT_MODE} (use x-bn+set)")
     return tuple(labels)
 
 
@@ -384,7 +399,17 @@ def learning_curve(base, world, plan, scene: str, exposures: list[int], variants
             torch.manual_seed(0)  # per row: a resumed row is the row an uninterrupted run makes
             m, modes, info = run_variant(name, base, train_ps, val_ps, world, modes_eval, epochs,
                                          gt_train if arm == "mean-teacher" else None)
-            if len(modes) > 1:  # choose the mode on validation, never on the scored stills
+            by_mode = {}
+            if arm == "mean-teacher":  # one mode fixed beforehand; on val stills every candidate, to choose it
+                if MT_MODE not in modes:
+                    raise DataError(f"{name}: MT_MODE {MT_MODE!r} is not one of its modes {modes}")
+                if split == "val":
+                    ev = evaluate(m, world, modes=modes, prepared=test_ps)
+                    by_mode = {md: {"map50": round(ev["map50"][md][scene], 4),
+                                    "vs_fallback": paired_gain(ev, md, ref, fallback, scene),
+                                    "vs_x_adapter": paired_gain(ev, md, ref, "x-adapter", scene)} for md in modes}
+                modes = [MT_MODE]
+            elif len(modes) > 1:  # choose the mode on validation, never on the scored stills
                 ev = evaluate(m, world, modes=modes, prepared=val_ps, n_boot=0)
                 modes = [max(modes, key=lambda md: ev["map50"][md]["all"])]
             mode = modes[0]
@@ -396,7 +421,7 @@ def learning_curve(base, world, plan, scene: str, exposures: list[int], variants
                    "vs_fallback": paired_gain(res, mode, ref, fallback, scene),
                    "vs_x_adapter": paired_gain(res, mode, ref, "x-adapter", scene),
                    "params_pct": round(100 * info["params"] / stack_params, 3), **info,
-                   "wall_s": round(time.perf_counter() - t, 1)}
+                   **({"by_mode": by_mode} if by_mode else {}), "wall_s": round(time.perf_counter() - t, 1)}
             rows.append(row)
             if on_row is not None:
                 on_row(result)
