@@ -24,12 +24,14 @@ Variants (each on a fresh copy of the stack; parameters counted against the stac
                 alpha (no labels), alpha chosen on validation from 0.1, 0.3, 1.0
   x-bn          the X branch's BatchNorm affine parameters trained (statistics frozen), X loss
   x-adapter-fpn zero-initialised bottleneck adapters (rank 8) on the X BiFPN outputs, X loss
+  adapter-fpn   the same on both branches' BiFPN outputs, each branch's with its own loss
   x-ft          the whole X detector fine-tuned (baseline row, not a module)
   x-adabn+set   x-adabn, then a fusion set trained on its X features (from the fallback): a
                 whole scene module (X statistics + set)
   x-bn+set      the same after x-bn
   bn            x-bn, and the RGB branch's BatchNorm affine trained the same way with the RGB loss
   bn+set        a set trained after bn
+  adapter-fpn+set  a set trained after adapter-fpn
   job           not a module: the product's adaptation job on the buffer (the plan's JobConfig, gt
                 labels) and the adapted bank it leaves, routed by its classifier, scored on every
                 scene's stills (adapt/study/exposure_job.py)
@@ -296,6 +298,17 @@ def run_variant(name: str, base, train_ps, val_ps, world, modes_eval, epochs: in
         params = list(m.x.fpn.adapters.parameters())
         info["params"] = sum(p.numel() for p in params)
         info |= x_fit(m, train_ps, val_ps, m.x.fpn.adapters, params, det_cfg)
+    elif name == "adapter-fpn":  # both branches: each one's adapters with its own loss, as "bn" does
+        info["params"] = 0
+        for branch in ("x", "rgb"):
+            b = getattr(m, branch)
+            b.fpn = Adapted(b.fpn, getattr(m.config, branch).fpn_channels or b.config.fpn_channels, m.num_levels)
+            params = list(b.fpn.adapters.parameters())
+            info["params"] += sum(p.numel() for p in params)
+            r = x_fit(m, train_ps, val_ps, b.fpn.adapters, params, det_cfg, branch=branch)
+            info["seconds"] = round(info.get("seconds", 0) + r.pop("seconds"), 1)
+            info |= {k + ("" if k.startswith("best") else f"_{branch}"): v for k, v in r.items()}
+        info["epochs"] = info["epochs_x"] + info["epochs_rgb"]
     elif name == "x-ft":
         params = list(m.x.parameters())
         info["params"] = sum(p.numel() for p in params)

@@ -3,6 +3,7 @@ the buffer; docs/results/exposure.md, "A mean teacher"):
 
     python docs/results/exposure/mean_teacher.py SCENE W --split val --epochs E
     python docs/results/exposure/mean_teacher.py --choose W1 W2 ...   # the val rows: mean gain per (epochs, mode)
+    python docs/results/exposure/mean_teacher.py --table W1 W2 ...    # the test rows, recovery against the shipped oracle
 
 W: a work folder (world, stack, exposure-SCENE.json), one per (scene, epochs). The choice rule,
 fixed before the val rows ran: the (epochs, mode) with the best mean paired gain over the
@@ -38,6 +39,24 @@ def choose(folders: list[Path]) -> None:
         print(f"| {e} | {mode} | {cells} | {statistics.mean(g.values()):+.3f} ({len(g)} scenes) |")
 
 
+def table(folders: list[Path]) -> None:
+    """Test rows with recovery = gain / the shipped oracle's gap (recovery-shipped.json)."""
+    gaps = json.loads((Path(__file__).resolve().parent / "recovery-shipped.json").read_text())["scenes"]
+    print("| hidden scene | epochs | mode | mAP@0.5 | minus agnostic | minus x-adapter | recovery | teacher precision / "
+          "recall, first -> last epoch | x alone after (before) |")
+    print("|---" * 9 + "|")
+    for w in folders:
+        for f in sorted(w.glob("exposure-*.json")):
+            run = json.loads(f.read_text())
+            for r in run["rows"]:
+                g, q = gaps[run["scene"]]["oracle_gap"], r["teacher_epochs"]
+                fmt = lambda d: f"{d['delta']:+.3f} [{d['ci95'][0]:+.3f}, {d['ci95'][1]:+.3f}]"  # noqa: E731
+                first = f"{r['pseudo']['precision']} / {r['pseudo']['recall']}"
+                print(f"| {run['scene']} | {run['epochs']} | {r['mode']} | {r['map50']:.3f} | {fmt(r['vs_fallback'])} | "
+                      f"{fmt(r['vs_x_adapter'])} | {r['vs_fallback']['delta'] / g['delta']:.2f} | {first} -> "
+                      f"{q[-1]['precision']} / {q[-1]['recall']} | {r['x_alone']:.3f} ({run['base']['x']:.3f}) |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("scene", nargs="?")
@@ -45,9 +64,10 @@ def main() -> None:
     ap.add_argument("--split", default="val", choices=("val", "test"))
     ap.add_argument("--epochs", type=int, default=None, help="fixed epochs of each fit (default MT_EPOCHS)")
     ap.add_argument("--choose", type=Path, nargs="+", help="rank the val rows of these work folders")
+    ap.add_argument("--table", type=Path, nargs="+", help="the test rows of these work folders, with recovery")
     a = ap.parse_args()
-    if a.choose:
-        choose(a.choose)
+    if a.choose or a.table:
+        choose(a.choose) if a.choose else table(a.table)
         return
     torch.set_num_threads(1)
     plan = dataclasses.replace(get_plan("demo"), protocol="deploy")
