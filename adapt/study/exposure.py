@@ -92,8 +92,8 @@ ALPHAS = (0.1, 0.3, 1.0)
 LABELS = ("gt", "pseudo", "mean-teacher")
 MEAN_TEACHER_VARIANTS = ("x-bn", "x-bn+set")
 MT_MOMENTUM = 0.99  # fixed before any row ran: one epoch (about 58 steps) moves the teacher half-way
-MT_EPOCHS = 10
-MT_MODE = "fixed:new"
+MT_EPOCHS = 10  # chosen with MT_MODE on the val stills of all five scenes (mean_teacher.py --choose)
+MT_MODE = "agnostic"
 TEACHER = "x"  # chosen on the hidden scenes' validation stills over late fusion (module docstring)
 PSEUDO_THRESHOLD = JobConfig.pseudo_threshold  # the job's default, measured on buffered frames
 
