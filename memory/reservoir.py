@@ -9,6 +9,7 @@ Each item keeps its pooled features inline so retraining the classifier needs no
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import sqlite3
 from dataclasses import dataclass
@@ -19,6 +20,11 @@ from memory.blobs import decode_npy, encode_npy
 from memory.errors import StoreError
 
 
+@functools.lru_cache(maxsize=256)
+def _scene_key(scene: str) -> int:
+    return int.from_bytes(hashlib.sha256(scene.encode()).digest()[:8], "little")
+
+
 @dataclass(frozen=True)
 class ReservoirPolicy:
     """Algorithm R with a stateless, seeded draw per offer."""
@@ -26,14 +32,21 @@ class ReservoirPolicy:
     seed: int = 0
 
     def _rng(self, scene: str, n: int) -> np.random.Generator:
-        key = int.from_bytes(hashlib.sha256(scene.encode()).digest()[:8], "little")
-        return np.random.default_rng([self.seed, key, n])
+        """A generator of its own for the n-th offer (for policies that need more than one draw)."""
+        return np.random.default_rng([self.seed, _scene_key(scene), n])
+
+    def _draw(self, scene: str, n: int) -> int:
+        """A uniform integer in [0, n) for the n-th offer: 64 hashed bits mod n (a bias under
+        n / 2**64). One BLAKE2b call, where a seeded NumPy generator cost about 15 us an offer:
+        once a scene's reservoir is full, every frame of it pays this."""
+        h = hashlib.blake2b(b"%d/%d/%d" % (self.seed, _scene_key(scene), n), digest_size=8).digest()
+        return int.from_bytes(h, "little") % n
 
     def slot_for(self, scene: str, n: int, capacity: int) -> int | None:
         """Slot for the n-th (1-based) offer of ``scene``, or None if it is not kept."""
         if n <= capacity:
             return n - 1
-        j = int(self._rng(scene, n).integers(0, n))
+        j = self._draw(scene, n)
         return j if j < capacity else None
 
 
