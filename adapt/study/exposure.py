@@ -240,6 +240,8 @@ def run_variant(name: str, base, train_ps, val_ps, world, modes_eval, epochs: in
     """(model copy, candidate modes, extra info). The model copy holds the variant. ``mean_teacher``:
     the ground-truth train block (images, and the teacher's quality) when x-bn relabels ``train_ps``
     by a mean teacher."""
+    if mean_teacher is not None and name not in MEAN_TEACHER_VARIANTS:
+        raise DataError(f"{name}: no mean teacher (only {', '.join(MEAN_TEACHER_VARIANTS)})")
     m = copy.deepcopy(base)
     m.eval()
     info: dict = {}
@@ -318,13 +320,18 @@ def run_variant(name: str, base, train_ps, val_ps, world, modes_eval, epochs: in
     return m, list(modes_eval), info
 
 
+def mt_settings(epochs: int | None) -> dict:
+    """What a mean-teacher row was made with (kept beside it; a rerun remakes rows made otherwise)."""
+    return {"momentum": MT_MOMENTUM, "epochs": epochs or MT_EPOCHS, "mode": MT_MODE}
+
+
 def resolve_exposure_labels(labels: str) -> tuple[str, ...]:
     """``--labels`` of the curve: "both" (gt and pseudo), one arm or a comma list of LABELS."""
     arms = ("gt", "pseudo") if labels == "both" else tuple(dict.fromkeys(a for a in labels.split(",") if a))
     bad = [a for a in arms if a not in LABELS]
     if bad or not arms:
-        raise DataError(f"--labels {(bad or [labels])[0][:40]!r} unknown (choose from {', '.join(LABELS)}, both, "
-                        f"or a comma list)")
+        raise DataError(f"--labels {(bad or [labels])[0][:40]!r} unknown (choose from {', '.join(LABELS)}, "
+                        f"a comma list of them, or both alone)")
     return arms
 
 
@@ -369,7 +376,9 @@ def learning_curve(base, world, plan, scene: str, exposures: list[int], variants
     log(f"{scene} {split} stills {len(test_ps)}; base x {ref['map50']['x'][scene]:.3f}, rgb {ref['map50']['rgb'][scene]:.3f}, "
         f"late {ref['map50'][LATE][scene]:.3f}, x-adapter {ref['map50']['x-adapter'][scene]:.3f}, "
         f"{fallback} {ref['map50'][fallback][scene]:.3f}; stack {stack_params} parameters")
-    kept = {(r["exposure"], r["variant"], r.get("labels", "gt")): r for r in done or []}
+    # a mean-teacher row made under other settings (mode, epochs, momentum) is made again
+    kept = {(r["exposure"], r["variant"], r.get("labels", "gt")): r for r in done or []
+            if r.get("labels") != "mean-teacher" or r.get("mean_teacher") == mt_settings(epochs)}
     # rows of the earlier run that this one does not ask for stay in the file
     rows = [r for key, r in kept.items() if key[0] not in exposures or key[1] not in variants or key[2] not in labels]
     result = {"scene": scene, "split": split, "buffer": buffer,
@@ -407,7 +416,7 @@ def learning_curve(base, world, plan, scene: str, exposures: list[int], variants
             if arm == "mean-teacher":  # its own lists: the teacher writes over them, the pseudo rows keep theirs
                 train_ps = copy.copy(train_ps)
                 train_ps.boxes, train_ps.labels = list(train_ps.boxes), list(train_ps.labels)
-                teacher["pseudo"] = {**teacher["pseudo"], "teacher": "mean teacher of x", "momentum": MT_MOMENTUM}
+                teacher["mean_teacher"] = mt_settings(epochs)  # "pseudo" keeps the starting teacher's quality
             t = time.perf_counter()
             torch.manual_seed(0)  # per row: a resumed row is the row an uninterrupted run makes
             m, modes, info = run_variant(name, base, train_ps, val_ps, world, modes_eval, epochs,
