@@ -236,6 +236,20 @@ def adabn(model, train_ps, alpha: float, source: dict) -> None:
         b.eval()
 
 
+def _fit_branches(m, train_ps, val_ps, det_cfg, module_and_params) -> dict:
+    """X, then RGB: ``module_and_params(branch)`` -> (module the fit restores, parameters), each
+    fitted with its own branch's loss; their counts, epochs and seconds summed."""
+    info: dict = {"params": 0}
+    for branch in ("x", "rgb"):
+        module, params = module_and_params(branch)
+        info["params"] += sum(p.numel() for p in params)
+        r = x_fit(m, train_ps, val_ps, module, params, det_cfg, branch=branch)
+        info["seconds"] = round(info.get("seconds", 0) + r.pop("seconds"), 1)
+        info |= {k + ("" if k.startswith("best") else f"_{branch}"): v for k, v in r.items()}
+    info["epochs"] = info["epochs_x"] + info["epochs_rgb"]
+    return info
+
+
 def run_variant(name: str, base, train_ps, val_ps, world, modes_eval, epochs: int | None = None, mean_teacher=None):
     """(model copy, candidate modes, extra info). The model copy holds the variant. ``mean_teacher``:
     the ground-truth train block (images, and the teacher's quality) when x-bn relabels ``train_ps``
@@ -286,14 +300,8 @@ def run_variant(name: str, base, train_ps, val_ps, world, modes_eval, epochs: in
         if teacher is not None:
             info["teacher_epochs"] = teacher.quality
     elif name == "bn":  # both branches: each one's BN affine with its own loss (the RGB one never saw the scene either)
-        info["params"] = 0
-        for branch in ("x", "rgb"):
-            params = [p for b in bn_layers(getattr(m, branch)) for p in (b.weight, b.bias)]
-            info["params"] += sum(p.numel() for p in params)
-            r = x_fit(m, train_ps, val_ps, FrozenStats(getattr(m, branch)), params, det_cfg, branch=branch)
-            info["seconds"] = round(info.get("seconds", 0) + r.pop("seconds"), 1)
-            info |= {k + ("" if k.startswith("best") else f"_{branch}"): v for k, v in r.items()}
-        info["epochs"] = info["epochs_x"] + info["epochs_rgb"]
+        info |= _fit_branches(m, train_ps, val_ps, det_cfg, lambda br: (
+            FrozenStats(getattr(m, br)), [p for b in bn_layers(getattr(m, br)) for p in (b.weight, b.bias)]))
     elif name == "x-adapter-fpn":
         ch = m.config.x.fpn_channels or m.x.config.fpn_channels
         m.x.fpn = Adapted(m.x.fpn, ch, m.num_levels)
@@ -301,16 +309,11 @@ def run_variant(name: str, base, train_ps, val_ps, world, modes_eval, epochs: in
         info["params"] = sum(p.numel() for p in params)
         info |= x_fit(m, train_ps, val_ps, m.x.fpn.adapters, params, det_cfg)
     elif name == "adapter-fpn":  # both branches: each one's adapters with its own loss, as "bn" does
-        info["params"] = 0
-        for branch in ("x", "rgb"):
-            b = getattr(m, branch)
-            b.fpn = Adapted(b.fpn, getattr(m.config, branch).fpn_channels or b.config.fpn_channels, m.num_levels)
-            params = list(b.fpn.adapters.parameters())
-            info["params"] += sum(p.numel() for p in params)
-            r = x_fit(m, train_ps, val_ps, b.fpn.adapters, params, det_cfg, branch=branch)
-            info["seconds"] = round(info.get("seconds", 0) + r.pop("seconds"), 1)
-            info |= {k + ("" if k.startswith("best") else f"_{branch}"): v for k, v in r.items()}
-        info["epochs"] = info["epochs_x"] + info["epochs_rgb"]
+        def adapters(br: str):
+            b = getattr(m, br)
+            b.fpn = Adapted(b.fpn, getattr(m.config, br).fpn_channels or b.config.fpn_channels, m.num_levels)
+            return b.fpn.adapters, list(b.fpn.adapters.parameters())
+        info |= _fit_branches(m, train_ps, val_ps, det_cfg, adapters)
     elif name == "x-ft":
         params = list(m.x.parameters())
         info["params"] = sum(p.numel() for p in params)
@@ -393,7 +396,7 @@ def learning_curve(base, world, plan, scene: str, exposures: list[int], variants
         samples, drives = buffered_samples(plan, scene, n, buffer)  # rendered once: the module rows' and the job row's
         gt_train, gt_val = exposure_blocks(samples, base)
         log(f"exposure {n}: {drives} drives, buffer train {len(gt_train)} + val {len(gt_val)} ({time.perf_counter() - t:.0f} s)")
-        pseudo = None
+        pseudo: dict = {}  # the starting teacher's blocks, made once per exposure for the arms that take them
         for name, arm in todo:
             if name == "job":
                 if arm != "gt":  # the job's own pseudo-labels come from the fallback, a rival it is judged against
@@ -403,38 +406,13 @@ def learning_curve(base, world, plan, scene: str, exposures: list[int], variants
                 if on_row is not None:
                     on_row(result)
                 continue
-            train_ps, val_ps, teacher = gt_train, gt_val, {}
-            if arm in ("pseudo", "mean-teacher"):
-                if pseudo is None:
-                    t = time.perf_counter()
-                    (p_train, q_train), (p_val, _) = pseudo_labelled(base, gt_train), pseudo_labelled(base, gt_val)
-                    pseudo = p_train, p_val, {"teacher": TEACHER, "threshold": PSEUDO_THRESHOLD, **q_train}
-                    log(f"exposure {n}: pseudo-labels of {TEACHER} >= {PSEUDO_THRESHOLD}: {q_train['boxes']} boxes on the "
-                        f"train block, precision {q_train['precision']}, recall {q_train['recall']} against its "
-                        f"ground truth ({time.perf_counter() - t:.0f} s)")
-                train_ps, val_ps, teacher = pseudo[0], pseudo[1], {"pseudo": pseudo[2]}
-            if arm == "mean-teacher":  # its own lists: the teacher writes over them, the pseudo rows keep theirs
-                train_ps = copy.copy(train_ps)
-                train_ps.boxes, train_ps.labels = list(train_ps.boxes), list(train_ps.labels)
-                teacher["mean_teacher"] = mt_settings(epochs)  # "pseudo" keeps the starting teacher's quality
+            train_ps, val_ps, teacher = _label_blocks(arm, base, gt_train, gt_val, pseudo, n, epochs, log)
             t = time.perf_counter()
             torch.manual_seed(0)  # per row: a resumed row is the row an uninterrupted run makes
             m, modes, info = run_variant(name, base, train_ps, val_ps, world, modes_eval, epochs,
                                          gt_train if arm == "mean-teacher" else None)
-            by_mode = {}
-            if arm == "mean-teacher":  # one mode fixed beforehand; on val stills every candidate, to choose it
-                if MT_MODE not in modes:
-                    raise DataError(f"{name}: MT_MODE {MT_MODE!r} is not one of its modes {modes}")
-                if split == "val":
-                    ev = evaluate(m, world, modes=modes, prepared=test_ps)
-                    by_mode = {md: {"map50": round(ev["map50"][md][scene], 4),
-                                    "vs_fallback": paired_gain(ev, md, ref, fallback, scene),
-                                    "vs_x_adapter": paired_gain(ev, md, ref, "x-adapter", scene)} for md in modes}
-                modes = [MT_MODE]
-            elif len(modes) > 1:  # choose the mode on validation, never on the scored stills
-                ev = evaluate(m, world, modes=modes, prepared=val_ps, n_boot=0)
-                modes = [max(modes, key=lambda md: ev["map50"][md]["all"])]
-            mode = modes[0]
+            mode, by_mode = _scored_mode(m, modes, name, arm, world, val_ps, test_ps if split == "val" else None,
+                                         ref, fallback, scene)
             res = evaluate(m, world, modes=[mode, "x", "rgb"], prepared=test_ps)
             v = res["map50"][mode][scene]
             row = {"exposure": n, "drives": drives, "train": len(train_ps), "val": len(val_ps), "variant": name,
@@ -451,6 +429,47 @@ def learning_curve(base, world, plan, scene: str, exposures: list[int], variants
                 f"{format_gain(row['vs_x_adapter'])} | {row['x_alone']:.3f} | {info['params']} ({row['params_pct']:.2f} %) | "
                 f"{row['wall_s']:.0f} s |")
     return result
+
+
+def _label_blocks(arm: str, base, gt_train, gt_val, cache: dict, n: int, epochs: int | None,
+                  log: Callable[[str], None]):
+    """(train, val, teacher info) of one label arm; the starting teacher's blocks go in ``cache``."""
+    if arm == "gt":
+        return gt_train, gt_val, {}
+    if not cache:
+        t = time.perf_counter()
+        (p_train, q_train), (p_val, _) = pseudo_labelled(base, gt_train), pseudo_labelled(base, gt_val)
+        cache.update(train=p_train, val=p_val, quality={"teacher": TEACHER, "threshold": PSEUDO_THRESHOLD, **q_train})
+        log(f"exposure {n}: pseudo-labels of {TEACHER} >= {PSEUDO_THRESHOLD}: {q_train['boxes']} boxes on the "
+            f"train block, precision {q_train['precision']}, recall {q_train['recall']} against its "
+            f"ground truth ({time.perf_counter() - t:.0f} s)")
+    train_ps, teacher = cache["train"], {"pseudo": cache["quality"]}
+    if arm == "mean-teacher":  # its own lists: the teacher writes over them, the pseudo rows keep theirs
+        train_ps = copy.copy(train_ps)
+        train_ps.boxes, train_ps.labels = list(train_ps.boxes), list(train_ps.labels)
+        teacher["mean_teacher"] = mt_settings(epochs)  # "pseudo" keeps the starting teacher's quality
+    return train_ps, cache["val"], teacher
+
+
+def _scored_mode(m, modes: list[str], name: str, arm: str, world, val_ps, val_stills, ref, fallback: str,
+                 scene: str) -> tuple[str, dict]:
+    """(the mode a row is scored in, every candidate's score on the val stills or {}). The
+    mean-teacher arm's mode is fixed beforehand (MT_MODE), every candidate recorded when
+    ``val_stills`` are what the row scores, to choose it; the other arms choose on the buffer's
+    validation block, never on the scored stills."""
+    if arm == "mean-teacher":
+        if MT_MODE not in modes:
+            raise DataError(f"{name}: MT_MODE {MT_MODE!r} is not one of its modes {modes}")
+        if val_stills is None:
+            return MT_MODE, {}
+        ev = evaluate(m, world, modes=modes, prepared=val_stills)
+        return MT_MODE, {md: {"map50": round(ev["map50"][md][scene], 4),
+                              "vs_fallback": paired_gain(ev, md, ref, fallback, scene),
+                              "vs_x_adapter": paired_gain(ev, md, ref, "x-adapter", scene)} for md in modes}
+    if len(modes) > 1:
+        ev = evaluate(m, world, modes=modes, prepared=val_ps, n_boot=0)
+        return max(modes, key=lambda md: ev["map50"][md]["all"]), {}
+    return modes[0], {}
 
 
 def _job_row(base, models_dir, world, plan, scene: str, n: int, samples: list, split: str, drives: int,
