@@ -5,6 +5,9 @@ load, unlike agent-bench's two passes. Prints one JSON line; run the old and the
 alternately (an old tree from `git archive COMMIT | tar -x -C OLD`):
 
     OMP_NUM_THREADS=1 PYTHONPATH=TREE python docs/results/onnx/agent_split.py LABEL [--clock wall|cpu] >> LOG
+
+``--after N``: N frames of the same drive run first, untimed (N = 200 fills the day reservoir, so
+every timed frame is a long drive's frame: its offer draws, and is seldom kept).
 """
 from __future__ import annotations
 
@@ -30,6 +33,7 @@ def main() -> None:
     ap.add_argument("--clock", choices=["wall", "cpu"], default="wall")
     ap.add_argument("--models", type=Path, default=STACK)
     ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--after", type=int, default=0, help="untimed frames before the timed ones")
     a = ap.parse_args()
     torch.set_num_threads(1)
     clock = time.perf_counter if a.clock == "wall" else time.process_time
@@ -37,7 +41,8 @@ def main() -> None:
     try:
         agent = Agent(a.models, tmp / "agent", AgentConfig(), adapt="off", device="cpu", runtime="onnx")
         m, onnx = agent.model, agent.onnx
-        samples = _frames("day", a.frames, m.image_size, 0)
+        drive = _frames("day", a.after + a.frames, m.image_size, 0)
+        before, samples = drive[:a.after], drive[a.after:]
         shared = [0.0]
 
         def timed(obj, name):  # the bare path's calls, timed where the agent makes them
@@ -54,6 +59,8 @@ def main() -> None:
             timed(obj, name)
         agent.step(samples[0])
         agent._new_stream()
+        for s in before:
+            agent.step(s)
         shared[0] = 0.0
         t0 = clock()
         for s in samples:
@@ -63,7 +70,7 @@ def main() -> None:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     n = len(samples)
-    print(json.dumps({"code": a.label, "clock": a.clock, "agent_ms": round(1000 * loop / n, 3),
+    print(json.dumps({"code": a.label, "clock": a.clock, "after": a.after, "frames": n, "agent_ms": round(1000 * loop / n, 3),
                       "shared_ms": round(1000 * shared[0] / n, 3), "agent_only_ms": round(1000 * (loop - shared[0]) / n, 3),
                       "agent_only_fraction": round((loop - shared[0]) / shared[0], 3)}))
 
