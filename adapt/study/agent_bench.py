@@ -2,10 +2,12 @@
 same frames, and the wall time of one adaptation job split by step."""
 from __future__ import annotations
 
+import contextlib
 import shutil
 import tempfile
 import time as _time
 from pathlib import Path
+from typing import Iterator
 
 import torch
 
@@ -20,6 +22,20 @@ from scenarios.drive import drive_from_segments, iter_drive
 
 def _frames(scene: str, n: int, size: int, seed: int):
     return list(iter_drive(drive_from_segments(f"bench-{scene}", [(scene, n)], seed=seed, size=size)))
+
+
+@contextlib.contextmanager
+def scratch_agent(models: Path, config: AgentConfig | None = None, device: str = "auto", runtime: str = "torch",
+                  log=None) -> Iterator[Agent]:
+    """An agent of ``models`` with adaptation off, its store in a temporary folder that is removed
+    afterwards (benchmarks and studies that drive it by hand)."""
+    tmp = Path(tempfile.mkdtemp(prefix="rgbx-bench-"))
+    try:
+        with Agent(models, tmp / "agent", config or AgentConfig(), adapt="off", device=device, log=log,
+                   runtime=runtime) as agent:
+            yield agent
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 @torch.no_grad()
@@ -49,18 +65,13 @@ def bench_loop(models: Path, frames: int = 100, scene: str | None = None, seed: 
             bare = _bare_seconds(onnx, rgb, x)
     else:
         bare = _bare_seconds(model, rgb, x)
-    tmp = Path(tempfile.mkdtemp(prefix="rgbx-bench-"))
-    try:
-        agent = Agent(models, tmp / "agent", AgentConfig(), adapt="off", device=device, runtime=runtime)
+    with scratch_agent(models, device=device, runtime=runtime) as agent:
         agent.step(samples[0])
         agent._new_stream()
         t0 = _time.perf_counter()
         for s in samples:
             agent.step(s)
         loop = _time.perf_counter() - t0
-        agent.close()
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return {"frames": len(samples), "scene": scene, "runtime": runtime, "bare_fps": round(len(samples) / bare, 2),
             "agent_fps": round(len(samples) / loop, 2), "overhead": round(loop / bare - 1.0, 4),
             "bare_ms": round(1000 * bare / len(samples), 2), "agent_ms": round(1000 * loop / len(samples), 2)}
@@ -72,12 +83,10 @@ def bench_job(models: Path, scene: str, frames: int = 200, seed: int = 0, device
     """One adaptation job on ``frames`` buffered frames of ``scene`` (an unseen scene), timed per
     step. Its gate accepts whatever trained (margin -1), so every step runs, the refit too.
     ``log``: the job's own lines (one per step), e.g. to stderr."""
-    tmp = Path(tempfile.mkdtemp(prefix="rgbx-bench-"))
-    try:
-        cfg = AgentConfig(trigger_frames=frames, min_frames=min(60, frames), min_span_s=0.0,
-                          job=JobConfig(labels=labels, gate_margin=-1.0, module=module, refit=refit,
-                                        max_batches=max_batches))
-        agent = Agent(models, tmp / "agent", cfg, adapt="off", device=device, log=log)
+    cfg = AgentConfig(trigger_frames=frames, min_frames=min(60, frames), min_span_s=0.0,
+                      job=JobConfig(labels=labels, gate_margin=-1.0, module=module, refit=refit,
+                                    max_batches=max_batches))
+    with scratch_agent(models, cfg, device=device, log=log) as agent:
         cand = agent.store.candidates.open(0.0, capacity=frames)
         for s in _frames(scene, frames, agent.model.image_size, seed):
             _probs, pooled, _st, set_name, det = agent._infer(s)
@@ -93,9 +102,6 @@ def bench_job(models: Path, scene: str, frames: int = 200, seed: int = 0, device
         agent.run_job_inline(jid)
         wall = _time.perf_counter() - t0
         job = agent.store.jobs.get(jid)
-        agent.close()
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     m = job.metrics or {}
     return {"frames": frames, "scene": scene, "labels": labels, "module": module, "refit": refit,
             "max_batches": max_batches, "status": job.status, "wall_seconds": round(wall, 2),

@@ -8,16 +8,12 @@ default config, on ONNX Runtime; the flagged fraction is frames in the unknown s
 from __future__ import annotations
 
 import argparse
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from adapt.agent.runtime import Agent
-from adapt.config import AgentConfig
-from adapt.study.agent_bench import _frames
+from adapt.study.agent_bench import _frames, scratch_agent
 
 STACKS = Path(__file__).resolve().parents[3] / "adapt" / "stacks"
 SCENES = ("day", "night", "overcast", "fog", "snow")
@@ -25,13 +21,8 @@ SCENES = ("day", "night", "overcast", "fog", "snow")
 
 def flagged(stack: Path, scene: str, frames: int, seed: int) -> tuple[float, float]:
     """(fraction of frames unknown, median novelty score) of one drive through ``stack``'s agent."""
-    tmp = Path(tempfile.mkdtemp())
-    try:
-        agent = Agent(stack, tmp / "agent", AgentConfig(), adapt="off", device="cpu", runtime="onnx")
+    with scratch_agent(stack, device="cpu", runtime="onnx") as agent:
         res = [agent.step(s) for s in _frames(scene, frames, agent.model.image_size, seed)]
-        agent.close()
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return sum(r.state == "unknown" for r in res) / len(res), float(np.median([r.novelty for r in res]))
 
 
