@@ -304,6 +304,12 @@ class Store:
         from memory.logger import BackgroundLogger
         return BackgroundLogger(self, max_pending)
 
+    def checkpointer(self, interval: float = 0.5):
+        """A ``Checkpointer`` on this store: WAL checkpoints on a thread of their own every
+        ``interval`` seconds, so no commit of the drive loop runs one (see memory.checkpointer)."""
+        from memory.checkpointer import Checkpointer
+        return Checkpointer(self, interval)
+
     # ------------------------------------------------------------------ transactions
 
     def _retry(self, fn, what: str):

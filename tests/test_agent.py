@@ -82,8 +82,10 @@ def test_adapt_off_buffers_but_queues_nothing(agent_world, drive_frames, tmp_pat
         (cand,) = ag.store.candidates.list()
         assert cand.status == "closed" and cand.info.get("awaiting") == "adapt off" and cand.count >= 30
         assert ag.store.jobs.list() == []
+        assert ag._checkpoints._thread.is_alive()  # the drive loop's commits leave checkpoints to it
     finally:
         ag.close()
+    assert not ag._checkpoints._thread.is_alive()
 
 
 def test_labels_none_closes_the_candidate_awaiting_labels(agent_world, drive_frames, tmp_path):

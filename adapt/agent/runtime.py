@@ -80,11 +80,13 @@ class Agent:
         if config is not None:
             self._check_fallback(config)  # before the store is created
         self.store = Store.open(agent_dir, create=True)
+        self._checkpoints = self.store.checkpointer()  # no frame's commit pays for a checkpoint
         if config is None:
             try:
                 config = AgentConfig.saved_in(self.store) or AgentConfig()
                 self._check_fallback(config)
             except (ModelError, ConfigError):
+                self._checkpoints.close()
                 self.store.close()
                 raise
         self.model.config.fallback = config.fallback  # unsure frames route to the same set as unknown ones
@@ -102,6 +104,7 @@ class Agent:
         self._onnx_state: tuple[dict, str | None] = ({}, None)  # (set refs, classifier ref) the sessions run
         if runtime == "onnx":
             if self.device.type != "cpu":
+                self._checkpoints.close()
                 self.store.close()
                 raise ModelError("the onnx runtime runs on the CPU (give --device cpu)")
             self._export_onnx()
@@ -398,6 +401,7 @@ class Agent:
                 "jobs": jobs, "bank": list(self.model.sets), "scenes": list(self.model.scenes)}
 
     def close(self) -> None:
+        self._checkpoints.close()
         self.store.close()
         if self._onnx_dir is not None:
             import shutil
