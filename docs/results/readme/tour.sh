@@ -11,7 +11,7 @@ block() {  # the first ```bash block after the heading $1
   awk -v h="$1" '$0 == h {f = 1} f && /^```bash$/ {b = 1; next} b && /^```$/ {exit} b' README.md
 }
 { echo "# rgbx README tour, $(date -u +%FT%TZ), commit $(git rev-parse HEAD)$(git diff --quiet || echo +dirty)"
-  echo "# $(python -c 'import platform; print(platform.processor() or platform.machine())'), $(nproc) cores, OMP_NUM_THREADS=${OMP_NUM_THREADS:-unset}"
+  echo "# $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), $(nproc --all) cores, OMP_NUM_THREADS=${OMP_NUM_THREADS:-unset}"
 } > "$log"
 n=0
 while IFS= read -r line; do
