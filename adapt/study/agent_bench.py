@@ -14,9 +14,7 @@ import torch
 from adapt.agent.runtime import Agent
 from adapt.config import AgentConfig, JobConfig
 from adapt.job.params import JobParams, enqueue
-from detector.checkpoint import load_models
 from detector.data import prepare_samples, to_unit
-from detector.model import resolve_device
 from scenarios.drive import drive_from_segments, iter_drive
 
 
@@ -38,40 +36,33 @@ def scratch_agent(models: Path, config: AgentConfig | None = None, device: str =
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-@torch.no_grad()
-def _bare_seconds(predictor, rgb: torch.Tensor, x: torch.Tensor) -> float:
-    """Seconds of adaptive ``predict`` over every frame, one at a time, after one warm-up call."""
-    predictor.predict(rgb[:1], x[:1], "adaptive")
-    t0 = _time.perf_counter()
-    for i in range(len(rgb)):
-        predictor.predict(rgb[i:i + 1], x[i:i + 1], "adaptive")
-    return _time.perf_counter() - t0
-
-
 def bench_loop(models: Path, frames: int = 100, scene: str | None = None, seed: int = 0, device: str = "auto",
                runtime: str = "torch") -> dict:
     """Frames/s of the agent loop vs bare adaptive inference (batch 1) on the same frames, both
-    on ``runtime`` (torch, or onnx: the networks on ONNX Runtime)."""
-    model = load_models(models, resolve_device(device))
-    model.eval()
-    scene = scene or model.scenes[0]
-    samples = _frames(scene, frames, model.image_size, seed)
-    ps = prepare_samples(samples, len(samples), model.image_size, model.class_names)
-    rgb, x = to_unit(ps.rgb).to(model.device), to_unit(ps.x).to(model.device)
-    if runtime == "onnx":
-        from detector.onnx_runtime import exported
-
-        with exported(model, models, torch.get_num_threads()) as onnx:
-            bare = _bare_seconds(onnx, rgb, x)
-    else:
-        bare = _bare_seconds(model, rgb, x)
+    on ``runtime`` (torch, or onnx: the networks on ONNX Runtime). The two alternate frame by
+    frame on the agent's own networks (its model, or its ONNX Runtime sessions), so both see the
+    same load and the same warm weights; two passes one after the other saw loads apart by more
+    than the gap measured. The bare call gets the frame letterboxed and converted beforehand, the
+    agent the raw frame, as it does when driving."""
     with scratch_agent(models, device=device, runtime=runtime) as agent:
-        agent.step(samples[0])
-        agent._new_stream()
-        t0 = _time.perf_counter()
-        for s in samples:
-            agent.step(s)
-        loop = _time.perf_counter() - t0
+        m = agent.model
+        predictor = agent.onnx if agent.onnx is not None else m
+        scene = scene or m.scenes[0]
+        samples = _frames(scene, frames, m.image_size, seed)
+        ps = prepare_samples(samples, len(samples), m.image_size, m.class_names)
+        rgb, x = to_unit(ps.rgb).to(m.device), to_unit(ps.x).to(m.device)
+        bare = loop = 0.0
+        with torch.no_grad():
+            predictor.predict(rgb[:1], x[:1], "adaptive")  # warm-up of each
+            agent.step(samples[0])
+            agent._new_stream()
+            for i, s in enumerate(samples):
+                t0 = _time.perf_counter()
+                predictor.predict(rgb[i:i + 1], x[i:i + 1], "adaptive")
+                t1 = _time.perf_counter()
+                agent.step(s)
+                loop += _time.perf_counter() - t1
+                bare += t1 - t0
     return {"frames": len(samples), "scene": scene, "runtime": runtime, "bare_fps": round(len(samples) / bare, 2),
             "agent_fps": round(len(samples) / loop, 2), "overhead": round(loop / bare - 1.0, 4),
             "bare_ms": round(1000 * bare / len(samples), 2), "agent_ms": round(1000 * loop / len(samples), 2)}

@@ -6,6 +6,8 @@ alternately (an old tree from `git archive COMMIT | tar -x -C OLD`):
 
     OMP_NUM_THREADS=1 PYTHONPATH=TREE python docs/results/onnx/agent_split.py LABEL [--clock wall|cpu] >> LOG
 
+Each line also gives the median, 99th percentile and slowest of the timed frames' ``step``.
+
 ``--after N``: N frames of the same drive run first, untimed (N = 200 fills the day reservoir, so
 every timed frame is a long drive's frame: its offer draws, and is seldom kept).
 """
@@ -18,6 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from adapt.agent.runtime import Agent
@@ -62,9 +65,12 @@ def main() -> None:
         for s in before:
             agent.step(s)
         shared[0] = 0.0
+        steps = []
         t0 = clock()
         for s in samples:
+            t1 = clock()
             agent.step(s)
+            steps.append(clock() - t1)
         loop = clock() - t0
         agent.close()
     finally:
@@ -72,7 +78,8 @@ def main() -> None:
     n = len(samples)
     print(json.dumps({"code": a.label, "clock": a.clock, "after": a.after, "frames": n, "agent_ms": round(1000 * loop / n, 3),
                       "shared_ms": round(1000 * shared[0] / n, 3), "agent_only_ms": round(1000 * (loop - shared[0]) / n, 3),
-                      "agent_only_fraction": round((loop - shared[0]) / shared[0], 3)}))
+                      "agent_only_fraction": round((loop - shared[0]) / shared[0], 3),
+                      "step_ms_p50_p99_max": [round(1000 * float(np.percentile(steps, q)), 2) for q in (50, 99, 100)]}))
 
 
 if __name__ == "__main__":
