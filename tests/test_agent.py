@@ -88,6 +88,18 @@ def test_adapt_off_buffers_but_queues_nothing(agent_world, drive_frames, tmp_pat
     assert not ag._checkpoints._thread.is_alive()
 
 
+def test_an_agent_that_fails_to_start_closes_its_store_and_checkpoint_thread(agent_world, tmp_path, monkeypatch):
+    import threading
+
+    def boom(self):
+        raise RuntimeError("injected")
+    monkeypatch.setattr(Agent, "_new_stream", boom)
+    before = set(threading.enumerate())  # other tests' agents may still hold theirs
+    with pytest.raises(RuntimeError, match="injected"):
+        Agent(agent_world.models, tmp_path / "agent", agent_config(), adapt="off", device="cpu")
+    assert not [t for t in set(threading.enumerate()) - before if t.name == "rgbx-store-checkpoint"]
+
+
 def test_labels_none_closes_the_candidate_awaiting_labels(agent_world, drive_frames, tmp_path):
     ag = Agent(agent_world.models, tmp_path / "agent", agent_config(labels="none"), adapt="inline", device="cpu")
     try:

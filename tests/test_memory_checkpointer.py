@@ -1,5 +1,6 @@
 """The store's background checkpointer: the drive loop's commits never run a WAL checkpoint,
-the log is still restarted from its start, and closing gives SQLite's own checkpoints back."""
+the log is still restarted from its start, and closing (or a failing thread) gives the writer its
+own automatic checkpoint back."""
 from __future__ import annotations
 
 import sqlite3
@@ -9,7 +10,6 @@ import numpy as np
 import pytest
 
 from memory import Store, StoreError
-from memory.checkpointer import DEFAULT_AUTOCHECKPOINT
 
 
 def _frame(s: Store, i: int) -> int:
@@ -35,7 +35,7 @@ def test_the_thread_checkpoints_and_the_writer_only_keeps_a_backstop(tmp_path):
     with Store.open(tmp_path / "agent") as s:
         with s.checkpointer(interval=0.01) as ck:
             assert s.conn.execute("PRAGMA wal_autocheckpoint").fetchone()[0] == ck.backstop_pages
-            for i in range(150):  # about 3 pages a frame: past 400 pages without a checkpoint
+            for i in range(150):  # about 3 pages a frame; the control below keeps all of them in the log
                 _frame(s, i)
             runs = ck.runs
             assert _wait(lambda: ck.runs >= runs + 2)  # two checkpoints after the last commit
@@ -43,7 +43,7 @@ def test_the_thread_checkpoints_and_the_writer_only_keeps_a_backstop(tmp_path):
             assert _wal_frames(s) < 20
             assert ck.error is None
         assert not ck._thread.is_alive()
-        assert s.conn.execute("PRAGMA wal_autocheckpoint").fetchone()[0] == DEFAULT_AUTOCHECKPOINT
+        assert s.conn.execute("PRAGMA wal_autocheckpoint").fetchone()[0] == 1000  # SQLite's, as before
         ck.close()  # twice is harmless
         assert s.frame_count() == 151
 
@@ -58,14 +58,26 @@ def test_without_it_the_backstop_lets_the_log_grow(tmp_path):
         assert _wal_frames(s) > 150
 
 
-def test_a_failing_checkpoint_stops_the_thread_and_keeps_the_backstop(tmp_path):
+class _Failing:
+    def execute(self, sql):
+        raise sqlite3.OperationalError("disk I/O error (injected)")
+
+    def close(self):
+        pass
+
+
+def test_a_failing_checkpoint_stops_the_thread_and_gives_the_writer_its_own_back(tmp_path, monkeypatch):
     with Store.open(tmp_path / "agent") as s:
+        s.conn.execute("PRAGMA wal_autocheckpoint = 700")
+        monkeypatch.setattr(Store, "_connect", staticmethod(lambda *a, **kw: _Failing()))  # the thread's connection
         ck = s.checkpointer(interval=0.01)
-        ck._conn.close()  # the thread's next checkpoint fails
-        assert _wait(lambda: ck.error is not None)
-        assert isinstance(ck.error, sqlite3.Error) and not ck._thread.is_alive()
+        ck._thread.join(10)
+        assert not ck._thread.is_alive() and isinstance(ck.error, sqlite3.OperationalError)
+        assert ck.runs == 0
+        assert s.conn.execute("PRAGMA wal_autocheckpoint").fetchone()[0] == 700
         _frame(s, 0)  # the store writes on
         ck.close()
+        assert s.conn.execute("PRAGMA wal_autocheckpoint").fetchone()[0] == 700
 
 
 def test_refusals(tmp_path):
@@ -76,3 +88,6 @@ def test_refusals(tmp_path):
     with Store.open(tmp_path / "agent", create=False, readonly=True) as ro:
         with pytest.raises(StoreError, match="read-only"):
             ro.checkpointer()
+    with Store.scratch_copy(tmp_path / "agent") as scratch:
+        with pytest.raises(StoreError, match="scratch"):  # it would checkpoint the real file
+            scratch.checkpointer()

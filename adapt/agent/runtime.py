@@ -19,7 +19,6 @@ from adapt.bank_files import SET_KIND, BankSync
 from adapt.novelty.base_fit import load_base_monitor
 from adapt.agent.conditions import find_conditions
 from adapt.config import ADAPT_MODES, RUNTIMES, AgentConfig
-from adapt.errors import ConfigError
 from adapt.agent.sources import Source
 from adapt.job.params import JOB_KIND, JobParams, enqueue
 from detector.checkpoint import load_models
@@ -79,16 +78,21 @@ class Agent:
             raise ModelError(f"{self.models_dir}: fallback set {self.model.config.fallback!r} missing from the bank")
         if config is not None:
             self._check_fallback(config)  # before the store is created
+        if runtime == "onnx" and self.device.type != "cpu":
+            raise ModelError("the onnx runtime runs on the CPU (give --device cpu)")
         self.store = Store.open(agent_dir, create=True)
-        self._checkpoints = self.store.checkpointer()  # no frame's commit pays for a checkpoint
+        self._checkpoints, self._onnx_dir = None, None
+        try:  # whatever fails from here closes what is open: the store, its checkpoint thread, the export
+            self._checkpoints = self.store.checkpointer()  # no frame's commit pays for a checkpoint
+            self._start(config, base_monitor, adapt, log, before_step, runtime)
+        except BaseException:
+            self.close()
+            raise
+
+    def _start(self, config: AgentConfig | None, base_monitor, adapt: str, log, before_step, runtime: str) -> None:
         if config is None:
-            try:
-                config = AgentConfig.saved_in(self.store) or AgentConfig()
-                self._check_fallback(config)
-            except (ModelError, ConfigError):
-                self._checkpoints.close()
-                self.store.close()
-                raise
+            config = AgentConfig.saved_in(self.store) or AgentConfig()
+            self._check_fallback(config)
         self.model.config.fallback = config.fallback  # unsure frames route to the same set as unknown ones
         config.save_in(self.store)
         self.store.meta_set("class_names", list(self.model.class_names))
@@ -100,13 +104,9 @@ class Agent:
         self.bank = BankSync(self.model, base_monitor)
         self.bank.sync(self.store, force=True)
         self._bad_bank_version: int | None = None
-        self.runtime, self.onnx, self._onnx_dir = runtime, None, None
+        self.runtime, self.onnx = runtime, None
         self._onnx_state: tuple[dict, str | None] = ({}, None)  # (set refs, classifier ref) the sessions run
         if runtime == "onnx":
-            if self.device.type != "cpu":
-                self._checkpoints.close()
-                self.store.close()
-                raise ModelError("the onnx runtime runs on the CPU (give --device cpu)")
             self._export_onnx()
         self._new_stream()
 
@@ -401,7 +401,8 @@ class Agent:
                 "jobs": jobs, "bank": list(self.model.sets), "scenes": list(self.model.scenes)}
 
     def close(self) -> None:
-        self._checkpoints.close()
+        if self._checkpoints is not None:
+            self._checkpoints.close()
         self.store.close()
         if self._onnx_dir is not None:
             import shutil

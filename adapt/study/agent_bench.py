@@ -40,10 +40,10 @@ def bench_loop(models: Path, frames: int = 100, scene: str | None = None, seed: 
                runtime: str = "torch") -> dict:
     """Frames/s of the agent loop vs bare adaptive inference (batch 1) on the same frames, both
     on ``runtime`` (torch, or onnx: the networks on ONNX Runtime). The two alternate frame by
-    frame on the agent's own networks (its model, or its ONNX Runtime sessions), so both see the
-    same load and the same warm weights; two passes one after the other saw loads apart by more
-    than the gap measured. The bare call gets the frame letterboxed and converted beforehand, the
-    agent the raw frame, as it does when driving."""
+    frame, bare first, on the agent's own networks (its model, or its ONNX Runtime sessions), so
+    both see the same load and the same warm weights (docs/results/onnx.md says why). The bare
+    call gets the frame letterboxed and converted beforehand, the agent the raw frame, as it does
+    when driving; the agent's store checkpoints on a thread of its own (memory.checkpointer)."""
     with scratch_agent(models, device=device, runtime=runtime) as agent:
         m = agent.model
         predictor = agent.onnx if agent.onnx is not None else m
