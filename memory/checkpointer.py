@@ -36,7 +36,7 @@ class Checkpointer:
         self.runs, self.error = 0, None
         with store._lock:
             self._writer_pages = int(store.conn.execute("PRAGMA wal_autocheckpoint").fetchone()[0])
-        # mode=rw: a store whose file vanished is an error, not a new empty database
+        # the store's own connection settings: resolved path, busy timeout, threads allowed
         self._conn = Store._connect(store.root / DB_NAME, store.config.busy_timeout_s, readonly=False)
         try:
             self._set_writer(self.backstop_pages)
