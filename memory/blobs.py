@@ -81,6 +81,16 @@ def write_atomic(path: str | Path, data: bytes, fsync: bool = True,
         fsync_dir(path.parent)
 
 
+def _create(path: Path) -> io.BufferedWriter:
+    """A new file for writing; its folder is made only when missing (a ``mkdir`` per blob
+    cost about 50 us on the frame loop)."""
+    try:
+        return open(path, "wb")
+    except FileNotFoundError:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return open(path, "wb")
+
+
 class BlobFiles:
     """The blob folder of one store. Knows files only; the database table is the store's job."""
 
@@ -91,23 +101,50 @@ class BlobFiles:
     def path(self, sha: str, ext: str) -> Path:
         return self.root / sha[:2] / f"{sha}{ext}"
 
-    def put(self, data: bytes, ext: str, sync_dir: bool = True) -> tuple[str, bool]:
-        """Store ``data``; returns (sha, written) where ``written`` is False for a duplicate.
-
-        A duplicate whose existing file is damaged (wrong size) is rewritten, so dedupe never
-        keeps a partial file alive. ``sync_dir=False`` leaves the directory fsync to the caller
-        (``sync_dirs`` once for a batch of blobs, before the rows naming them commit).
-        """
-        ext = normalize_ext(ext)
-        sha = sha256_bytes(data)
-        final = self.path(sha, ext)
-        if final.is_file() and final.stat().st_size == len(data):
-            return sha, False
-        final.parent.mkdir(parents=True, exist_ok=True)
-        tmpdir = self.root / TMP_DIR
-        tmpdir.mkdir(parents=True, exist_ok=True)
-        write_atomic(final, data, self.fsync, tmpdir, sync_dir)
-        return sha, True
+    def put_many(self, items: list[tuple[bytes, str]]) -> list[tuple[str, bool]]:
+        """Store blobs (a frame's images and tensors) in three passes: write every temporary
+        file, fsync each, rename each into ``path``. The fsyncs then follow one another, so the
+        file system commits its journal about once for the batch, where one file after another
+        paid a commit each and made the next file's creation wait on it. Returns (sha, written)
+        per item, ``written`` False for a duplicate; a duplicate whose file is damaged (wrong
+        size) is rewritten, so dedupe never keeps a partial file alive. The shard folders of
+        the written ones are left to ``sync_dirs``, before the rows naming them commit."""
+        out: list[tuple[str, bool]] = []
+        todo: list[tuple[Path, bytes]] = []
+        for data, ext in items:
+            sha = sha256_bytes(data)
+            final = self.path(sha, normalize_ext(ext))
+            try:
+                fresh = os.stat(final).st_size != len(data)
+            except FileNotFoundError:
+                fresh = True
+            if fresh and all(f != final for f, _ in todo):
+                todo.append((final, data))
+            out.append((sha, fresh))
+        tmps: list[tuple[Path, Path, io.BufferedWriter]] = []
+        try:
+            for final, data in todo:
+                tmp = self.root / TMP_DIR / f".{final.name}.{uuid.uuid4().hex}.part"
+                f = _create(tmp)
+                tmps.append((tmp, final, f))
+                f.write(data)
+                f.flush()
+            for _, _, f in tmps:
+                if self.fsync:
+                    os.fsync(f.fileno())
+                f.close()
+            for tmp, final, _ in tmps:
+                try:
+                    os.replace(tmp, final)
+                except FileNotFoundError:  # the shard folder's first blob (or it was pruned)
+                    final.parent.mkdir(parents=True, exist_ok=True)
+                    os.replace(tmp, final)
+        except BaseException:
+            for tmp, _, f in tmps:
+                f.close()
+                tmp.unlink(missing_ok=True)
+            raise
+        return out
 
     def sync_dirs(self, shas: list[str]) -> None:
         """fsync the shard directories of freshly renamed blobs (once each)."""
@@ -145,17 +182,28 @@ class BlobFiles:
 # ----------------------------------------------------------------------------- codecs
 
 
-def encode_png(img: np.ndarray, level: int = 1, rle: bool = True) -> bytes:
+# PNG row filters by name: "all" is libpng's adaptive choice per row (OpenCV's default)
+PNG_FILTERS = {"all": cv2.IMWRITE_PNG_ALL_FILTERS, "fast": cv2.IMWRITE_PNG_FAST_FILTERS,
+               "none": cv2.IMWRITE_PNG_FILTER_NONE, "sub": cv2.IMWRITE_PNG_FILTER_SUB,
+               "up": cv2.IMWRITE_PNG_FILTER_UP, "avg": cv2.IMWRITE_PNG_FILTER_AVG,
+               "paeth": cv2.IMWRITE_PNG_FILTER_PAETH}
+
+
+def encode_png(img: np.ndarray, level: int = 1, rle: bool = True, filter: str = "all") -> bytes:
     """PNG bytes of an HxW or HxWx3 uint8 image (3 channels are taken as RGB order).
 
     ``rle``: zlib's RLE strategy; on 256 px camera frames (MSRS, LLVIP) it encoded ~15 % faster
-    and ~10 % smaller than the default strategy at level 1. Lossless either way."""
+    and ~10 % smaller than the default strategy at level 1. ``filter``: a name of
+    ``PNG_FILTERS``; one fixed filter skips libpng's trial of all five per row (the store
+    config says which it uses, docs/results/onnx.md why). Lossless either way."""
     img = np.asarray(img)
     if img.dtype != np.uint8 or img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] != 3):
         raise StoreError(f"image must be HxW or HxWx3 uint8, got {img.shape} {img.dtype}")
+    if filter not in PNG_FILTERS:
+        raise StoreError(f"png filter {filter!r}: choose from {', '.join(PNG_FILTERS)}")
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    params = [cv2.IMWRITE_PNG_COMPRESSION, int(level)]
+    params = [cv2.IMWRITE_PNG_COMPRESSION, int(level), cv2.IMWRITE_PNG_FILTER, PNG_FILTERS[filter]]
     if rle:
         params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
     ok, buf = cv2.imencode(".png", img, params)

@@ -44,7 +44,7 @@ from memory import jobs as _jobs
 from memory import registry as _reg
 from memory import prune as _prune
 from memory import reservoir as _res
-from memory.blobs import (BlobFiles, decode_npy, decode_png, encode_npy, encode_png,
+from memory.blobs import (PNG_FILTERS, BlobFiles, decode_npy, decode_png, encode_npy, encode_png,
                           normalize_ext, sha256_bytes)
 from memory.candidates import Candidate, CandidateBuffers, CandidateItem
 from memory.errors import StoreError
@@ -78,6 +78,7 @@ class StoreConfig:
     seed: int = 0  # reservoir draws
     png_compression: int = 1  # 0-9; 1 keeps logging cheap, PNG is lossless at any level
     png_rle: bool = True  # zlib RLE strategy: faster and smaller on camera frames
+    png_filter: str = "up"  # one row filter: about half the encode time of "all" for 4-28 % more bytes
     half_features: bool = True  # store floating feature tensors as float16
     fsync: bool = True  # fsync blob files before rename (power-loss safety)
     busy_timeout_s: float = 10.0  # how long a writer waits for another writer
@@ -87,6 +88,8 @@ class StoreConfig:
             raise StoreError("store config: reservoir_capacity >= 1 and candidate_capacity >= 3")
         if self.lease_s <= 0 or self.max_attempts < 1:
             raise StoreError("store config: lease_s > 0 and max_attempts >= 1")
+        if self.png_filter not in PNG_FILTERS:
+            raise StoreError(f"store config: png_filter {self.png_filter!r} is not one of {', '.join(PNG_FILTERS)}")
 
     @classmethod
     def from_dict(cls, d: dict) -> "StoreConfig":
@@ -96,7 +99,11 @@ class StoreConfig:
         unknown = sorted(set(d) - {f.name for f in fields(cls)})
         if unknown:
             raise StoreError(f"store config: unknown keys {unknown} (written by another version of rgbx?)")
-        return cls(**d)
+        return cls(**{**_BEFORE_THEIR_KEYS, **d})
+
+
+# what a store saved before a key existed meant by it: it keeps that, not the new default
+_BEFORE_THEIR_KEYS = {"png_filter": "all"}
 
 
 def _busy(e: Exception) -> bool:
@@ -377,16 +384,19 @@ class Store:
         c.execute("INSERT OR IGNORE INTO blobs(sha, ext, bytes, created) VALUES (?, ?, ?, ?)",
                   [sha, ext, size, _time.time()])
 
-    def _write_blob(self, data: bytes, ext: str, sync_dir: bool = True) -> tuple[str, str, int]:
-        if self.readonly or self._scratch:
+    def _write_blobs(self, items: list[tuple[bytes, str]]) -> list[tuple[str, str, int]]:
+        """Blob files of ``(bytes, ext)`` items, written together, then the folders of the new
+        ones synced once each (a duplicate's folder needs none): rows ``(sha, ext, bytes)``."""
+        if items and (self.readonly or self._scratch):
             raise StoreError(f"{self.root}: store opened read-only (put blob)")
-        ext = normalize_ext(ext)
-        sha, _ = self.blobs.put(data, ext, sync_dir)
-        return sha, ext, len(data)
+        exts = [normalize_ext(ext) for _, ext in items]
+        put = self.blobs.put_many(items)
+        self.blobs.sync_dirs([sha for sha, written in put if written])
+        return [(sha, ext, len(data)) for (sha, _), ext, (data, _) in zip(put, exts, items)]
 
     def put_blob(self, data: bytes, ext: str = ".bin") -> str:
         """Store bytes by content; returns the sha256 (a duplicate is stored once)."""
-        sha, ext, n = self._write_blob(bytes(data), ext)
+        (sha, ext, n), = self._write_blobs([(bytes(data), ext)])
         with self._write("put blob") as c:
             self._blob_row(c, sha, ext, n)
         return sha
@@ -401,7 +411,7 @@ class Store:
         return self.put_blob(self._png(img), ".png")
 
     def _png(self, img: np.ndarray) -> bytes:
-        return encode_png(img, self.config.png_compression, self.config.png_rle)
+        return encode_png(img, self.config.png_compression, self.config.png_rle, self.config.png_filter)
 
     def blob_ext(self, sha: str) -> str:
         r = self._read(lambda c: c.execute("SELECT ext FROM blobs WHERE sha = ?",
@@ -444,22 +454,7 @@ class Store:
         """
         if reservoir is not None:
             _res.check_scene(reservoir[0])  # before any blob is written
-        if rgb is not None and x is not None and np.asarray(rgb).shape[:2] != np.asarray(x).shape[:2]:
-            raise StoreError(f"frame {drive}/{index}: rgb {np.shape(rgb)} and x {np.shape(x)} "
-                             f"do not pair")
-        blobs: list[tuple[str, str, int]] = []
-        shas: dict[str, str | None] = {"rgb": None, "x": None}
-        hw = None
-        for key, img in (("rgb", rgb), ("x", x)):
-            if img is not None:
-                hw = np.asarray(img).shape[:2]
-                b = self._write_blob(self._png(img), ".png", sync_dir=False)
-                blobs.append(b)
-                shas[key] = b[0]
-        feats = [self._npy_blob(name, arr, self.config.half_features)
-                 for name, arr in (features or {}).items()]
-        blobs += [f[0] for f in feats]
-        self.blobs.sync_dirs([b[0] for b in blobs])
+        blobs, shas, hw, feats = self._frame_blobs(f"frame {drive}/{index}", rgb, x, features)
         values = {"drive": drive, "frame_index": None if index is None else int(index),
                   "time": None if time is None else float(time),
                   "predicted_scene": predicted_scene, "probs": _frames.dumps(probs),
@@ -474,27 +469,67 @@ class Store:
             for b in blobs:
                 self._blob_row(c, *b)
             fid = _frames.insert(c, values)
-            for b, name, shape, dtype in feats:
-                c.execute("INSERT INTO features(frame_id, name, sha, shape, dtype) "
-                          "VALUES (?, ?, ?, ?, ?)", [fid, name, b[0], shape, dtype])
+            self._feature_rows(c, fid, feats)
             if reservoir is not None:
                 _res.offer(c, self.policy, reservoir[0], fid, np.asarray(reservoir[1]), self.config.reservoir_capacity)
         return fid
 
-    def _npy_blob(self, name: str, arr: np.ndarray, half: bool
-                  ) -> tuple[tuple[str, str, int], str, str, str]:
-        """Write one feature tensor blob: ((sha, ext, bytes), name, shape json, dtype)."""
+    def keep_images(self, frame_id: int, rgb: np.ndarray, x: np.ndarray,
+                    features: dict[str, np.ndarray] | None = None) -> None:
+        """Give a frame logged without images its images and tensors, as ``log_frame`` would
+        have stored them (the agent keeps a frame's images only once its stretch turns unknown;
+        blobs are written first, the row changes in one transaction)."""
+        def check(c):
+            if rgb is None or x is None:
+                raise StoreError(f"frame {frame_id}: keep_images needs both images")
+            f = _frames.get_many(c, [frame_id])[0]
+            if f.rgb is not None or f.x is not None:
+                raise StoreError(f"frame {frame_id}: already has its images")
+
+        self._read(check, "keep images")  # before any blob is written
+        blobs, shas, hw, feats = self._frame_blobs(f"frame {frame_id}", rgb, x, features)
+        with self._write("keep images") as c:
+            check(c)  # again, inside the transaction: another writer may have been first
+            for b in blobs:
+                self._blob_row(c, *b)
+            c.execute("UPDATE frames SET rgb = ?, x = ?, width = ?, height = ? WHERE id = ?",
+                      [shas["rgb"], shas["x"], int(hw[1]), int(hw[0]), int(frame_id)])
+            self._feature_rows(c, int(frame_id), feats)
+
+    def _frame_blobs(self, what: str, rgb, x, features):
+        """A frame's images (PNG) and tensors (``.npy``) written as blobs, their folders
+        synced: (blob rows, {"rgb", "x"} shas, (H, W) or None, feature rows)."""
+        if rgb is not None and x is not None and np.asarray(rgb).shape[:2] != np.asarray(x).shape[:2]:
+            raise StoreError(f"{what}: rgb {np.shape(rgb)} and x {np.shape(x)} do not pair")
+        images = [(key, img) for key, img in (("rgb", rgb), ("x", x)) if img is not None]
+        hw = np.asarray(images[-1][1]).shape[:2] if images else None
+        tensors = [self._npy(name, arr, self.config.half_features) for name, arr in (features or {}).items()]
+        blobs = self._write_blobs([(self._png(img), ".png") for _, img in images]
+                                  + [(t[0], ".npy") for t in tensors])
+        shas: dict[str, str | None] = {"rgb": None, "x": None}
+        shas.update({key: b[0] for (key, _), b in zip(images, blobs)})
+        feats = [(b, *t[1:]) for b, t in zip(blobs[len(images):], tensors)]
+        return blobs, shas, hw, feats
+
+    @staticmethod
+    def _feature_rows(c: sqlite3.Connection, frame_id: int, feats) -> None:
+        for b, name, shape, dtype in feats:
+            c.execute("INSERT INTO features(frame_id, name, sha, shape, dtype) "
+                      "VALUES (?, ?, ?, ?, ?)", [frame_id, name, b[0], shape, dtype])
+
+    @staticmethod
+    def _npy(name: str, arr: np.ndarray, half: bool) -> tuple[bytes, str, str, str]:
+        """One feature tensor as a blob's bytes: (``.npy`` bytes, name, shape json, dtype)."""
         arr = np.asarray(arr)
         halved = half and np.issubdtype(arr.dtype, np.floating)
-        b = self._write_blob(encode_npy(arr, half), ".npy", sync_dir=False)
-        return b, str(name), json.dumps(list(arr.shape)), "float16" if halved else arr.dtype.name
+        return encode_npy(arr, half), str(name), json.dumps(list(arr.shape)), "float16" if halved else arr.dtype.name
 
     def put_features(self, frame_id: int, features: dict[str, np.ndarray],
                      half: bool | None = None) -> None:
         """Add or replace cached tensors of a frame (e.g. frozen BiFPN outputs for a job)."""
         half = self.config.half_features if half is None else half
-        rows = [self._npy_blob(name, arr, half) for name, arr in features.items()]
-        self.blobs.sync_dirs([r[0][0] for r in rows])
+        tensors = [self._npy(name, arr, half) for name, arr in features.items()]
+        rows = [(b, *t[1:]) for b, t in zip(self._write_blobs([(t[0], ".npy") for t in tensors]), tensors)]
         with self._write("put features") as c:
             _frames.get_many(c, [frame_id])
             for b, name, shape, dtype in rows:

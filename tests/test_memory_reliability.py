@@ -381,3 +381,26 @@ def test_two_workers_never_claim_the_same_job(tmp_path):
     assert sum(1 for c in claimed if c) >= 2  # the workers did compete
     with Store.open(root, readonly=True) as s:
         assert all(j.attempts == 1 and j.status == "done" for j in s.jobs.list())
+
+
+def test_a_failed_blob_batch_leaves_no_file_and_no_row(tmp_path, monkeypatch):
+    """put_many fsyncs a frame's blobs after writing them all: a failure in that pass removes
+    every temporary file, renames none, and the frame's row is never written."""
+    st = Store.open(tmp_path / "s")
+    calls = []
+
+    def flaky(fd):
+        calls.append(fd)
+        if len(calls) == 2:
+            raise OSError(5, "injected I/O error")
+    monkeypatch.setattr(os, "fsync", flaky)
+    rgb = np.full((8, 8, 3), 7, np.uint8)
+    with pytest.raises(OSError, match="injected"):
+        st.log_frame("d", 0, 0.0, "day", None, 0.0, True, "day", rgb=rgb, x=rgb[..., 0],
+                     features={"pooled": np.ones(4, np.float32)})
+    monkeypatch.undo()
+    assert [p for p in (tmp_path / "s" / "blobs").rglob("*") if p.is_file()] == []
+    assert st.frame_count() == 0
+    fid = st.log_frame("d", 0, 0.0, "day", None, 0.0, True, "day", rgb=rgb, x=rgb[..., 0])
+    assert np.array_equal(st.get_image(st.frame(fid).rgb), rgb)  # the next try writes it whole
+    st.close()

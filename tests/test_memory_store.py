@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 
 from adapt.cli import app
 from memory import Store, StoreConfig, StoreError
+from memory.blobs import PNG_FILTERS, decode_png, encode_png
 from memory.candidates import choose_evict
 from memory.schema import SCHEMA_VERSION, migrate
 from sqlite_utils import Database
@@ -58,6 +59,30 @@ def test_blobs_dedupe_roundtrip_and_verify(store):
         store.get_blob("0" * 64)
 
 
+@pytest.mark.parametrize("name", sorted(PNG_FILTERS))
+def test_every_png_filter_is_lossless(name):
+    rgb, x = pair(seed=7)
+    for img in (rgb, x):
+        assert np.array_equal(decode_png(encode_png(img, filter=name)), img)
+
+
+def test_an_unknown_png_filter_is_refused(tmp_path):
+    with pytest.raises(StoreError, match="png_filter 'fastest'"):
+        StoreConfig(png_filter="fastest")
+    with pytest.raises(StoreError, match="png filter 'fastest'"):
+        encode_png(pair()[0], filter="fastest")
+
+
+def test_a_store_saved_before_png_filter_keeps_what_it_wrote(tmp_path):
+    with Store.open(tmp_path / "s") as st:
+        assert st.config.png_filter == "up"  # a new store: one row filter
+        saved = json.loads(st.conn.execute("SELECT value FROM meta WHERE key = 'config'").fetchone()[0])
+        del saved["png_filter"]
+        st.conn.execute("UPDATE meta SET value = ? WHERE key = 'config'", [json.dumps(saved)])
+    with Store.open(tmp_path / "s") as st:
+        assert st.config.png_filter == "all"  # libpng's adaptive filters, as before the key
+
+
 def test_log_frame_fields_features_and_queries(store):
     det = {"boxes": np.array([[1.23456, 2, 3, 4]]), "scores": np.array([0.98765]),
            "classes": np.array([2])}
@@ -87,6 +112,23 @@ def test_log_frame_fields_features_and_queries(store):
     assert store.frame_count() == 2  # the refused frame left no row
     with pytest.raises(StoreError, match="no such frame"):
         store.frame(999)
+
+
+def test_keep_images_stores_what_log_frame_would_have(store):
+    rgb, x = pair(seed=5)
+    a = store.log_frame("d0", 5, 0.5, "day", None, 0.0, False, "day")
+    store.keep_images(a, rgb, x, {"pooled": np.full(8, 5, np.float32)})
+    b = log(store, 5)  # the same frame logged with its images
+    fa, fb = store.frame(a), store.frame(b)
+    assert (fa.rgb, fa.x, fa.width, fa.height, fa.features) == (fb.rgb, fb.x, fb.width, fb.height, fb.features)
+    assert np.array_equal(store.get_image(fa.rgb), rgb)
+    files = lambda: sorted(p.name for p in store.blobs.root.rglob("*") if p.is_file())  # noqa: E731
+    blobs = files()
+    for bad, match in (((a, rgb, x), "already has its images"), ((999, rgb, x), "no such frame"),
+                       ((store.log_frame("d0", 6, 0.6, "day", None, 0.0, False, "day"), rgb, None), "both images")):
+        with pytest.raises(StoreError, match=match):
+            store.keep_images(*bad, {"pooled": np.zeros(8, np.float32)})
+    assert files() == blobs  # a refused call wrote no blob file
 
 
 def test_candidate_eviction_keeps_time_spread():
