@@ -45,7 +45,8 @@ def test_one_long_unknown_segment_opens_one_candidate_and_one_job(queued_agent):
         assert cand.count >= 30 and cand.span >= 1.0
         frames = st.frames([it.frame_id for it in st.candidates.frames(cand.id, with_features=False)])
         assert {f.true_scene for f in frames} == {"fog"}  # buffered from the onset, inside the fog
-        assert all(f.rgb and f.x for f in frames)  # buffered frames keep their images
+        # buffered frames keep their images, the onset's too (they waited in memory until the enter)
+        assert all(f.rgb and f.x and "pooled" in f.features for f in frames)
         assert st.frame_count() == len(res)
         assert st.bank.active() == []
         assert st.meta_get("agent_config")["trigger_frames"] == 30  # saved for a restarted agent
@@ -70,6 +71,7 @@ def test_isolated_odd_frames_open_no_candidate(agent_world, drive_frames, tmp_pa
         assert odd <= {k for k, o in enumerate(over) if o}  # each odd frame was over threshold on its own
         assert ag.store.candidates.list() == [] and ag.store.jobs.list() == []
         assert ag.store.frame_count() == 30
+        assert not any(f.rgb or f.x or f.features for f in ag.store.frames())  # no stretch turned unknown
     finally:
         ag.close()
 

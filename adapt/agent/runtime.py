@@ -198,15 +198,16 @@ class Agent:
         m = self.model
         rgb, x, scale = prepare_frame(s, m.image_size, m.class_names)
         r, t = m.inputs(to_unit(rgb).to(self.device), to_unit(x).to(self.device))
-        if self.onnx is not None:
+        if self.onnx is not None:  # the session's float32 arrays go to the monitor as they are
             rgb_maps, pooled_np, logits_np = self.onnx.frame(r.numpy())
             pooled, logits = torch.from_numpy(pooled_np), torch.from_numpy(logits_np)
         else:
             rb = m.backbone("rgb", r)
             pooled = m.pool(rb, r)
             logits = m.classifier(pooled)
+            pooled_np, logits_np = pooled.float().cpu().numpy(), logits.float().cpu().numpy()
         probs = torch.softmax(logits, dim=1)
-        score = float(self.monitor.score(logits=logits.float().cpu().numpy(), features=pooled.float().cpu().numpy())[0])
+        score = float(self.monitor.score(logits=logits_np, features=pooled_np)[0])
         status = self.tracker.step(score)
         if status.state == "unknown":
             set_name = self.config.unknown_route
@@ -218,7 +219,7 @@ class Agent:
         else:
             feats = Features(m.bifpn("rgb", rb), m.x_maps(t, [set_name]), pooled)
             det = m.decode(*m.head_outputs(m.fuse(feats, [set_name]), [set_name]), img_scale=scale)[0]
-        return probs[0].cpu().numpy(), pooled[0].float().cpu().numpy(), status, set_name, det
+        return probs[0].cpu().numpy(), pooled_np[0], status, set_name, det
 
     def step(self, s: Sample) -> FrameResult:
         self.reload()
@@ -230,15 +231,18 @@ class Agent:
         t = float(s.time if s.time is not None else (s.frame_index or 0))
         unknown = st.state == "unknown"
         keep_images = unknown or st.over
+        # an over-threshold frame while known keeps its images in memory: most such stretches
+        # never turn unknown, and a new stream (also after a crash) starts without them anyway
+        pending = s if keep_images and not unknown else None
         labels = ({"boxes": np.asarray(s.boxes), "labels": np.asarray(s.labels)} if s.labelled else None)
         replay = not unknown and not st.over and scene is not None and conf >= self.config.min_confidence
         fid = self.store.log_frame(
             s.drive, s.frame_index, t, scene, dict(zip(scenes, probs.tolist())), st.raw, unknown, set_name,
-            rgb=s.rgb if keep_images else None, x=s.x if keep_images else None,
-            features={"pooled": pooled} if keep_images else None,
+            rgb=s.rgb if unknown else None, x=s.x if unknown else None,
+            features={"pooled": pooled} if unknown else None,
             detections={"boxes": det.boxes, "scores": det.scores, "classes": det.classes},
             labels=labels, true_scene=s.scene, reservoir=(scene, pooled) if replay else None)
-        self.recent.append((st.index, fid, t, pooled, keep_images, scene))
+        self.recent.append((st.index, fid, t, pooled, keep_images, scene, pending))
         jobs = self._buffer(st, fid, t, pooled)
         return FrameResult(fid, s.frame_index, t, scene, conf, st.raw, st.smoothed, st.state, st.event, set_name,
                            len(det), self.candidate, jobs)
@@ -260,7 +264,8 @@ class Agent:
                 self.candidate = self.store.candidates.open(first[0][2] if first else t)
                 self.log(f"frame {st.index}: entered an unknown scene; candidate {self.candidate} opened")
             self.candidate_queued = False
-            for _, f, tt, p, _, _ in first:
+            self._keep_pending(onset)
+            for _, f, tt, p, _, _, _ in first:
                 self.store.candidates.add(self.candidate, f, tt, p)
         elif st.state == "unknown" and self.candidate is not None and not self.candidate_queued:
             self.store.candidates.add(self.candidate, fid, t, pooled)
@@ -277,6 +282,14 @@ class Agent:
         if st.event == "exit":
             self.candidate, self.candidate_queued = None, False
         return jobs
+
+    def _keep_pending(self, onset: int) -> None:
+        """Store the images of the frames from ``onset`` that waited in memory (logged while
+        known, over threshold), so every buffered frame has its images as it had before."""
+        for k, r in list(enumerate(self.recent)):
+            if r[0] >= onset and r[6] is not None:
+                self.store.keep_images(r[1], r[6].rgb, r[6].x, {"pooled": r[3]})
+                self.recent[k] = r[:6] + (None,)
 
     def end_stream(self) -> list[int]:
         """The stream ended while unknown: judge the open candidate as if the scene was left
