@@ -14,7 +14,7 @@ import torch
 from adapt.agent.runtime import Agent
 from adapt.config import AgentConfig, JobConfig
 from adapt.job.params import JobParams, enqueue
-from detector.data import prepare_samples, to_unit
+from detector.data import prepare_frame, to_unit
 from scenarios.drive import drive_from_segments, iter_drive
 
 
@@ -42,30 +42,43 @@ def bench_loop(models: Path, frames: int = 100, scene: str | None = None, seed: 
     on ``runtime`` (torch, or onnx: the networks on ONNX Runtime). The two alternate frame by
     frame, bare first, on the agent's own networks (its model, or its ONNX Runtime sessions), so
     both see the same load and the same warm weights (docs/results/onnx.md says why). The bare
-    call gets the frame letterboxed and converted beforehand, the agent the raw frame, as it does
-    when driving; the agent's store checkpoints on a thread of its own (memory.checkpointer)."""
+    half letterboxes and converts the raw frame, then predicts; ``overhead`` counts only its
+    predict (the agent's own letterboxing and conversion are overhead), ``overhead_from_frame``
+    its letterboxing and conversion too (what a detector without the agent pays per camera
+    frame). The agent's store checkpoints on a thread of its own (memory.checkpointer)."""
     with scratch_agent(models, device=device, runtime=runtime) as agent:
         m = agent.model
         predictor = agent.onnx if agent.onnx is not None else m
         scene = scene or m.scenes[0]
         samples = _frames(scene, frames, m.image_size, seed)
-        ps = prepare_samples(samples, len(samples), m.image_size, m.class_names)
-        rgb, x = to_unit(ps.rgb).to(m.device), to_unit(ps.x).to(m.device)
-        bare = loop = 0.0
+
+        def bare(s) -> float:  # seconds in predict; the letterboxing and conversion go to ``prep``
+            t0 = _time.perf_counter()
+            rgb, x, scale = prepare_frame(s, m.image_size, m.class_names)
+            r, t = to_unit(rgb).to(m.device), to_unit(x).to(m.device)
+            t1 = _time.perf_counter()
+            predictor.predict(r, t, "adaptive", img_scale=torch.as_tensor([1.0 / scale], device=m.device))
+            prep[0] += t1 - t0
+            return _time.perf_counter() - t1
+
+        prep = [0.0]
+        bare_s = loop = 0.0
         with torch.no_grad():
-            predictor.predict(rgb[:1], x[:1], "adaptive")  # warm-up of each
+            bare(samples[0])  # warm-up of each
             agent.step(samples[0])
             agent._new_stream()
-            for i, s in enumerate(samples):
-                t0 = _time.perf_counter()
-                predictor.predict(rgb[i:i + 1], x[i:i + 1], "adaptive")
+            prep[0] = 0.0
+            for s in samples:
+                bare_s += bare(s)
                 t1 = _time.perf_counter()
                 agent.step(s)
                 loop += _time.perf_counter() - t1
-                bare += t1 - t0
-    return {"frames": len(samples), "scene": scene, "runtime": runtime, "bare_fps": round(len(samples) / bare, 2),
-            "agent_fps": round(len(samples) / loop, 2), "overhead": round(loop / bare - 1.0, 4),
-            "bare_ms": round(1000 * bare / len(samples), 2), "agent_ms": round(1000 * loop / len(samples), 2)}
+    n = len(samples)
+    return {"frames": n, "scene": scene, "runtime": runtime, "bare_fps": round(n / bare_s, 2),
+            "agent_fps": round(n / loop, 2), "overhead": round(loop / bare_s - 1.0, 4),
+            "overhead_from_frame": round(loop / (bare_s + prep[0]) - 1.0, 4),
+            "bare_ms": round(1000 * bare_s / n, 2), "prep_ms": round(1000 * prep[0] / n, 3),
+            "agent_ms": round(1000 * loop / n, 2)}
 
 
 def bench_job(models: Path, scene: str, frames: int = 200, seed: int = 0, device: str = "auto",
