@@ -5,7 +5,8 @@ agnostic/single beside the bound that sequential compute allows from component t
 decode because predict() decodes in both modes), fusion-set training
 time per epoch from the cache vs from full forward passes, cache build time, and peak memory.
 
-Timings are medians of repeats after a warm-up; on CUDA every timed region is synchronised.
+Timings are medians of repeats after a warm-up, the timed functions taking turns frame by frame
+(``timed_many``); on CUDA every timed region is synchronised.
 """
 from __future__ import annotations
 
@@ -31,22 +32,32 @@ def _sync(dev: torch.device) -> None:
         torch.cuda.synchronize(dev)
 
 
-def timed_many(fns: dict[str, Callable[[], object]], dev: torch.device, repeats: int = 5,
+def timed_many(fns: dict[str, Callable[[int], object]], n: int, dev: torch.device, repeats: int = 5,
                warmup: int = 1) -> dict[str, float]:
-    """Median seconds of each ``fn()``; the functions are interleaved round-robin in every
-    repeat, so load from other processes drifts over all of them alike, not over one."""
+    """Median over repeats of the seconds each ``fn(k)`` takes summed over the items k < n.
+    Within a repeat the functions take turns on every item, starting one later each item, so
+    load that drifts over seconds falls on all of them alike. (A whole pass of one function
+    before the next let a slow spell land on one mode: adaptive/agnostic read 1.011 one day
+    and 1.041 another on the same code.)"""
+    names = list(fns)
     for _ in range(warmup):
-        for fn in fns.values():
-            fn()
+        for k in range(n):
+            for name in names:
+                fns[name](k)
     _sync(dev)
-    times: dict[str, list[float]] = {k: [] for k in fns}
+    times: dict[str, list[float]] = {name: [] for name in names}
     for _ in range(repeats):
-        for k, fn in fns.items():
-            t = time.perf_counter()
-            fn()
-            _sync(dev)
-            times[k].append(time.perf_counter() - t)
-    return {k: statistics.median(v) for k, v in times.items()}
+        total = dict.fromkeys(names, 0.0)
+        for k in range(n):
+            for j in range(len(names)):
+                name = names[(j + k) % len(names)]
+                t = time.perf_counter()
+                fns[name](k)
+                _sync(dev)
+                total[name] += time.perf_counter() - t
+        for name in names:
+            times[name].append(total[name])
+    return {name: statistics.median(v) for name, v in times.items()}
 
 
 def mixed_order(ps: PreparedSet, n: int) -> list[int]:
@@ -72,21 +83,22 @@ def latency(model: RGBXDetector, ps: PreparedSet, order: list[int], batch: int, 
     data = [make_batch(ps, idx).to(dev) for idx in batches]
     frames = sum(len(b.index) for b in data)
     modes = [m for m in ("rgb", "x", "agnostic", "adaptive") if m in ("rgb", "x") or "agnostic" in model.sets]
-    out = timed_many({m: (lambda m=m: [model.predict(b.rgb, b.x, mode=m) for b in data]) for m in modes}, dev, repeats)
+    out = timed_many({m: (lambda k, m=m: model.predict(data[k].rgb, data[k].x, mode=m)) for m in modes},
+                     len(data), dev, repeats)
     out = {m: v / frames for m, v in out.items()}
 
     # components on the same frames
     inputs = [model.inputs(b.rgb, b.x) for b in data]
     feats = [model.frozen_features(b.rgb, b.x) for b in data]
-    fns = {"rgb_backbone_bifpn": lambda: [model.bifpn("rgb", model.backbone("rgb", r)) for r, _ in inputs],
-           "x_backbone_bifpn": lambda: [model.bifpn("x", model.backbone("x", t)) for _, t in inputs]}
+    fns = {"rgb_backbone_bifpn": lambda k: model.bifpn("rgb", model.backbone("rgb", inputs[k][0])),
+           "x_backbone_bifpn": lambda k: model.bifpn("x", model.backbone("x", inputs[k][1]))}
     if "agnostic" in model.sets:
         fused = [model.fuse(f, ["agnostic"] * len(f)) for f in feats]
-        fns |= {"fusion_set": lambda: [model.fuse(f, ["agnostic"] * len(f)) for f in feats],
-                "head": lambda: [model.head_outputs(m) for m in fused],
-                "classifier": lambda: [model.classify(f.pooled) for f in feats],
-                "head_decode": lambda: [model.decode(*model.head_outputs(m)) for m in fused]}
-    comp = {k: v / frames for k, v in timed_many(fns, dev, repeats).items()}
+        fns |= {"fusion_set": lambda k: model.fuse(feats[k], ["agnostic"] * len(feats[k])),
+                "head": lambda k: model.head_outputs(fused[k]),
+                "classifier": lambda k: model.classify(feats[k].pooled),
+                "head_decode": lambda k: model.decode(*model.head_outputs(fused[k]))}
+    comp = {k: v / frames for k, v in timed_many(fns, len(data), dev, repeats).items()}
     return {"per_frame_s": out, "components_s": comp, "frames": frames}
 
 
@@ -103,9 +115,9 @@ def runtime_latency(model: RGBXDetector, onnx, ps: PreparedSet, order: list[int]
         frames = sum(len(b.index) for b in data)
         fns = {}
         for mode in ("rgb", "agnostic", "adaptive"):
-            fns[f"eager/{mode}"] = lambda m=mode: [model.predict(b.rgb, b.x, mode=m) for b in data]
-            fns[f"onnx/{mode}"] = lambda m=mode: [onnx.predict(b.rgb, b.x, mode=m) for b in data]
-        t = {k: v / frames for k, v in timed_many(fns, model.device, repeats).items()}
+            fns[f"eager/{mode}"] = lambda k, m=mode: model.predict(data[k].rgb, data[k].x, mode=m)
+            fns[f"onnx/{mode}"] = lambda k, m=mode: onnx.predict(data[k].rgb, data[k].x, mode=m)
+        t = {k: v / frames for k, v in timed_many(fns, len(data), model.device, repeats).items()}
         row = {rt: {m: t[f"{rt}/{m}"] for m in ("rgb", "agnostic", "adaptive")} for rt in ("eager", "onnx")}
         row["eager_over_onnx"] = {m: t[f"eager/{m}"] / t[f"onnx/{m}"] for m in ("rgb", "agnostic", "adaptive")}
         row["adaptive_over_agnostic"] = {rt: row[rt]["adaptive"] / row[rt]["agnostic"] for rt in ("eager", "onnx")}

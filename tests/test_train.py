@@ -357,6 +357,18 @@ def test_bench_json_on_models_and_on_an_untrained_preset(base, synth):
     assert res["image_size"] == 256
 
 
+def test_timed_functions_take_turns_item_by_item_starting_one_later_each_item():
+    from detector.bench import timed_many
+
+    calls = []
+    fns = {name: (lambda k, name=name: calls.append((name, k))) for name in "abc"}
+    out = timed_many(fns, 4, torch.device("cpu"), repeats=2, warmup=0)
+    assert set(out) == {"a", "b", "c"} and all(v >= 0 for v in out.values())
+    first = calls[:12]  # one repeat: every item runs all three before the next item
+    assert [k for _, k in first] == [0, 0, 0, 1, 1, 1, 2, 2, 2, 3, 3, 3]
+    assert [first[3 * k][0] for k in range(4)] == ["a", "b", "c", "a"]
+
+
 @pytest.mark.parametrize("args", [[], ["--models", "m", "--preset", "tiny"], ["--preset", "tiny", "--image-size", "200"]])
 def test_bench_bad_options_are_one_line(synth, args, capsys):
     with pytest.raises(SystemExit) as e:
