@@ -8,6 +8,7 @@ final name, never a partial one.
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import os
@@ -118,9 +119,10 @@ class BlobFiles:
                 fresh = os.stat(final).st_size != len(data)
             except FileNotFoundError:
                 fresh = True
-            if fresh and all(f != final for f, _ in todo):
+            first = fresh and all(f != final for f, _ in todo)
+            if first:
                 todo.append((final, data))
-            out.append((sha, fresh))
+            out.append((sha, first))
         tmps: list[tuple[Path, Path, io.BufferedWriter]] = []
         try:
             for final, data in todo:
@@ -141,7 +143,8 @@ class BlobFiles:
                     os.replace(tmp, final)
         except BaseException:
             for tmp, _, f in tmps:
-                f.close()
+                with contextlib.suppress(OSError):
+                    f.close()
                 tmp.unlink(missing_ok=True)
             raise
         return out
@@ -189,21 +192,21 @@ PNG_FILTERS = {"all": cv2.IMWRITE_PNG_ALL_FILTERS, "fast": cv2.IMWRITE_PNG_FAST_
                "paeth": cv2.IMWRITE_PNG_FILTER_PAETH}
 
 
-def encode_png(img: np.ndarray, level: int = 1, rle: bool = True, filter: str = "all") -> bytes:
+def encode_png(img: np.ndarray, level: int = 1, rle: bool = True, row_filter: str = "all") -> bytes:
     """PNG bytes of an HxW or HxWx3 uint8 image (3 channels are taken as RGB order).
 
     ``rle``: zlib's RLE strategy; on 256 px camera frames (MSRS, LLVIP) it encoded ~15 % faster
-    and ~10 % smaller than the default strategy at level 1. ``filter``: a name of
+    and ~10 % smaller than the default strategy at level 1. ``row_filter``: a name of
     ``PNG_FILTERS``; one fixed filter skips libpng's trial of all five per row (the store
     config says which it uses, docs/results/onnx.md why). Lossless either way."""
     img = np.asarray(img)
     if img.dtype != np.uint8 or img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] != 3):
         raise StoreError(f"image must be HxW or HxWx3 uint8, got {img.shape} {img.dtype}")
-    if filter not in PNG_FILTERS:
-        raise StoreError(f"png filter {filter!r}: choose from {', '.join(PNG_FILTERS)}")
+    if row_filter not in PNG_FILTERS:
+        raise StoreError(f"png filter {row_filter!r}: choose from {', '.join(PNG_FILTERS)}")
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    params = [cv2.IMWRITE_PNG_COMPRESSION, int(level), cv2.IMWRITE_PNG_FILTER, PNG_FILTERS[filter]]
+    params = [cv2.IMWRITE_PNG_COMPRESSION, int(level), cv2.IMWRITE_PNG_FILTER, PNG_FILTERS[row_filter]]
     if rle:
         params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
     ok, buf = cv2.imencode(".png", img, params)

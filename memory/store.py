@@ -78,7 +78,7 @@ class StoreConfig:
     seed: int = 0  # reservoir draws
     png_compression: int = 1  # 0-9; 1 keeps logging cheap, PNG is lossless at any level
     png_rle: bool = True  # zlib RLE strategy: faster and smaller on camera frames
-    png_filter: str = "up"  # one row filter: about half the encode time of "all" for 4-28 % more bytes
+    png_filter: str = "up"  # one row filter: about half the encode time of "all", 4-23 % more bytes
     half_features: bool = True  # store floating feature tensors as float16
     fsync: bool = True  # fsync blob files before rename (power-loss safety)
     busy_timeout_s: float = 10.0  # how long a writer waits for another writer
@@ -384,14 +384,15 @@ class Store:
         c.execute("INSERT OR IGNORE INTO blobs(sha, ext, bytes, created) VALUES (?, ?, ?, ?)",
                   [sha, ext, size, _time.time()])
 
-    def _write_blobs(self, items: list[tuple[bytes, str]]) -> list[tuple[str, str, int]]:
-        """Blob files of ``(bytes, ext)`` items, written together, then the folders of the new
-        ones synced once each (a duplicate's folder needs none): rows ``(sha, ext, bytes)``."""
+    def _write_blobs(self, items: list[tuple[bytes, str]], what: str = "put blob") -> list[tuple[str, str, int]]:
+        """Blob files of ``(bytes, ext)`` items, written together, then each one's folder synced
+        once (a duplicate's too: its writer may have crashed before syncing it): rows
+        ``(sha, ext, bytes)``."""
         if items and (self.readonly or self._scratch):
-            raise StoreError(f"{self.root}: store opened read-only (put blob)")
+            raise StoreError(f"{self.root}: store opened read-only ({what})")
         exts = [normalize_ext(ext) for _, ext in items]
         put = self.blobs.put_many(items)
-        self.blobs.sync_dirs([sha for sha, written in put if written])
+        self.blobs.sync_dirs([sha for sha, _ in put])
         return [(sha, ext, len(data)) for (sha, _), ext, (data, _) in zip(put, exts, items)]
 
     def put_blob(self, data: bytes, ext: str = ".bin") -> str:
@@ -485,9 +486,11 @@ class Store:
             f = _frames.get_many(c, [frame_id])[0]
             if f.rgb is not None or f.x is not None:
                 raise StoreError(f"frame {frame_id}: already has its images")
+            if set(f.features) & set(features or {}):
+                raise StoreError(f"frame {frame_id}: already has features {sorted(set(f.features) & set(features))}")
 
         self._read(check, "keep images")  # before any blob is written
-        blobs, shas, hw, feats = self._frame_blobs(f"frame {frame_id}", rgb, x, features)
+        blobs, shas, hw, feats = self._frame_blobs(f"frame {frame_id}", rgb, x, features, "keep images")
         with self._write("keep images") as c:
             check(c)  # again, inside the transaction: another writer may have been first
             for b in blobs:
@@ -496,7 +499,7 @@ class Store:
                       [shas["rgb"], shas["x"], int(hw[1]), int(hw[0]), int(frame_id)])
             self._feature_rows(c, int(frame_id), feats)
 
-    def _frame_blobs(self, what: str, rgb, x, features):
+    def _frame_blobs(self, what: str, rgb, x, features, call: str = "log frame"):
         """A frame's images (PNG) and tensors (``.npy``) written as blobs, their folders
         synced: (blob rows, {"rgb", "x"} shas, (H, W) or None, feature rows)."""
         if rgb is not None and x is not None and np.asarray(rgb).shape[:2] != np.asarray(x).shape[:2]:
@@ -505,7 +508,7 @@ class Store:
         hw = np.asarray(images[-1][1]).shape[:2] if images else None
         tensors = [self._npy(name, arr, self.config.half_features) for name, arr in (features or {}).items()]
         blobs = self._write_blobs([(self._png(img), ".png") for _, img in images]
-                                  + [(t[0], ".npy") for t in tensors])
+                                  + [(t[0], ".npy") for t in tensors], call)
         shas: dict[str, str | None] = {"rgb": None, "x": None}
         shas.update({key: b[0] for (key, _), b in zip(images, blobs)})
         feats = [(b, *t[1:]) for b, t in zip(blobs[len(images):], tensors)]
@@ -529,7 +532,7 @@ class Store:
         """Add or replace cached tensors of a frame (e.g. frozen BiFPN outputs for a job)."""
         half = self.config.half_features if half is None else half
         tensors = [self._npy(name, arr, half) for name, arr in features.items()]
-        rows = [(b, *t[1:]) for b, t in zip(self._write_blobs([(t[0], ".npy") for t in tensors]), tensors)]
+        rows = [(b, *t[1:]) for b, t in zip(self._write_blobs([(t[0], ".npy") for t in tensors], "put features"), tensors)]
         with self._write("put features") as c:
             _frames.get_many(c, [frame_id])
             for b, name, shape, dtype in rows:

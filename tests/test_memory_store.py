@@ -63,14 +63,21 @@ def test_blobs_dedupe_roundtrip_and_verify(store):
 def test_every_png_filter_is_lossless(name):
     rgb, x = pair(seed=7)
     for img in (rgb, x):
-        assert np.array_equal(decode_png(encode_png(img, filter=name)), img)
+        assert np.array_equal(decode_png(encode_png(img, row_filter=name)), img)
+
+
+@pytest.mark.parametrize("name", ["all", "up"])
+def test_a_store_encodes_with_its_configured_filter(tmp_path, name):
+    rgb, _ = pair(seed=8)
+    with Store.open(tmp_path / "s", config=StoreConfig(png_filter=name)) as st:
+        assert st.get_blob(st.put_image(rgb)) == encode_png(rgb, row_filter=name)
 
 
 def test_an_unknown_png_filter_is_refused(tmp_path):
     with pytest.raises(StoreError, match="png_filter 'fastest'"):
         StoreConfig(png_filter="fastest")
     with pytest.raises(StoreError, match="png filter 'fastest'"):
-        encode_png(pair()[0], filter="fastest")
+        encode_png(pair()[0], row_filter="fastest")
 
 
 def test_a_store_saved_before_png_filter_keeps_what_it_wrote(tmp_path):
@@ -122,9 +129,11 @@ def test_keep_images_stores_what_log_frame_would_have(store):
     fa, fb = store.frame(a), store.frame(b)
     assert (fa.rgb, fa.x, fa.width, fa.height, fa.features) == (fb.rgb, fb.x, fb.width, fb.height, fb.features)
     assert np.array_equal(store.get_image(fa.rgb), rgb)
+    c = store.log_frame("d0", 7, 0.7, "day", None, 0.0, False, "day", features={"pooled": np.zeros(8, np.float32)})
     files = lambda: sorted(p.name for p in store.blobs.root.rglob("*") if p.is_file())  # noqa: E731
     blobs = files()
     for bad, match in (((a, rgb, x), "already has its images"), ((999, rgb, x), "no such frame"),
+                       ((c, rgb, x), "already has features"),
                        ((store.log_frame("d0", 6, 0.6, "day", None, 0.0, False, "day"), rgb, None), "both images")):
         with pytest.raises(StoreError, match=match):
             store.keep_images(*bad, {"pooled": np.zeros(8, np.float32)})
