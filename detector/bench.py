@@ -5,7 +5,7 @@ agnostic/single beside the bound that sequential compute allows from component t
 decode because predict() decodes in both modes), fusion-set training
 time per epoch from the cache vs from full forward passes, cache build time, and peak memory.
 
-Timings are medians of repeats after a warm-up, the timed functions taking turns frame by frame
+Timings are medians of repeats after a warm-up, the timed functions taking turns item by item
 (``timed_many``); on CUDA every timed region is synchronised.
 """
 from __future__ import annotations
@@ -34,12 +34,14 @@ def _sync(dev: torch.device) -> None:
 
 def timed_many(fns: dict[str, Callable[[int], object]], n: int, dev: torch.device, repeats: int = 5,
                warmup: int = 1) -> dict[str, float]:
-    """Median over repeats of the seconds each ``fn(k)`` takes summed over the items k < n.
-    Within a repeat the functions take turns on every item, starting one later each item, so
-    load that drifts over seconds falls on all of them alike. (A whole pass of one function
-    before the next let a slow spell land on one mode: adaptive/agnostic read 1.011 one day
-    and 1.041 another on the same code.)"""
+    """Median over repeats of the seconds each ``fn(k)`` takes summed over the items k < n
+    (frames or batches). The functions take turns on every item, each item starting one
+    function later than the last, so load that drifts over seconds falls on all of them alike.
+    (A whole pass of one function before the next let a slow spell land on one mode:
+    adaptive/agnostic read 1.011 one day and 1.041 another on the same code.) On CUDA every
+    item is synchronised, so GPU figures from before this change overlapped more."""
     names = list(fns)
+    turn = 0
     for _ in range(warmup):
         for k in range(n):
             for name in names:
@@ -49,8 +51,9 @@ def timed_many(fns: dict[str, Callable[[int], object]], n: int, dev: torch.devic
     for _ in range(repeats):
         total = dict.fromkeys(names, 0.0)
         for k in range(n):
+            turn += 1
             for j in range(len(names)):
-                name = names[(j + k) % len(names)]
+                name = names[(j + turn) % len(names)]
                 t = time.perf_counter()
                 fns[name](k)
                 _sync(dev)

@@ -405,6 +405,8 @@ def test_unknown_frames_of_an_adapted_scene_refine_it_instead_of_opening_a_candi
         assert jobs[1].params["refine"] == "new-1" and jobs[1].candidate_id == cand.id
         assert [e.ref for e in ag.store.bank.active()] == ["new-1@2"]
         assert list(ag.model.scenes) == ["day", "night", "new-1"] and cand.status == "adapted"
+        frames = ag.store.frames([it.frame_id for it in ag.store.candidates.frames(cand.id, with_features=False)])
+        assert all(f.rgb and f.x and "pooled" in f.features for f in frames)  # the reopened stretch's onset too
     finally:
         ag.close()
 

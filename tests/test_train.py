@@ -366,7 +366,8 @@ def test_timed_functions_take_turns_item_by_item_starting_one_later_each_item():
     assert set(out) == {"a", "b", "c"} and all(v >= 0 for v in out.values())
     first = calls[:12]  # one repeat: every item runs all three before the next item
     assert [k for _, k in first] == [0, 0, 0, 1, 1, 1, 2, 2, 2, 3, 3, 3]
-    assert [first[3 * k][0] for k in range(4)] == ["a", "b", "c", "a"]
+    starts = [calls[3 * k][0] for k in range(8)]  # both repeats: the start moves on item by item
+    assert starts == ["b", "c", "a", "b", "c", "a", "b", "c"]
 
 
 @pytest.mark.parametrize("args", [[], ["--models", "m", "--preset", "tiny"], ["--preset", "tiny", "--image-size", "200"]])

@@ -200,7 +200,7 @@ class Agent:
         r, t = m.inputs(to_unit(rgb).to(self.device), to_unit(x).to(self.device))
         if self.onnx is not None:  # the session's float32 arrays go to the monitor as they are
             rgb_maps, pooled_np, logits_np = self.onnx.frame(r.numpy())
-            pooled, logits = torch.from_numpy(pooled_np), torch.from_numpy(logits_np)
+            logits = torch.from_numpy(logits_np)
         else:
             rb = m.backbone("rgb", r)
             pooled = m.pool(rb, r)

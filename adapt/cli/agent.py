@@ -276,9 +276,9 @@ def agent_bench(
                 j["wall_ratio_to_first"] = round(j["wall_seconds"] / jobs[0]["wall_seconds"], 3)
     lp = res["loop"]
     lines = [f"loop ({lp['runtime']}): agent {lp['agent_fps']} fps vs bare adaptive {lp['bare_fps']} fps on "
-             f"{lp['frames']} frames (overhead {100 * lp['overhead']:.1f} % of bare predict; "
-             f"{100 * lp['overhead_from_frame']:.1f} % of bare predict plus its letterboxing and conversion, "
-             f"{lp['prep_ms']:.2f} ms)"]
+             f"{lp['frames']} frames: overhead {100 * lp['overhead']:.1f} % of bare predict, "
+             f"{100 * lp['overhead_from_frame']:.1f} % of bare predict with the frame's preparation "
+             f"(uint8 to float, {lp['prep_ms']:.2f} ms a frame)"]
     for j in res.get("jobs", [res["job"]] if "job" in res else []):
         held = ", ".join(f"{k} {v:.3f}" for k, v in j["map50_held"].items() if v is not None)
         lines.append(f"job ({j['module']}, max batches {j['max_batches'] or 'all'}) on {j['frames']} {j['scene']} "

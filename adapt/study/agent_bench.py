@@ -42,17 +42,18 @@ def bench_loop(models: Path, frames: int = 100, scene: str | None = None, seed: 
     on ``runtime`` (torch, or onnx: the networks on ONNX Runtime). The two alternate frame by
     frame, bare first, on the agent's own networks (its model, or its ONNX Runtime sessions), so
     both see the same load and the same warm weights (docs/results/onnx.md says why). The bare
-    half letterboxes and converts the raw frame, then predicts; ``overhead`` counts only its
-    predict (the agent's own letterboxing and conversion are overhead), ``overhead_from_frame``
-    its letterboxing and conversion too (what a detector without the agent pays per camera
-    frame). The agent's store checkpoints on a thread of its own (memory.checkpointer)."""
+    half prepares the raw frame as the agent does (uint8 to float; the drive's frames are at the
+    model's size, so no resize), then predicts; ``overhead`` counts only its predict (the
+    agent's own preparation is overhead), ``overhead_from_frame`` the preparation too (what a
+    detector without the agent pays per frame of this drive). The agent's store checkpoints on
+    a thread of its own (memory.checkpointer)."""
     with scratch_agent(models, device=device, runtime=runtime) as agent:
         m = agent.model
         predictor = agent.onnx if agent.onnx is not None else m
         scene = scene or m.scenes[0]
         samples = _frames(scene, frames, m.image_size, seed)
 
-        def bare(s) -> float:  # seconds in predict; the letterboxing and conversion go to ``prep``
+        def bare(s) -> float:  # seconds in predict; preparing the frame goes to ``prep``
             t0 = _time.perf_counter()
             rgb, x, scale = prepare_frame(s, m.image_size, m.class_names)
             r, t = to_unit(rgb).to(m.device), to_unit(x).to(m.device)

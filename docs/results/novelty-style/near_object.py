@@ -1,7 +1,9 @@
 """Which part of the frame vector makes a near object look novel? Scores the frames 100-110 of
 a known segment that an agent kept (flagged or over the threshold) with the base monitor, and the
 scene's validation stills, after replacing one column group by the stills' mean. Used on the
-paper-protocol day LOSO (overcast frames, a parked car filling the frame):
+paper-protocol day LOSO (overcast frames, a parked car filling the frame). Agents since 39e2803 /
+e94c35d keep an over-threshold frame's images only once its stretch turns unknown, so on their
+stores this finds only such frames; the figures in novelty-style.md came from a store of before:
 
     python docs/results/novelty-style/near_object.py REPORT/day/baseline REPORT/world REPORT/day/arm-gt/agent
 """
