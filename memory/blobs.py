@@ -83,8 +83,8 @@ def write_atomic(path: str | Path, data: bytes, fsync: bool = True,
 
 
 def _create(path: Path) -> io.BufferedWriter:
-    """A new file for writing; its folder is made only when missing (a ``mkdir`` per blob
-    cost about 50 us on the frame loop)."""
+    """A new file for writing; its folder is made only when missing (not a ``mkdir`` per blob
+    on the frame loop)."""
     try:
         return open(path, "wb")
     except FileNotFoundError:

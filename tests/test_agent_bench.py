@@ -26,6 +26,8 @@ def test_one_job_per_max_batches_value_with_the_ratio_to_the_first(agent_world, 
     assert full["wall_ratio_to_first"] == 1.0 and capped["wall_ratio_to_first"] > 0
     loop = res["loop"]  # the loop bench: bare and agent frames alternate on the same 5 frames
     assert loop["frames"] == 5 and loop["bare_ms"] > 0 and loop["agent_ms"] > 0 and loop["prep_ms"] > 0
+    assert set(loop["overhead_by_order"]) == {"bare_first", "agent_first"}  # each half went first on some frames
+    assert None not in loop["overhead_by_order"].values()
 
 
 @pytest.mark.parametrize("args, what", [(["--max-batches", "0"], "--max-batches"), (["--max-batches", "all,x"], "all,x"),

@@ -40,8 +40,9 @@ def bench_loop(models: Path, frames: int = 100, scene: str | None = None, seed: 
                runtime: str = "torch") -> dict:
     """Frames/s of the agent loop vs bare adaptive inference (batch 1) on the same frames, both
     on ``runtime`` (torch, or onnx: the networks on ONNX Runtime). The two alternate frame by
-    frame, bare first, on the agent's own networks (its model, or its ONNX Runtime sessions), so
-    both see the same load and the same warm weights (docs/results/onnx.md says why). The bare
+    frame on the agent's own networks (its model, or its ONNX Runtime sessions), so both see the
+    same load and the same warm weights (docs/results/onnx.md says why); each goes first on every
+    other frame, and ``overhead_by_order`` splits the figure by who went first. The bare
     half prepares the raw frame as the agent does (uint8 to float; the drive's frames are at the
     model's size, so no resize), then predicts; ``overhead`` counts only its predict (the
     agent's own preparation is overhead), ``overhead_from_frame`` the preparation too (what a
@@ -62,22 +63,33 @@ def bench_loop(models: Path, frames: int = 100, scene: str | None = None, seed: 
             prep[0] += t1 - t0
             return _time.perf_counter() - t1
 
+        def step(s) -> float:
+            t0 = _time.perf_counter()
+            agent.step(s)
+            return _time.perf_counter() - t0
+
         prep = [0.0]
-        bare_s = loop = 0.0
+        sums = {"bare_first": [0.0, 0.0], "agent_first": [0.0, 0.0]}  # order -> [bare s, agent s]
         with torch.no_grad():
             bare(samples[0])  # warm-up of each
             agent.step(samples[0])
             agent._new_stream()
             prep[0] = 0.0
-            for s in samples:
-                bare_s += bare(s)
-                t1 = _time.perf_counter()
-                agent.step(s)
-                loop += _time.perf_counter() - t1
+            for i, s in enumerate(samples):
+                if i % 2 == 0:
+                    b = bare(s)
+                    sums["bare_first"][0] += b
+                    sums["bare_first"][1] += step(s)
+                else:
+                    a = step(s)
+                    sums["agent_first"][0] += bare(s)
+                    sums["agent_first"][1] += a
     n = len(samples)
+    bare_s, loop = (sum(v[k] for v in sums.values()) for k in (0, 1))
     return {"frames": n, "scene": scene, "runtime": runtime, "bare_fps": round(n / bare_s, 2),
             "agent_fps": round(n / loop, 2), "overhead": round(loop / bare_s - 1.0, 4),
             "overhead_from_frame": round(loop / (bare_s + prep[0]) - 1.0, 4),
+            "overhead_by_order": {k: round(a / b - 1.0, 4) if b > 0 else None for k, (b, a) in sums.items()},
             "bare_ms": round(1000 * bare_s / n, 2), "prep_ms": round(1000 * prep[0] / n, 3),
             "agent_ms": round(1000 * loop / n, 2)}
 
