@@ -104,9 +104,9 @@ class BlobFiles:
 
     def put_many(self, items: list[tuple[bytes, str]]) -> list[tuple[str, bool]]:
         """Store blobs (a frame's images and tensors) in three passes: write every temporary
-        file, fsync each, rename each into ``path``. The fsyncs then follow one another, so the
-        file system commits its journal about once for the batch, where one file after another
-        paid a commit each and made the next file's creation wait on it. Returns (sha, written)
+        file, fsync each, rename each into ``path``. The fsyncs then follow one another, where
+        one file after another made each new file's creation wait on the last one's fsync
+        (a journal commit on ext4). Returns (sha, written)
         per item, ``written`` False for a duplicate; a duplicate whose file is damaged (wrong
         size) is rewritten, so dedupe never keeps a partial file alive. The shard folders of
         the written ones are left to ``sync_dirs``, before the rows naming them commit."""
