@@ -4,7 +4,10 @@ only they named, then blob files no row names.
 What is never dropped: frames kept by the reservoir or a candidate buffer (replay and adaptation
 read them), and the newest frame (SQLite would hand its id out again, and a job log that names it
 would then point at another frame). Rows go first, in one transaction; files are unlinked after
-it commits, so a crash in between only leaves unnamed files, which the next prune removes. A file
+it commits, so a crash in between only leaves unnamed files, which the next prune removes. The
+unlinks run in a second write transaction that checks each file's row again, and a writer checks
+inside its own transaction that the files its rows name are whole (``Store._blob_row``), so a
+file another process found as its duplicate is never left unlinked under a committed row. A file
 that no row names is removed only when it is older than ``STALE_TMP_S``: a writer renames a blob
 into place before the row naming it commits, and such a young file is in flight, not an orphan.
 """

@@ -380,26 +380,38 @@ class Store:
 
     # ------------------------------------------------------------------ blobs
 
-    def _blob_row(self, c: sqlite3.Connection, sha: str, ext: str, size: int) -> None:
+    def _blob_row(self, c: sqlite3.Connection, sha: str, ext: str, size: int, data: bytes) -> None:
+        """The blob's row, inside the caller's write transaction. A prune in another process may
+        have unlinked the file after this write found it in place (a duplicate) and before this
+        transaction took the lock; prune unlinks only under that lock, so the file is checked
+        here and written again when gone (see ``_unlink_unnamed``)."""
         c.execute("INSERT OR IGNORE INTO blobs(sha, ext, bytes, created) VALUES (?, ?, ?, ?)",
                   [sha, ext, size, _time.time()])
+        try:
+            whole = os.stat(self.blobs.path(sha, ext)).st_size == size
+        except FileNotFoundError:
+            whole = False
+        if not whole:
+            self.blobs.put_many([(data, ext)])
+            self.blobs.sync_dirs([sha])
 
-    def _write_blobs(self, items: list[tuple[bytes, str]], what: str = "put blob") -> list[tuple[str, str, int]]:
+    def _write_blobs(self, items: list[tuple[bytes, str]], what: str = "put blob"
+                     ) -> list[tuple[str, str, int, bytes]]:
         """Blob files of ``(bytes, ext)`` items, written together, then each one's folder synced
         once (a duplicate's too: its writer may have crashed before syncing it): rows
-        ``(sha, ext, bytes)``."""
+        ``(sha, ext, size, bytes)`` for ``_blob_row``."""
         if items and (self.readonly or self._scratch):
             raise StoreError(f"{self.root}: store opened read-only ({what})")
         exts = [normalize_ext(ext) for _, ext in items]
         put = self.blobs.put_many(items)
         self.blobs.sync_dirs([sha for sha, _ in put])
-        return [(sha, ext, len(data)) for (sha, _), ext, (data, _) in zip(put, exts, items)]
+        return [(sha, ext, len(data), data) for (sha, _), ext, (data, _) in zip(put, exts, items)]
 
     def put_blob(self, data: bytes, ext: str = ".bin") -> str:
         """Store bytes by content; returns the sha256 (a duplicate is stored once)."""
-        (sha, ext, n), = self._write_blobs([(bytes(data), ext)])
+        (sha, ext, n, data), = self._write_blobs([(bytes(data), ext)])
         with self._write("put blob") as c:
-            self._blob_row(c, sha, ext, n)
+            self._blob_row(c, sha, ext, n, data)
         return sha
 
     def put_array(self, arr: np.ndarray, half: bool | None = None) -> str:
@@ -628,18 +640,32 @@ class Store:
         registered = {r[0] for r in self._read(lambda c: c.execute("SELECT sha FROM blobs").fetchall())}
         registered |= {sha for sha, _ in gone}
         orphans = _prune.unnamed_files(self.blobs.root, registered, now, min_file_age_s)
-        freed = 0
-        for p in [self.blobs.path(sha, ext) for sha, ext in gone] + orphans:  # after commit: a crash
-            try:                                                             # leaves unnamed files only
-                freed += p.stat().st_size
-                if not dry_run:
-                    p.unlink()
-            except FileNotFoundError:
-                pass
+        # after commit: a crash leaves unnamed files only
+        freed = self._unlink_unnamed([self.blobs.path(sha, ext) for sha, ext in gone] + orphans, dry_run)
         if not dry_run:
             self.blobs.clean_tmp()
         return {"frames_dropped": len(ids), "blobs_dropped": len(gone), "unnamed_files": len(orphans),
                 "bytes_freed": freed, "dry_run": dry_run}
+
+    def _unlink_unnamed(self, paths: list[Path], dry_run: bool = False) -> int:
+        """Unlink blob files that no blob row names, under the write lock and checking each row
+        again: a writer that found a file in place as its duplicate names it in a row of its own
+        transaction, and checks the file there (``_blob_row``). Returns the bytes freed (with
+        ``dry_run``, the bytes it would free: the dry run's dropped rows were rolled back)."""
+        if dry_run:
+            return sum(p.stat().st_size for p in paths if p.is_file())
+        freed = 0
+        with self._write("prune files") as c:
+            for p in paths:
+                sha = p.name.split(".", 1)[0]
+                if c.execute("SELECT 1 FROM blobs WHERE sha = ?", [sha]).fetchone() is not None:
+                    continue  # named again since the prune's first transaction
+                try:
+                    freed += p.stat().st_size
+                    p.unlink()
+                except FileNotFoundError:
+                    pass
+        return freed
 
     def stats(self) -> dict:
         """Counts for ``rgbx memory stats``: frames, flagged, reservoir fill, candidates, jobs,

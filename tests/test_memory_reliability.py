@@ -404,3 +404,35 @@ def test_a_failed_blob_batch_leaves_no_file_and_no_row(tmp_path, monkeypatch):
     fid = st.log_frame("d", 0, 0.0, "day", None, 0.0, True, "day", rgb=rgb, x=rgb[..., 0])
     assert np.array_equal(st.get_image(st.frame(fid).rgb), rgb)  # the next try writes it whole
     st.close()
+
+
+def test_a_duplicate_unlinked_by_a_prune_before_its_row_commits_is_written_again(tmp_path, monkeypatch):
+    """A writer finds a blob's file in place and skips it; a prune in another process unlinks that
+    file before the writer's transaction: the writer checks under its lock and writes it again."""
+    rgb = np.full((8, 8, 3), 9, np.uint8)
+    with Store.open(tmp_path / "s") as st:
+        sha = st.put_image(rgb)
+        path = st.blob_path(sha)
+        put_many = st.blobs.put_many
+
+        calls = []
+
+        def then_pruned(items):
+            out = put_many(items)
+            if not calls:  # the other process's prune, between the two steps (once)
+                path.unlink(missing_ok=True)
+            calls.append(items)
+            return out
+        monkeypatch.setattr(st.blobs, "put_many", then_pruned)
+        fid = st.log_frame("d", 0, 0.0, "day", None, 0.0, True, "day", rgb=rgb, x=rgb[..., 0])
+        monkeypatch.undo()
+        assert np.array_equal(st.get_image(st.frame(fid).rgb), rgb)  # whole again, not missing
+
+
+def test_prune_leaves_a_file_a_writer_named_after_its_first_transaction(tmp_path):
+    with Store.open(tmp_path / "s") as st:
+        named = st.blob_path(st.put_blob(b"named again", ".bin"))
+        orphan = named.parent / ("0" * 64 + ".bin")
+        orphan.write_bytes(b"nobody")
+        assert st._unlink_unnamed([named, orphan]) == len(b"nobody")
+        assert named.is_file() and not orphan.exists()
