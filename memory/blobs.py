@@ -106,10 +106,10 @@ class BlobFiles:
         """Store blobs (a frame's images and tensors) in three passes: write every temporary
         file, fsync each, rename each into ``path``. The fsyncs then follow one another, where
         one file after another made each new file's creation wait on the last one's fsync
-        (a journal commit on ext4). Returns (sha, written)
-        per item, ``written`` False for a duplicate; a duplicate whose file is damaged (wrong
-        size) is rewritten, so dedupe never keeps a partial file alive. The shard folders of
-        the written ones are left to ``sync_dirs``, before the rows naming them commit."""
+        (a journal commit on ext4). Returns (sha, written) per item, ``written`` False for a
+        duplicate; a duplicate whose file is damaged (wrong size) is rewritten, so dedupe never
+        keeps a partial file alive. The shard folders are left to ``sync_dirs``, before the
+        rows naming the blobs commit."""
         out: list[tuple[str, bool]] = []
         todo: list[tuple[Path, bytes]] = []
         for data, ext in items:

@@ -511,14 +511,16 @@ class Store:
                       [shas["rgb"], shas["x"], int(hw[1]), int(hw[0]), int(frame_id)])
             self._feature_rows(c, int(frame_id), feats)
 
-    def _frame_blobs(self, what: str, rgb, x, features, call: str = "log frame"):
-        """A frame's images (PNG) and tensors (``.npy``) written as blobs, their folders
-        synced: (blob rows, {"rgb", "x"} shas, (H, W) or None, feature rows)."""
+    def _frame_blobs(self, what: str, rgb, x, features, call: str = "log frame", half: bool | None = None):
+        """A frame's images (PNG) and tensors (``.npy``, float16 when ``half``, default the
+        config's) written as blobs, their folders synced: (blob rows, {"rgb", "x"} shas, (H, W)
+        or None, feature rows)."""
+        half = self.config.half_features if half is None else half
         if rgb is not None and x is not None and np.asarray(rgb).shape[:2] != np.asarray(x).shape[:2]:
             raise StoreError(f"{what}: rgb {np.shape(rgb)} and x {np.shape(x)} do not pair")
         images = [(key, img) for key, img in (("rgb", rgb), ("x", x)) if img is not None]
         hw = np.asarray(images[-1][1]).shape[:2] if images else None
-        tensors = [self._npy(name, arr, self.config.half_features) for name, arr in (features or {}).items()]
+        tensors = [self._npy(name, arr, half) for name, arr in (features or {}).items()]
         blobs = self._write_blobs([(self._png(img), ".png") for _, img in images]
                                   + [(t[0], ".npy") for t in tensors], call)
         shas: dict[str, str | None] = {"rgb": None, "x": None}
@@ -542,9 +544,7 @@ class Store:
     def put_features(self, frame_id: int, features: dict[str, np.ndarray],
                      half: bool | None = None) -> None:
         """Add or replace cached tensors of a frame (e.g. frozen BiFPN outputs for a job)."""
-        half = self.config.half_features if half is None else half
-        tensors = [self._npy(name, arr, half) for name, arr in features.items()]
-        rows = [(b, *t[1:]) for b, t in zip(self._write_blobs([(t[0], ".npy") for t in tensors], "put features"), tensors)]
+        _, _, _, rows = self._frame_blobs(f"frame {frame_id}", None, None, features, "put features", half)
         with self._write("put features") as c:
             _frames.get_many(c, [frame_id])
             for b, name, shape, dtype in rows:

@@ -53,6 +53,7 @@ def bench_loop(models: Path, frames: int = 100, scene: str | None = None, seed: 
         predictor = agent.onnx if agent.onnx is not None else m
         scene = scene or m.scenes[0]
         samples = _frames(scene, frames, m.image_size, seed)
+        prep = [0.0]  # seconds preparing the bare half's frames
 
         def bare(s) -> float:  # seconds in predict; preparing the frame goes to ``prep``
             t0 = _time.perf_counter()
@@ -68,7 +69,6 @@ def bench_loop(models: Path, frames: int = 100, scene: str | None = None, seed: 
             agent.step(s)
             return _time.perf_counter() - t0
 
-        prep = [0.0]
         sums = {"bare_first": [0.0, 0.0], "agent_first": [0.0, 0.0]}  # order -> [bare s, agent s]
         with torch.no_grad():
             bare(samples[0])  # warm-up of each
